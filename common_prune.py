@@ -283,18 +283,21 @@ def sparsity_report(masks: PyTree) -> Dict[str, float]:
 # --- Dynamic weight rescaling (Eq. 4) -----------------------------------------------
 
 
-def dwr_kernel(w: jax.Array, mask: jax.Array, eps: float, gain: str = "fan-in") -> jax.Array:
+def dwr_kernel(w: jax.Array, mask: jax.Array, eps: float, gain: str = "fan-in", masked: bool = False) -> jax.Array:
     """Eq. 4: standardize a layer's unpruned weights, a_hat = (a - mu) / sqrt(sigma^2 + eps),
     with mu and sigma over the unpruned entries only; pruned entries are exactly 0.
 
     gain "none" is Eq. 4 as printed (unit variance). gain "fan-in" multiplies by
     1 / sqrt(density * fan_in), so the layer keeps the scale of a LeCun-normal init at its
-    effective fan-in (see the README's implementation notes)."""
+    effective fan-in (see the README's implementation notes). `masked=True` promises that `w`
+    is already 0 wherever `mask` is (as the training scripts keep it after every step) and
+    skips the masking of the input; the output is the same, and so is the gradient on
+    unpruned entries (on pruned ones it is then not 0, but no update ever reaches them)."""
     if gain not in ("fan-in", "none"):
         raise ValueError(f"unknown DWR gain {gain!r}; allowed: fan-in, none")
     # one pass of reductions (sum, sum of squares) and one elementwise pass: this runs in every
-    # forward, and memory traffic, not FLOPs, is its cost on a CPU
-    a = w * mask
+    # forward, and the number of passes over the kernel, not FLOPs, is its cost on a CPU
+    a = w if masked else w * mask
     n_alive = mask.sum()
     mu = a.sum() / n_alive
     var = jnp.maximum(jnp.square(a).sum() / n_alive - jnp.square(mu), 0.0)
@@ -304,9 +307,11 @@ def dwr_kernel(w: jax.Array, mask: jax.Array, eps: float, gain: str = "fan-in") 
     return (a - mu) * (scale * mask)
 
 
-def dwr(params: PyTree, masks: PyTree, eps: float, gain: str = "fan-in", exclude: Sequence[str] = ()) -> PyTree:
+def dwr(params: PyTree, masks: PyTree, eps: float, gain: str = "fan-in", exclude: Sequence[str] = (),
+        masked: bool = False) -> PyTree:
     """DWR over a tree: every masked kernel whose layer name does not start with one of
-    `exclude` is rescaled by `dwr_kernel`; excluded kernels are only masked (Eq. 3)."""
+    `exclude` is rescaled by `dwr_kernel`; excluded kernels are only masked (Eq. 3), or left as
+    they are with `masked=True` (see `dwr_kernel`)."""
     leaves, treedef = jax.tree_util.tree_flatten_with_path(masks, is_leaf=_is_none)
     skip = [m is None or layer_name(p).startswith(tuple(exclude)) for p, m in leaves]
     flat_params = treedef.flatten_up_to(params)
@@ -315,16 +320,21 @@ def dwr(params: PyTree, masks: PyTree, eps: float, gain: str = "fan-in", exclude
         if m is None:
             out.append(w)
         elif s:
-            out.append(w * m)
+            out.append(w if masked else w * m)
         else:
-            out.append(dwr_kernel(w, m, eps, gain))
+            out.append(dwr_kernel(w, m, eps, gain, masked))
     return jax.tree_util.tree_unflatten(treedef, out)
 
 
-def used_weights(params: PyTree, masks: PyTree, use_dwr: bool, eps: float, gain: str, exclude: Sequence[str]) -> PyTree:
+def used_weights(params: PyTree, masks: PyTree, use_dwr: bool, eps: float, gain: str, exclude: Sequence[str],
+                 masked: bool = False) -> PyTree:
     """The weights a network computes with: masked (Eq. 3) and, with DWR, rescaled (Eq. 4).
-    As a reparameterization: gradients flow through DWR's mean and variance into `params`."""
-    return dwr(params, masks, eps, gain, exclude) if use_dwr else apply_masks(params, masks)
+    As a reparameterization: gradients flow through DWR's mean and variance into `params`.
+    `masked=True`: `params` are already 0 wherever `masks` are, so masking is not repeated
+    (the forward of a sparse network without DWR is then the plain forward)."""
+    if use_dwr:
+        return dwr(params, masks, eps, gain, exclude, masked)
+    return params if masked else apply_masks(params, masks)
 
 
 # --- Plasticity metrics (Section 4) -------------------------------------------------

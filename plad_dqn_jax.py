@@ -352,8 +352,11 @@ class DQNState(NamedTuple):
 
 
 def used_network_params(raw: dict, masks: dict, args: Args) -> dict:
-    """The weights the Q-network computes with (masks, and DWR with --dwr; the head only masked by default)."""
-    return cp.used_weights(raw, masks, args.dwr, args.dwr_eps, args.dwr_gain, () if args.dwr_heads else Q_HEAD)
+    """The weights the Q-network computes with (masks, and DWR with --dwr; the head only masked by default).
+    The raw weights are 0 where the masks are (re-masked after every step and prune; the target is
+    a copy), so the masking itself is not repeated here."""
+    return cp.used_weights(raw, masks, args.dwr, args.dwr_eps, args.dwr_gain, () if args.dwr_heads else Q_HEAD,
+                           masked=True)
 
 
 def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> float:

@@ -387,8 +387,11 @@ def adjust_dynamic_buffer(rb: ReplayBuffer, policy_mean_action, action_scale: np
 
 
 def used_network_params(raw: dict, net_masks: dict, heads: tuple, args: Args) -> dict:
-    """The weights a network computes with (masks, and DWR with --dwr; heads only masked by default)."""
-    return cp.used_weights(raw, net_masks, args.dwr, args.dwr_eps, args.dwr_gain, () if args.dwr_heads else heads)
+    """The weights a network computes with (masks, and DWR with --dwr; heads only masked by default).
+    Every raw tree this script holds is 0 where its mask is (re-masked after every optimizer step,
+    Polyak update, prune and topology update), so the masking itself is not repeated here."""
+    return cp.used_weights(raw, net_masks, args.dwr, args.dwr_eps, args.dwr_gain, () if args.dwr_heads else heads,
+                           masked=True)
 
 
 class SACState(NamedTuple):

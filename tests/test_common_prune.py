@@ -233,6 +233,31 @@ def test_dwr_gradient_flows_through_its_statistics():
     assert abs(float(g[alive].sum())) < 1e-3 * np.abs(g).sum()
 
 
+@pytest.mark.parametrize("use_dwr", [True, False])
+def test_used_weights_on_masked_params_skips_masking_with_same_values_and_gradients(use_dwr):
+    params = net([(12, 32), (32, 32), (32, 2)])
+    masks = cp.init_masks(params)
+    masks = cp.random_prune(jax.random.PRNGKey(3), masks, cp.map_kernels(lambda m: jnp.int32(m.size // 4), masks))
+    params = cp.apply_masks(params, masks)  # the scripts' invariant: raw weights are 0 where masks are
+    x = jax.random.normal(jax.random.PRNGKey(4), (5, 12))
+
+    def loss(p, masked):
+        used = cp.used_weights(p, masks, use_dwr, 1e-5, "fan-in", ("l2",), masked=masked)
+        h = x
+        for name in ("l0", "l1", "l2"):
+            h = jnp.tanh(h @ used["params"][name]["kernel"] + used["params"][name]["bias"])
+        return jnp.sum(h ** 2), used
+
+    (l_ref, used_ref), g_ref = jax.value_and_grad(lambda p: loss(p, False), has_aux=True)(params)
+    (l_new, used_new), g_new = jax.value_and_grad(lambda p: loss(p, True), has_aux=True)(params)
+    assert float(l_new) == pytest.approx(float(l_ref), rel=1e-6)
+    for u_ref, u_new in zip(jax.tree_util.tree_leaves(used_ref), jax.tree_util.tree_leaves(used_new)):
+        np.testing.assert_allclose(np.asarray(u_new), np.asarray(u_ref), rtol=1e-6, atol=1e-7)
+    # on unpruned entries the gradients agree, so a masked optimizer step is the same
+    for a, b in zip(*(jax.tree_util.tree_leaves(cp.apply_masks(g, masks)) for g in (g_ref, g_new))):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6)
+
+
 def test_dwr_tree_skips_excluded_heads_and_biases():
     params = net([(8, 16), (16, 2)])
     masks = cp.init_masks(params)
