@@ -38,7 +38,7 @@ class Bench:
     learning_steps: int = 3000
     """env steps with updates per loop measurement"""
     update_iters: int = 300
-    """timed jitted updates per update-only measurement"""
+    """timed jitted updates per method and round, in 5 alternating blocks"""
 
 
 def method_args(method: str, env_id: str, total: int, learning_starts: int) -> sac.Args:
@@ -51,7 +51,9 @@ def method_args(method: str, env_id: str, total: int, learning_starts: int) -> s
                     prune_freq=max(1, learning_starts // 4), memory_reset_interval=10 * total, **common)
 
 
-def updates_per_second(args: sac.Args, iters: int) -> float:
+def update_timer(args: sac.Args):
+    """A function that times `iters` jitted updates of one configured agent (built, filled and
+    compiled once), on batches from a filled buffer; returns updates per second."""
     args = sac.resolve_args(args)
     env = gym.make(args.env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -69,11 +71,18 @@ def updates_per_second(args: sac.Args, iters: int) -> float:
     for _ in range(20):  # compile and warm up
         state, acting, info = agent.update(state, masks, rb.sample(args.batch_size))
     acting["params"]["fc1"]["kernel"].block_until_ready()
-    t0 = time.perf_counter()
-    for _ in range(iters):
-        state, acting, info = agent.update(state, masks, rb.sample(args.batch_size))
-    acting["params"]["fc1"]["kernel"].block_until_ready()
-    return iters / (time.perf_counter() - t0)
+    carry = [state]
+
+    def timed(iters: int) -> float:
+        state = carry[0]
+        t0 = time.perf_counter()
+        for _ in range(iters):
+            state, acting, info = agent.update(state, masks, rb.sample(args.batch_size))
+        acting["params"]["fc1"]["kernel"].block_until_ready()
+        carry[0] = state
+        return iters / (time.perf_counter() - t0)
+
+    return timed
 
 
 def loop_sps(args: sac.Args) -> float:
@@ -89,20 +98,26 @@ def loop_sps(args: sac.Args) -> float:
 def main(bench: Bench):
     learning_starts = 1000
     total = learning_starts + bench.learning_steps
-    results = {m: {"update/s": [], "loop SPS": []} for m in ("dense", "plad")}
+    methods = ("dense", "plad")
+    results = {m: {"update/s": [], "loop SPS": []} for m in methods}
+    # update-only: both agents built once, then short blocks alternated many times (drift-proof)
+    timers = {m: update_timer(method_args(m, bench.env_id, total, learning_starts)) for m in methods}
+    for _ in range(5 * bench.rounds):
+        for m in methods:
+            results[m]["update/s"].append(timers[m](max(1, bench.update_iters // 5)))
     for r in range(bench.rounds):
-        for method in ("dense", "plad"):
-            args = method_args(method, bench.env_id, total, learning_starts)
-            results[method]["update/s"].append(updates_per_second(args, bench.update_iters))
-            results[method]["loop SPS"].append(loop_sps(args))
-            print(f"round {r + 1} {method:>5}: update/s {results[method]['update/s'][-1]:6.1f}  "
-                  f"loop SPS {results[method]['loop SPS'][-1]:6.1f}", flush=True)
-    print(f"\n{bench.env_id}, batch 256, 256x256 actor and twin critics, {bench.rounds} interleaved rounds (medians):")
-    for method in ("dense", "plad"):
-        u, s = (statistics.median(results[method][k]) for k in ("update/s", "loop SPS"))
-        print(f"  {method:>5}: update-only {u:6.1f} updates/s   training loop {s:6.1f} SPS   loop/update {s / u:5.1%}")
-    ratio = statistics.median(results["plad"]["loop SPS"]) / statistics.median(results["dense"]["loop SPS"])
-    print(f"  PlaD (0.9, DWR) loop SPS / dense loop SPS = {ratio:.1%}")
+        for m in methods:
+            results[m]["loop SPS"].append(loop_sps(method_args(m, bench.env_id, total, learning_starts)))
+            print(f"round {r + 1} {m:>5}: loop SPS {results[m]['loop SPS'][-1]:6.1f}", flush=True)
+    print(f"\n{bench.env_id}, batch 256, 256x256 actor and twin critics, A/B interleaved (medians; update-only over "
+          f"{5 * bench.rounds} alternating blocks of {max(1, bench.update_iters // 5)} updates, loop over {bench.rounds} rounds):")
+    for m in methods:
+        u, s = (statistics.median(results[m][k]) for k in ("update/s", "loop SPS"))
+        print(f"  {m:>5}: update-only {u:6.1f} updates/s ({1e3 / u:5.2f} ms)   training loop {s:6.1f} SPS   "
+              f"loop/update {s / u:5.1%}")
+    for k in ("update/s", "loop SPS"):
+        ratio = statistics.median(results["plad"][k]) / statistics.median(results["dense"][k])
+        print(f"  PlaD (0.9, DWR) / dense, {k}: {ratio:.1%}")
 
 
 if __name__ == "__main__":
