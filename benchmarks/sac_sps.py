@@ -102,15 +102,16 @@ def main(bench: Bench):
     results = {m: {"update/s": [], "loop SPS": []} for m in methods}
     # update-only: both agents built once, then short blocks alternated many times (drift-proof)
     timers = {m: update_timer(method_args(m, bench.env_id, total, learning_starts)) for m in methods}
+    block = max(1, bench.update_iters // 5)
     for _ in range(5 * bench.rounds):
         for m in methods:
-            results[m]["update/s"].append(timers[m](max(1, bench.update_iters // 5)))
+            results[m]["update/s"].append(timers[m](block))
     for r in range(bench.rounds):
         for m in methods:
             results[m]["loop SPS"].append(loop_sps(method_args(m, bench.env_id, total, learning_starts)))
             print(f"round {r + 1} {m:>5}: loop SPS {results[m]['loop SPS'][-1]:6.1f}", flush=True)
     print(f"\n{bench.env_id}, batch 256, 256x256 actor and twin critics, A/B interleaved (medians; update-only over "
-          f"{5 * bench.rounds} alternating blocks of {max(1, bench.update_iters // 5)} updates, loop over {bench.rounds} rounds):")
+          f"{5 * bench.rounds} alternating blocks of {block} updates, loop over {bench.rounds} rounds):")
     for m in methods:
         u, s = (statistics.median(results[m][k]) for k in ("update/s", "loop SPS"))
         print(f"  {m:>5}: update-only {u:6.1f} updates/s ({1e3 / u:5.2f} ms)   training loop {s:6.1f} SPS   "
