@@ -360,19 +360,27 @@ def rlx2_buffer_distance(policy_actions: np.ndarray, behaviour_actions: np.ndarr
     return float(np.mean(np.square((policy_actions - behaviour_actions) / action_scale)) / 2)
 
 
-def soft_nstep_target(rewards, terminations, episode_ends, next_q, next_log_prob, alpha, gamma):
+def nstep_last(episode_ends):
+    """Index of the last step inside the horizon of each of B rows of n consecutive transitions:
+    the first episode end, or n - 1 if none; the n-step target bootstraps from its next state."""
+    in_horizon = (jnp.cumsum(episode_ends, axis=1) - episode_ends) == 0  # no episode end before step k
+    return in_horizon.sum(axis=1) - 1
+
+
+def soft_nstep_target(rewards, terminations, episode_ends, last_q, next_log_prob, alpha, gamma):
     """RLx2's multi-step soft TD target over (B, n) arrays of n consecutive transitions:
     sum_k gamma^k r_k plus the entropy bonuses -gamma^(k+1) alpha log pi(a'_k | s'_k) of the states
     reached, while no termination has happened and no episode end came before step k; then
-    gamma^h min Q'(s'_(h-1), a'_(h-1)) from the last state of the horizon h, if not terminal."""
+    gamma^h last_q, with last_q = min Q'(s'_(h-1), a'_(h-1)) at the horizon's last state
+    (h - 1 = nstep_last), if no termination came before it."""
     discount = gamma ** jnp.arange(rewards.shape[1])
     alive = jnp.cumprod(1.0 - terminations, axis=1)  # no termination up to and including step k
     alive_before = jnp.concatenate([jnp.ones_like(alive[:, :1]), alive[:, :-1]], axis=1)
-    in_horizon = (jnp.cumsum(episode_ends, axis=1) - episode_ends) == 0  # no episode end before step k
+    in_horizon = (jnp.cumsum(episode_ends, axis=1) - episode_ends) == 0
     returns = jnp.sum(in_horizon * discount * (alive_before * rewards - alive * gamma * alpha * next_log_prob), axis=1)
-    last = in_horizon.sum(axis=1) - 1
-    at_last = lambda x: jnp.take_along_axis(x, last[:, None], axis=1)[:, 0]  # noqa: E731
-    return returns + at_last(alive) * gamma ** (last + 1) * at_last(next_q)
+    last = nstep_last(episode_ends)
+    alive_at_last = jnp.take_along_axis(alive, last[:, None], axis=1)[:, 0]
+    return returns + alive_at_last * gamma ** (last + 1) * last_q
 
 
 def adjust_dynamic_buffer(rb: ReplayBuffer, policy_mean_action, action_scale: np.ndarray, args) -> float:
@@ -502,11 +510,15 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
         next_mean, next_log_std = actor.apply(network_params(state.actor_params, masks.actor, ACTOR_HEADS), batch.next_obs)
         next_actions, next_log_prob = sample_action(next_mean, next_log_std, key)
         target_p = network_params(state.target_params, masks.critic, CRITIC_HEADS)
-        next_q = jnp.minimum(qf.apply(target_p["qf1"], batch.next_obs, next_actions),
-                             qf.apply(target_p["qf2"], batch.next_obs, next_actions))
+        min_q = lambda o, a: jnp.minimum(qf.apply(target_p["qf1"], o, a), qf.apply(target_p["qf2"], o, a))  # noqa: E731
         if batch.rewards.ndim == 1:
+            next_q = min_q(batch.next_obs, next_actions)
             return batch.rewards + (1.0 - batch.terminations) * args.gamma * (next_q - alpha * next_log_prob)
-        return soft_nstep_target(batch.rewards, batch.terminations, batch.episode_ends, next_q, next_log_prob,
+        # n-step: the entropy bonus needs log pi at every state reached, Q' only at the last one
+        last = nstep_last(batch.episode_ends)[:, None, None]
+        at_last = lambda x: jnp.take_along_axis(x, last, axis=1)[:, 0]  # noqa: E731
+        last_q = min_q(at_last(batch.next_obs), at_last(next_actions))
+        return soft_nstep_target(batch.rewards, batch.terminations, batch.episode_ends, last_q, next_log_prob,
                                  alpha, args.gamma)
 
     def critic_loss(critic_used: dict, batch: Batch, td_target: jax.Array):

@@ -1,14 +1,16 @@
-"""Steps per second of SAC's learning phase: dense vs PlaD at 0.9 sparsity, on Hopper-v4.
+"""Steps per second of SAC's learning phase: dense vs the sparse methods at 0.9, on Hopper-v4.
 
-Two figures per method, measured A/B interleaved in one process (this machine's speed drifts):
+Two figures per method, measured interleaved in one process (this machine's speed drifts):
 - `update/s`: the jitted update alone on batches from a filled buffer, the ceiling that
   "one fused update per step" sets;
 - `loop SPS`: the whole training loop of plad_sac_jax.py (env step, acting, buffer, update,
-  logging), its charts/SPS windows after learning starts and after pruning has reached 0.9,
-  evaluation excluded. PlaD's memory reset would stop updates for 5k steps (inflating SPS),
+  logging, and each method's own extras: SET/RigL topology updates every 1000 steps, RLx2's
+  3-step targets), its charts/SPS windows after learning starts and after pruning has reached
+  0.9, evaluation excluded. PlaD's memory reset would stop updates for 5k steps (inflating SPS),
   so the reset interval is set past the end of the measured run.
 
     python benchmarks/sac_sps.py [--rounds 2] [--learning-steps 3000]
+    python benchmarks/sac_sps.py --methods dense plad magnitude static set rigl rlx2 --rounds 1
 """
 
 import dataclasses
@@ -17,6 +19,7 @@ import statistics
 import sys
 import tempfile
 import time
+from typing import Literal
 
 import gymnasium as gym
 import jax
@@ -33,10 +36,12 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 class Bench:
     env_id: str = "Hopper-v4"
     """MuJoCo env of the measured runs"""
+    methods: tuple[Literal["dense", "plad", "magnitude", "random", "static", "set", "rigl", "rlx2"], ...] = ("dense", "plad")
+    """methods to compare (ratios are to the first); sparse ones at 0.9 with their defaults"""
     rounds: int = 2
-    """A/B rounds (each round measures dense, then PlaD)"""
+    """rounds of the loop measurement (each measures every method once, in turn)"""
     learning_steps: int = 3000
-    """env steps with updates per loop measurement"""
+    """env steps with updates per loop measurement (>= 1500; the first 1000 are not timed)"""
     update_iters: int = 300
     """timed jitted updates per method and round, in 5 alternating blocks"""
 
@@ -46,8 +51,11 @@ def method_args(method: str, env_id: str, total: int, learning_starts: int) -> s
                   track_wsr_freq=0, log_freq=500, progress_freq=total)
     if method == "dense":
         return sac.Args(prune_method="dense", **common)
-    # at 0.9 before the first update; memory reset on, but its interval past the run's end
-    return sac.Args(prune_method="plad", target_sparsity=0.9, prune_start=1, prune_end=learning_starts,
+    if method in sac.SPARSE_TO_SPARSE:  # sparse from the start; RLx2 with its 3-step target from the first update
+        return sac.Args(prune_method=method, target_sparsity=0.9, **common,
+                        **(dict(nstep_delay=0) if method == "rlx2" else {}))
+    # dense-to-sparse: at 0.9 before the first update; PlaD's memory reset interval past the run's end
+    return sac.Args(prune_method=method, target_sparsity=0.9, prune_start=1, prune_end=learning_starts,
                     prune_freq=max(1, learning_starts // 4), memory_reset_interval=10 * total, **common)
 
 
@@ -59,7 +67,7 @@ def update_timer(args: sac.Args):
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     agent = sac.make_sac(args, obs_dim, act_dim, np.ones(act_dim), np.zeros(act_dim))
     state, masks = agent.state, agent.masks
-    if args.prune_method != "dense":
+    if args.prune_method in sac.DENSE_TO_SPARSE:
         counts = sac.Masks(*(cp.target_counts(d, m, args.prune_end, args.prune_start, args.prune_end)
                              for d, m in zip(agent.target_density, masks)))
         state, masks = agent.prune(state, masks, counts, jax.random.PRNGKey(0))
@@ -69,7 +77,7 @@ def update_timer(args: sac.Args):
         rb.add(rng.standard_normal(obs_dim), rng.uniform(-1, 1, act_dim), rng.standard_normal(),
                rng.standard_normal(obs_dim), False, False, np.zeros(act_dim))
     for _ in range(20):  # compile and warm up
-        state, acting, info = agent.update(state, masks, rb.sample(args.batch_size))
+        state, acting, info = agent.update(state, masks, rb.sample(args.batch_size, args.nstep))
     acting["params"]["fc1"]["kernel"].block_until_ready()
     carry = [state]
 
@@ -77,7 +85,7 @@ def update_timer(args: sac.Args):
         state = carry[0]
         t0 = time.perf_counter()
         for _ in range(iters):
-            state, acting, info = agent.update(state, masks, rb.sample(args.batch_size))
+            state, acting, info = agent.update(state, masks, rb.sample(args.batch_size, args.nstep))
         acting["params"]["fc1"]["kernel"].block_until_ready()
         carry[0] = state
         return iters / (time.perf_counter() - t0)
@@ -96,9 +104,11 @@ def loop_sps(args: sac.Args) -> float:
 
 
 def main(bench: Bench):
+    if bench.learning_steps < 1500:  # the first 1000 learning steps (compilation) are not measured
+        raise SystemExit(f"error: --learning-steps must be >= 1500, got {bench.learning_steps}")
     learning_starts = 1000
     total = learning_starts + bench.learning_steps
-    methods = ("dense", "plad")
+    methods = tuple(dict.fromkeys(bench.methods))
     results = {m: {"update/s": [], "loop SPS": []} for m in methods}
     # update-only: both agents built once, then short blocks alternated many times (drift-proof)
     timers = {m: update_timer(method_args(m, bench.env_id, total, learning_starts)) for m in methods}
@@ -109,16 +119,17 @@ def main(bench: Bench):
     for r in range(bench.rounds):
         for m in methods:
             results[m]["loop SPS"].append(loop_sps(method_args(m, bench.env_id, total, learning_starts)))
-            print(f"round {r + 1} {m:>5}: loop SPS {results[m]['loop SPS'][-1]:6.1f}", flush=True)
-    print(f"\n{bench.env_id}, batch 256, 256x256 actor and twin critics, A/B interleaved (medians; update-only over "
+            print(f"round {r + 1} {m:>9}: loop SPS {results[m]['loop SPS'][-1]:6.1f}", flush=True)
+    print(f"\n{bench.env_id}, batch 256, 256x256 actor and twin critics, interleaved (medians; update-only over "
           f"{5 * bench.rounds} alternating blocks of {block} updates, loop over {bench.rounds} rounds):")
     for m in methods:
         u, s = (statistics.median(results[m][k]) for k in ("update/s", "loop SPS"))
-        print(f"  {m:>5}: update-only {u:6.1f} updates/s ({1e3 / u:5.2f} ms)   training loop {s:6.1f} SPS   "
+        print(f"  {m:>9}: update-only {u:6.1f} updates/s ({1e3 / u:5.2f} ms)   training loop {s:6.1f} SPS   "
               f"loop/update {s / u:5.1%}")
-    for k in ("update/s", "loop SPS"):
-        ratio = statistics.median(results["plad"][k]) / statistics.median(results["dense"][k])
-        print(f"  PlaD (0.9, DWR) / dense, {k}: {ratio:.1%}")
+    base = methods[0]
+    for m in methods[1:]:
+        ratios = (statistics.median(results[m][k]) / statistics.median(results[base][k]) for k in ("update/s", "loop SPS"))
+        print(f"  {m} / {base}: update-only {next(ratios):.1%}, training loop {next(ratios):.1%}")
 
 
 if __name__ == "__main__":

@@ -172,12 +172,14 @@ def test_rlx2_nstep_target_matches_hand_computation():
     q = np.array([[10.0, 20.0, 30.0]] * 3)
     term = np.array([[0, 0, 0], [0, 1, 0], [0, 0, 0]], np.float32)  # row 1 terminates at step 1
     ends = np.array([[0, 0, 0], [0, 1, 0], [1, 0, 0]], np.float32)  # row 2: time limit after step 0
-    target = np.asarray(sac.soft_nstep_target(r, term, ends, q, lp, a, g))
+    last = np.asarray(sac.nstep_last(ends))
+    np.testing.assert_array_equal(last, [2, 1, 0])  # the bootstrap state: horizon's end or the episode's
+    target = np.asarray(sac.soft_nstep_target(r, term, ends, q[np.arange(3), last], lp, a, g))
     full = 1 + g * 2 + g**2 * 3 - a * (g * 0.1 + g**2 * 0.2 + g**3 * 0.3) + g**3 * 30
     terminated = 1 + g * 2 - a * g * 0.1  # no entropy, reward or bootstrap after the terminal step
     truncated = 1 - a * g * 0.1 + g * 10  # bootstraps from the state where the time limit cut
     np.testing.assert_allclose(target, [full, terminated, truncated], rtol=1e-6)
-    one_step = sac.soft_nstep_target(r[:, :1], term[:, :1], ends[:, :1], q[:, :1], lp[:, :1], a, g)
+    one_step = sac.soft_nstep_target(r[:, :1], term[:, :1], ends[:, :1], q[:, 0], lp[:, :1], a, g)
     np.testing.assert_allclose(one_step, r[:, 0] + g * (q[:, 0] - a * lp[:, 0]), rtol=1e-6)
 
 
