@@ -360,11 +360,16 @@ def rlx2_buffer_distance(policy_actions: np.ndarray, behaviour_actions: np.ndarr
     return float(np.mean(np.square((policy_actions - behaviour_actions) / action_scale)) / 2)
 
 
+def nstep_horizon(episode_ends):
+    """Which of the n consecutive transitions of each of B rows are inside the n-step horizon:
+    those with no episode end before them."""
+    return (jnp.cumsum(episode_ends, axis=1) - episode_ends) == 0
+
+
 def nstep_last(episode_ends):
-    """Index of the last step inside the horizon of each of B rows of n consecutive transitions:
-    the first episode end, or n - 1 if none; the n-step target bootstraps from its next state."""
-    in_horizon = (jnp.cumsum(episode_ends, axis=1) - episode_ends) == 0  # no episode end before step k
-    return in_horizon.sum(axis=1) - 1
+    """Index of the last step inside the horizon (the first episode end, or n - 1 if none); the
+    n-step target bootstraps from its next state."""
+    return nstep_horizon(episode_ends).sum(axis=1) - 1
 
 
 def soft_nstep_target(rewards, terminations, episode_ends, last_q, next_log_prob, alpha, gamma):
@@ -376,7 +381,7 @@ def soft_nstep_target(rewards, terminations, episode_ends, last_q, next_log_prob
     discount = gamma ** jnp.arange(rewards.shape[1])
     alive = jnp.cumprod(1.0 - terminations, axis=1)  # no termination up to and including step k
     alive_before = jnp.concatenate([jnp.ones_like(alive[:, :1]), alive[:, :-1]], axis=1)
-    in_horizon = (jnp.cumsum(episode_ends, axis=1) - episode_ends) == 0
+    in_horizon = nstep_horizon(episode_ends)
     returns = jnp.sum(in_horizon * discount * (alive_before * rewards - alive * gamma * alpha * next_log_prob), axis=1)
     last = nstep_last(episode_ends)
     alive_at_last = jnp.take_along_axis(alive, last[:, None], axis=1)[:, 0]
