@@ -37,6 +37,10 @@ import common_prune as cp
 CHECKPOINT_FORMAT = 1
 
 
+PruneMethod = Literal[  # the choices of --prune-method (and of the SPS benchmark's --methods)
+    "dense", "plad", "magnitude", "random", "static", "set", "rigl", "rlx2"]
+
+
 @dataclass
 class Args:
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
@@ -73,7 +77,7 @@ class Args:
     """tune the entropy temperature automatically towards entropy -dim(A), starting from 1.0"""
 
     # Pruning
-    prune_method: Literal["dense", "plad", "magnitude", "random", "static", "set", "rigl", "rlx2"] = "plad"
+    prune_method: PruneMethod = "plad"
     """dense: no pruning; plad: magnitude pruning + memory reset + DWR; magnitude / random: iterative pruning alone;
     static / set / rigl: sparse from the start (random ERK mask), fixed / SET / RigL topology;
     rlx2: RigL from a magnitude ERK mask + delayed n-step TD target + dynamic buffer"""

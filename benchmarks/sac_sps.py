@@ -19,7 +19,6 @@ import statistics
 import sys
 import tempfile
 import time
-from typing import Literal
 
 import gymnasium as gym
 import jax
@@ -36,7 +35,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 class Bench:
     env_id: str = "Hopper-v4"
     """MuJoCo env of the measured runs"""
-    methods: tuple[Literal["dense", "plad", "magnitude", "random", "static", "set", "rigl", "rlx2"], ...] = ("dense", "plad")
+    methods: tuple[sac.PruneMethod, ...] = ("dense", "plad")
     """methods to compare (ratios are to the first); sparse ones at 0.9 with their defaults"""
     rounds: int = 2
     """rounds of the loop measurement (each measures every method once, in turn)"""
