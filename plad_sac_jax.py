@@ -39,6 +39,9 @@ CHECKPOINT_FORMAT = 1
 
 PruneMethod = Literal[  # the choices of --prune-method (and of the SPS benchmark's --methods)
     "dense", "plad", "magnitude", "random", "static", "set", "rigl", "rlx2"]
+DENSE_TO_SPARSE = ("plad", "magnitude", "random")  # start dense, prune on the polynomial schedule
+SPARSE_TO_SPARSE = ("static", "set", "rigl", "rlx2")  # sparse at the target from the first step
+DYNAMIC_TOPOLOGY = ("set", "rigl", "rlx2")  # drop-and-grow topology updates
 
 
 @dataclass
@@ -74,7 +77,9 @@ class Args:
     alpha: float = 0.2
     """entropy temperature when --no-autotune (with --autotune it starts at 1.0)"""
     autotune: bool = True
-    """tune the entropy temperature automatically towards entropy -dim(A), starting from 1.0"""
+    """tune the entropy temperature automatically towards --target-entropy-scale * -dim(A), starting from 1.0"""
+    target_entropy_scale: float = 1.0
+    """the autotuned temperature's target entropy is -scale * dim(A): 1.0 as in CleanRL and SB3, 0.5 as in jaxrl"""
 
     # Pruning
     prune_method: PruneMethod = "plad"
@@ -91,6 +96,9 @@ class Args:
     """env step at which the target sparsity is reached; None = 80% of --total-timesteps"""
     prune_freq: int = 1000
     """env steps between mask updates of the polynomial schedule"""
+    schedule_clock: Literal["env", "grad"] = "env"
+    """what --prune-start, --prune-end and --prune-freq count (plad, magnitude, random): env steps, or gradient
+    steps (Jaxpruner's optimizer-update count, as the reference code runs it)"""
     mask_update_freq: Optional[int] = None
     """set / rigl / rlx2: env steps between topology updates (drop and grow); None = 1000 (rlx2: 10000)"""
     drop_fraction: float = 0.5
@@ -122,14 +130,21 @@ class Args:
     """env steps between memory resets"""
     collection_after_reset: int = 5000
     """new transitions collected (with the current policy) after a reset before gradient steps resume"""
+    collection_counts_steps: bool = True
+    """the post-reset collection is part of the run's env steps, with gradient steps paused (Table 7);
+    --no-collection-counts-steps: it is extra env steps taken at the reset, outside the step counter, and
+    training goes on at the next step as if nothing paused (the reference code)"""
     dwr: tyro.conf.DisallowNone[Optional[bool]] = None
-    """dynamic weight rescaling (Eq. 4) of the hidden kernels in every forward pass; unset = on for plad only"""
+    """dynamic weight rescaling of the hidden layers in every forward pass; unset = on for plad only"""
+    dwr_form: Literal["weights", "layernorm"] = "weights"
+    """weights: DWR as Eq. 4 prints it, standardizing each hidden kernel's unpruned weights; layernorm: a LayerNorm
+    (learned scale and bias) on each hidden layer's pre-activation, before the activation (the reference code)"""
     dwr_gain: Literal["fan-in", "none"] = "fan-in"
-    """fan-in: scale DWR's unit-variance weights by 1/sqrt(density*fan_in); none: Eq. 4 as printed"""
+    """--dwr-form weights: fan-in scales DWR's unit-variance weights by 1/sqrt(density*fan_in); none: Eq. 4 as printed"""
     dwr_eps: float = 1e-5
-    """epsilon of Eq. 4"""
+    """epsilon of Eq. 4 (--dwr-form weights) or of the LayerNorm's variance (--dwr-form layernorm)"""
     dwr_heads: bool = False
-    """also rescale the output layers (actor mean/log-std, Q head); by default they are only masked"""
+    """--dwr-form weights: also rescale the output layers (actor mean/log-std, Q head); by default only masked"""
 
     # Evaluation, logging, saving
     eval_freq: int = 5000
@@ -209,8 +224,24 @@ def resolve_args(args: Args) -> Args:
         args.memory_reset = args.prune_method == "plad"
     if args.dwr is None:
         args.dwr = args.prune_method == "plad"
-    if args.memory_reset and args.memory_reset_interval <= args.collection_after_reset:
+    if args.memory_reset and args.collection_counts_steps and args.memory_reset_interval <= args.collection_after_reset:
         fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset ({args.collection_after_reset})")
+    if args.memory_reset and args.collection_after_reset > args.buffer_size:
+        fail(f"--collection-after-reset ({args.collection_after_reset}) must not exceed --buffer-size ({args.buffer_size}): "
+             "the buffer could never hold it")
+    if not (np.isfinite(args.target_entropy_scale) and args.target_entropy_scale >= 0.0):
+        fail(f"--target-entropy-scale must be a finite number >= 0, got {args.target_entropy_scale}")
+    if args.dwr_heads and args.dwr_form != "weights":
+        fail("--dwr-heads rescales output kernels, which only --dwr-form weights does; drop it with --dwr-form layernorm")
+    if args.schedule_clock == "grad" and args.prune_method not in DENSE_TO_SPARSE + ("dense",):
+        fail(f"--schedule-clock grad applies to the pruning schedule of {', '.join(DENSE_TO_SPARSE)}, "
+             f"not to --prune-method {args.prune_method}")
+    if args.schedule_clock == "grad" and args.prune_method in DENSE_TO_SPARSE:
+        most = args.total_timesteps - args.learning_starts
+        if args.prune_end > most:
+            reached = cp.polynomial_sparsity(most, args.target_sparsity, args.prune_start, args.prune_end)
+            print(f"warning: --schedule-clock grad: at most {most} gradient steps happen, before --prune-end "
+                  f"({args.prune_end}); the schedule reaches sparsity {reached:.4f} of the target {args.target_sparsity}")
     if args.batch_size > args.buffer_size:
         fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
     return args
@@ -250,21 +281,29 @@ LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 ACTOR_HEADS = ("fc_mean", "fc_logstd")  # output layers, left out of DWR unless --dwr-heads
 CRITIC_HEADS = ("qf1/fc3", "qf2/fc3")
 WSR_MEMBERS = {"actor": (), "critic": ("qf1", "qf2")}  # the critic's model WSR: averaged over the twins
-DENSE_TO_SPARSE = ("plad", "magnitude", "random")
-SPARSE_TO_SPARSE = ("static", "set", "rigl", "rlx2")
-DYNAMIC_TOPOLOGY = ("set", "rigl", "rlx2")
+
+
+def hidden_layer(module: nn.Module, x, name: str):
+    """Dense, then (with --dwr-form layernorm: DWR as the reference code implements it) a
+    LayerNorm with learned scale and bias on the pre-activation, then the activation. The
+    LayerNorm is named "ln1"/"ln2" beside the kernel "fc1"/"fc2", so without it the parameter
+    tree (and every layer name) is the plain MLP's."""
+    x = nn.Dense(module.hidden_dim, name=f"fc{name}")(x)
+    if module.layer_norm:
+        x = nn.LayerNorm(epsilon=module.ln_eps, name=f"ln{name}")(x)
+    return ACTIVATIONS[module.activation](x)
 
 
 class QNetwork(nn.Module):
     hidden_dim: int
     activation: str
+    layer_norm: bool = False
+    ln_eps: float = 1e-5
 
     @nn.compact
     def __call__(self, obs, action):
-        act = ACTIVATIONS[self.activation]
         x = jnp.concatenate([obs, action], -1)
-        x = act(nn.Dense(self.hidden_dim, name="fc1")(x))
-        x = act(nn.Dense(self.hidden_dim, name="fc2")(x))
+        x = hidden_layer(self, hidden_layer(self, x, "1"), "2")
         return nn.Dense(1, name="fc3")(x).squeeze(-1)
 
 
@@ -272,12 +311,12 @@ class Actor(nn.Module):
     action_dim: int
     hidden_dim: int
     activation: str
+    layer_norm: bool = False
+    ln_eps: float = 1e-5
 
     @nn.compact
     def __call__(self, obs):
-        act = ACTIVATIONS[self.activation]
-        x = act(nn.Dense(self.hidden_dim, name="fc1")(obs))
-        x = act(nn.Dense(self.hidden_dim, name="fc2")(x))
+        x = hidden_layer(self, hidden_layer(self, obs, "1"), "2")
         mean = nn.Dense(self.action_dim, name="fc_mean")(x)
         log_std = jnp.tanh(nn.Dense(self.action_dim, name="fc_logstd")(x))
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
@@ -332,8 +371,11 @@ class ReplayBuffer:
         """Array slots of live entries counted from the oldest (offset 0)."""
         return (self.ptr - self.size + offsets) % self.capacity
 
-    def sample(self, batch_size: int, nstep: int = 1) -> Batch:
-        start = self.rng.integers(0, self.size - nstep + 1, batch_size)
+    def sample(self, batch_size: int, nstep: int = 1, rng: Optional[np.random.Generator] = None) -> Batch:
+        """A uniform minibatch of live transitions (n consecutive ones each for nstep > 1), drawn
+        with the buffer's own generator unless `rng` is given (diagnostics draw with their own, so
+        that logging them leaves the training batches unchanged)."""
+        start = (self.rng if rng is None else rng).integers(0, self.size - nstep + 1, batch_size)
         if nstep == 1:
             i = self._slots(start)
             return Batch(self.obs[i], self.actions[i], self.rewards[i], self.next_obs[i], self.terminations[i],
@@ -404,10 +446,12 @@ def adjust_dynamic_buffer(rb: ReplayBuffer, policy_mean_action, action_scale: np
 
 
 def used_network_params(raw: dict, net_masks: dict, heads: tuple, args: Args) -> dict:
-    """The weights a network computes with (masks, and DWR with --dwr; heads only masked by default).
+    """The weights a network computes with (masks, and Eq. 4's DWR with --dwr --dwr-form weights;
+    heads only masked by default; --dwr-form layernorm acts inside the network, not on the weights).
     Every raw tree this script holds is 0 where its mask is (re-masked after every optimizer step,
     Polyak update, prune and topology update), so the masking itself is not repeated here."""
-    return cp.used_weights(raw, net_masks, args.dwr, args.dwr_eps, args.dwr_gain, () if args.dwr_heads else heads,
+    rescale = args.dwr and args.dwr_form == "weights"
+    return cp.used_weights(raw, net_masks, rescale, args.dwr_eps, args.dwr_gain, () if args.dwr_heads else heads,
                            masked=True)
 
 
@@ -448,6 +492,8 @@ class SAC(NamedTuple):
     prune: callable
     topology_update: callable
     used_params: callable
+    diagnostics: callable
+    target_entropy: float  # of the autotuned temperature
 
 
 def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray, action_bias: np.ndarray) -> SAC:
@@ -458,8 +504,9 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
     # Networks and optimizers
     key = jax.random.PRNGKey(args.seed)
     key, actor_key, qf1_key, qf2_key = jax.random.split(key, 4)
-    actor = Actor(action_dim, args.hidden_dim, args.activation)
-    qf = QNetwork(args.hidden_dim, args.activation)
+    layer_norm = args.dwr and args.dwr_form == "layernorm"  # DWR as the reference code implements it
+    actor = Actor(action_dim, args.hidden_dim, args.activation, layer_norm, args.dwr_eps)
+    qf = QNetwork(args.hidden_dim, args.activation, layer_norm, args.dwr_eps)
     dummy_obs, dummy_act = jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))
     actor_params = actor.init(actor_key, dummy_obs)
     critic_params = {"qf1": qf.init(qf1_key, dummy_obs, dummy_act), "qf2": qf.init(qf2_key, dummy_obs, dummy_act)}
@@ -467,7 +514,7 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
     alpha_tx = optax.adam(args.q_lr)
     # autotuned temperature starts at 1.0 (log alpha = 0), as in CleanRL, SB3 and jaxrl
     log_alpha = jnp.array(0.0 if args.autotune else np.log(args.alpha), jnp.float32)
-    target_entropy = -float(action_dim)
+    target_entropy = -args.target_entropy_scale * action_dim
     # Masks (Eq. 3). Each network's ERK is solved on its own tree; on the twin-critic tree it
     # equals the per-critic solve (duplicating every layer leaves the ERK epsilon unchanged).
     distribution = cp.SPARSITY_DISTRIBUTIONS[args.sparsity_distribution]
@@ -480,7 +527,7 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
             mask_key_a, mask_key_c = jax.random.split(jax.random.fold_in(key, 3))
             masks = Masks(cp.random_masks(mask_key_a, actor_params, counts[0]), cp.random_masks(mask_key_c, critic_params, counts[1]))
         actor_params, critic_params = cp.apply_masks(actor_params, masks.actor), cp.apply_masks(critic_params, masks.critic)
-    elif sparse or args.dwr:  # dense-to-sparse: all ones at the start
+    elif sparse or (args.dwr and args.dwr_form == "weights"):  # dense-to-sparse: all ones at the start
         masks = Masks(cp.init_masks(actor_params), cp.init_masks(critic_params))
     else:  # plain dense SAC: no masks at all
         masks = Masks(*(jax.tree_util.tree_map(lambda _: None, p) for p in (actor_params, critic_params)))
@@ -567,7 +614,7 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
         updates, actor_opt_state = actor_tx.update(grads, state.actor_opt_state)
         actor_params = cp.apply_masks(optax.apply_updates(state.actor_params, updates), masks.actor)
 
-        # Temperature: keep the policy's entropy near -dim(A)
+        # Temperature: keep the policy's entropy near the target, -scale * dim(A)
         log_alpha, alpha_opt_state, alpha_loss = state.log_alpha, state.alpha_opt_state, jnp.zeros(())
         if args.autotune:
             entropy_gap = jax.lax.stop_gradient(log_prob + target_entropy)
@@ -635,7 +682,31 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
         return (network_params(state.actor_params, masks.actor, ACTOR_HEADS),
                 network_params(state.critic_params, masks.critic, CRITIC_HEADS))
 
-    return SAC(state, masks, target_density, act, act_deterministic, update, prune, topology_update, used_params)
+    def preactivations(module, params, *inputs) -> dict:
+        """Each hidden layer's input to its activation (after the LayerNorm, if any), by layer."""
+        _, inter = module.apply(params, *inputs, capture_intermediates=True, mutable=["intermediates"])
+        inter = inter["intermediates"]
+        return {f"fc{i}": inter[f"ln{i}" if layer_norm else f"fc{i}"]["__call__"][0] for i in (1, 2)}
+
+    @jax.jit
+    def diagnostics(state: SACState, masks: Masks, batch: Batch) -> dict:
+        """What the networks compute on a batch (logged every --log-freq steps): each hidden layer's
+        pre-activation RMS and its fraction of dead units (ReLU: no positive pre-activation on the
+        whole batch), and the policy's entropy estimate -mean log pi."""
+        actor_used, critic_used = used_params(state, masks)
+        out = {}
+        nets = {"actor": preactivations(actor, actor_used, batch.obs),
+                "critic": preactivations(qf, critic_used["qf1"], batch.obs, batch.actions)}  # qf1 stands for both
+        for net, layers in nets.items():
+            for name, z in layers.items():
+                out[f"diagnostics/preact_rms/{net}/{name}"] = jnp.sqrt(jnp.mean(jnp.square(z)))
+                out[f"diagnostics/dead_units/{net}/{name}"] = jnp.mean(jnp.all(z <= 0, axis=0))
+        mean, log_std = actor.apply(actor_used, batch.obs)
+        out["diagnostics/entropy"] = -jnp.mean(sample_action(mean, log_std, state.key)[1])
+        return out
+
+    return SAC(state, masks, target_density, act, act_deterministic, update, prune, topology_update, used_params,
+               diagnostics, target_entropy)
 
 
 def main(args: Args) -> str:
@@ -665,7 +736,8 @@ def main(args: Args) -> str:
     topology_update, dynamic = sac.topology_update, args.prune_method in DYNAMIC_TOPOLOGY
     use_masks = bool(cp.named_kernels(masks.actor))
     print(f"run: {run_dir}  method={args.prune_method} target_sparsity={args.target_sparsity} "
-          f"memory_reset={args.memory_reset} dwr={args.dwr} ({args.dwr_gain})  devices={jax.devices()}")
+          f"memory_reset={args.memory_reset} dwr={args.dwr} ({args.dwr_form}{', ' + args.dwr_gain if args.dwr_form == 'weights' else ''})  "
+          f"devices={jax.devices()}")
 
     def evaluate(acting_params) -> float:
         """Mean return of the deterministic policy over --eval-episodes parallel episodes."""
@@ -703,12 +775,9 @@ def main(args: Args) -> str:
     start_time, window_time, window_step = time.time(), time.time(), 0
     info = None
 
-    for global_step in range(1, args.total_timesteps + 1):
-        # Act: uniform random actions before learning starts, the stochastic policy after
-        if global_step <= args.learning_starts:
-            action = policy_action = env.action_space.sample()
-        else:
-            action, policy_action = (x[0] for x in jax.device_get(sac.act(acting_params, obs[None], act_key, global_step)))
+    def env_step(action, policy_action, global_step: int):
+        """One step of the training env into the buffer; a finished episode is logged and restarted."""
+        nonlocal obs, last_return
         next_obs, reward, terminated, truncated, ep_info = env.step(action)
         rb.add(obs, action, reward, next_obs, terminated, terminated or truncated, policy_action)  # truncation bootstraps
         obs = next_obs
@@ -718,11 +787,33 @@ def main(args: Args) -> str:
             writer.add_scalar("charts/episodic_length", int(ep_info["episode"]["l"]), global_step)
             obs, _ = env.reset()
 
-        # Periodic memory reset (Section 5): empty the buffer; updates wait for fresh data
+    def policy_step(key, i: int):
+        """The stochastic policy's action (and its mean action) at the current observation."""
+        return (x[0] for x in jax.device_get(sac.act(acting_params, obs[None], key, i)))
+
+    diagnostics_rng = np.random.default_rng([args.seed, 5])
+    extra_env_steps = 0  # --no-collection-counts-steps: env steps taken outside the step counter
+    collect_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 4)
+    for global_step in range(1, args.total_timesteps + 1):
+        # Act: uniform random actions before learning starts, the stochastic policy after
+        if global_step <= args.learning_starts:
+            action = policy_action = env.action_space.sample()
+        else:
+            action, policy_action = policy_step(act_key, global_step)
+        env_step(action, policy_action, global_step)
+
+        # --- PlaD, part 1: periodic memory reset (Section 5). Empty the buffer, then collect
+        # --collection-after-reset transitions with the current policy before updating again:
+        # counted steps with updates paused (Table 7), or extra uncounted steps (reference code)
         if args.memory_reset and global_step % args.memory_reset_interval == 0 and global_step < args.total_timesteps:
             rb.clear()
             memory_resets += 1
             writer.add_scalar("charts/memory_resets", memory_resets, global_step)
+            if not args.collection_counts_steps:
+                for _ in range(args.collection_after_reset):
+                    extra_env_steps += 1
+                    env_step(*policy_step(collect_key, extra_env_steps), global_step)
+                writer.add_scalar("charts/extra_env_steps", extra_env_steps, global_step)
 
         # One gradient step per env step once enough data is in the buffer
         min_buffer = args.collection_after_reset if memory_resets else args.learning_starts
@@ -744,14 +835,17 @@ def main(args: Args) -> str:
                                              action_scale, args)
             writer.add_scalar("charts/rlx2_buffer_distance", distance, global_step)
 
-        # Dense-to-sparse: a mask update of the polynomial schedule (env steps). One due where no
+        # --- PlaD, part 2 (and Magnitude, Random): iterative pruning on the polynomial schedule,
+        # counted in env steps (--schedule-clock env) or gradient steps (grad). One due where no
         # gradient step happens (before learning starts, while the buffer refills after a reset)
         # waits for the next gradient step, so pruned networks always train on (as in Jaxpruner,
         # whose schedule counts optimizer steps); it then prunes to the schedule's current sparsity.
-        if args.prune_method in DENSE_TO_SPARSE:
-            prune_due |= cp.is_prune_step(global_step, args.prune_start, args.prune_end, args.prune_freq)
+        # With --schedule-clock grad the schedule counts gradient steps: it moves only when one happened.
+        schedule_step = grad_steps if args.schedule_clock == "grad" else global_step
+        if args.prune_method in DENSE_TO_SPARSE and (args.schedule_clock == "env" or learning):
+            prune_due |= cp.is_prune_step(schedule_step, args.prune_start, args.prune_end, args.prune_freq)
         if prune_due and learning:
-            counts = Masks(*(cp.target_counts(d, m, global_step, args.prune_start, args.prune_end)
+            counts = Masks(*(cp.target_counts(d, m, schedule_step, args.prune_start, args.prune_end)
                              for d, m in zip(sac.target_density, masks)))
             state, masks = prune(state, masks, counts, jax.random.fold_in(prune_key, global_step))
             acting_params = used_params(state, masks)[0]
@@ -767,6 +861,7 @@ def main(args: Args) -> str:
             writer.add_scalar("charts/buffer_size", rb.size, global_step)
             writer.add_scalar("charts/mask_updates", mask_updates, global_step)
             if info is not None:  # losses of the last update, if one happened since the last log
+                info.update(sac.diagnostics(state, masks, rb.sample(args.batch_size, rng=diagnostics_rng)))
                 for tag, value in jax.device_get(info).items():
                     writer.add_scalar(tag, value, global_step)
                 info = None
