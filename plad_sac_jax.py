@@ -861,7 +861,8 @@ def main(args: Args) -> str:
             writer.add_scalar("charts/buffer_size", rb.size, global_step)
             writer.add_scalar("charts/mask_updates", mask_updates, global_step)
             if info is not None:  # losses of the last update, if one happened since the last log
-                info.update(sac.diagnostics(state, masks, rb.sample(args.batch_size, rng=diagnostics_rng)))
+                if rb.size:  # (not right after a memory reset)
+                    info.update(sac.diagnostics(state, masks, rb.sample(args.batch_size, rng=diagnostics_rng)))
                 for tag, value in jax.device_get(info).items():
                     writer.add_scalar(tag, value, global_step)
                 info = None

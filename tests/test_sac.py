@@ -9,6 +9,7 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
+import gymnasium as gym
 import pytest
 from flax import serialization
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -87,9 +88,9 @@ def test_replay_buffer_memory_reset_empties_it():
     np.testing.assert_array_equal(batch.obs[:, 0], batch.rewards)
 
 
-@pytest.mark.parametrize("dwr", [False, True])
-def test_update_keeps_pruned_weights_exactly_zero(dwr):
-    args = sac.resolve_args(args_for(prune_method="plad", dwr=dwr, hidden_dim=32, batch_size=16,
+@pytest.mark.parametrize("dwr, dwr_form", [(False, "weights"), (True, "weights"), (True, "layernorm")])
+def test_update_keeps_pruned_weights_exactly_zero(dwr, dwr_form):
+    args = sac.resolve_args(args_for(prune_method="plad", dwr=dwr, dwr_form=dwr_form, hidden_dim=32, batch_size=16,
                                      total_timesteps=100, prune_start=0, prune_end=10))
     agent = sac.make_sac(args, obs_dim=5, action_dim=2, action_scale=np.ones(2), action_bias=np.zeros(2))
     state, masks = agent.state, agent.masks
@@ -269,3 +270,108 @@ def test_end_to_end_rigl_updates_topology_on_schedule(tmp_path):
     assert updates[300] == 0 and updates[400] == 1 and updates[900] == 2  # at 400 and 600: after learning starts, up to 700
     assert all(v == pytest.approx(0.9, abs=0.01) for _, v in s["sparsity/critic"])
     assert "plasticity/policy_distance" in s
+
+
+def test_layernorm_dwr_normalizes_every_hidden_preactivation_and_keeps_the_masks():
+    """--dwr-form layernorm: each hidden layer's input to the ReLU has, per sample, mean 0 and
+    variance 1 over the units (scale 1, bias 0 at init), in actor and critics, also after
+    pruning; the output layers are not normalized; the LayerNorm's scale and bias are never masked."""
+    args = sac.resolve_args(args_for(dwr_form="layernorm", hidden_dim=32, batch_size=16, total_timesteps=100,
+                                     prune_start=0, prune_end=10))
+    agent = sac.make_sac(args, obs_dim=5, action_dim=2, action_scale=np.ones(2), action_bias=np.zeros(2))
+    assert set(agent.state.actor_params["params"]) == {"fc1", "ln1", "fc2", "ln2", "fc_mean", "fc_logstd"}
+    assert agent.masks.actor["params"]["ln1"]["scale"] is None
+    state, masks = agent.state, agent.masks
+    counts = sac.Masks(*(cp.target_counts(d, m, 10, 0, 10) for d, m in zip(agent.target_density, masks)))
+    state, masks = agent.prune(state, masks, counts, jax.random.PRNGKey(0))
+    obs = jnp.asarray(np.random.default_rng(1).standard_normal((64, 5)) * 10, jnp.float32)
+    act = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, (64, 2)), jnp.float32)
+    actor_used, critic_used = agent.used_params(state, masks)
+    for module, params, inputs in ((sac.Actor(2, 32, "relu", True, args.dwr_eps), actor_used, (obs,)),
+                                   (sac.QNetwork(32, "relu", True, args.dwr_eps), critic_used["qf1"], (obs, act))):
+        _, inter = module.apply(params, *inputs, capture_intermediates=True, mutable=["intermediates"])
+        for layer in ("ln1", "ln2"):
+            z = np.asarray(inter["intermediates"][layer]["__call__"][0])
+            np.testing.assert_allclose(z.mean(axis=1), 0.0, atol=1e-5)
+            np.testing.assert_allclose(z.var(axis=1), 1.0, atol=1e-3)
+        raw = np.asarray(inter["intermediates"]["fc2"]["__call__"][0])
+        assert abs(raw.var(axis=1).mean() - 1.0) > 0.1  # what the LayerNorm normalizes was not already normalized
+    diag = jax.device_get(agent.diagnostics(state, masks, sac.Batch(obs, act, *([np.zeros(64, np.float32)] * 2)[:1],
+                                                                       obs, np.zeros(64), np.zeros(64))))
+    assert diag["diagnostics/preact_rms/critic/fc2"] == pytest.approx(1.0, abs=1e-3)
+
+
+def test_weights_dwr_and_no_dwr_keep_the_plain_parameter_tree():
+    """The LayerNorm exists only with --dwr-form layernorm: Eq. 4's DWR and dense SAC have the
+    plain MLP's parameters (and so the same initial weights and layer names as before)."""
+    for kw in (dict(), dict(prune_method="dense")):
+        agent = sac.make_sac(sac.resolve_args(args_for(hidden_dim=8, **kw)), 5, 2, np.ones(2), np.zeros(2))
+        assert set(agent.state.actor_params["params"]) == {"fc1", "fc2", "fc_mean", "fc_logstd"}
+        assert set(agent.state.critic_params["qf1"]["params"]) == {"fc1", "fc2", "fc3"}
+
+
+@pytest.mark.parametrize("scale, rises", [(0.0, True), (1.0, False)])
+def test_target_entropy_scale_sets_the_temperature_target(scale, rises):
+    """-scale * dim(A) is the target; the autotuned alpha rises when the policy's entropy (about
+    -0.2 for this fresh 2-D policy) is below it and falls when it is above."""
+    args = sac.resolve_args(args_for(target_entropy_scale=scale, prune_method="dense", hidden_dim=16, batch_size=16))
+    agent = sac.make_sac(args, obs_dim=5, action_dim=2, action_scale=np.ones(2), action_bias=np.zeros(2))
+    assert agent.target_entropy == -2.0 * scale
+    state, rng = agent.state, np.random.default_rng(0)
+    for _ in range(5):
+        state, _, info = agent.update(state, agent.masks, random_batch(rng))
+    assert (float(info["losses/alpha"]) > 1.0) == rises
+
+
+def env_step_counter(monkeypatch) -> list:
+    """Patch make_env so that the training env counts its env.step calls."""
+    calls, make = [], sac.make_env
+
+    class Counting(gym.Wrapper):
+        def step(self, action):
+            calls.append(1)
+            return self.env.step(action)
+
+    monkeypatch.setattr(sac, "make_env", lambda env_id, seed: Counting(make(env_id, seed)))
+    return calls
+
+
+@pytest.mark.parametrize("counted", [True, False])
+def test_post_reset_collection_counted_or_extra_env_steps(tmp_path, monkeypatch, counted):
+    """Table 7's reading: the collection is part of the run's steps and gradient steps pause.
+    The reference code's: it is extra env steps at the reset, outside the step counter, and
+    gradient steps go on at every step."""
+    calls = env_step_counter(monkeypatch)
+    args = args_for(env_id="Hopper-v4", prune_method="dense", memory_reset=True, total_timesteps=1000, learning_starts=200,
+                    memory_reset_interval=400, collection_after_reset=150, collection_counts_steps=counted,
+                    batch_size=32, hidden_dim=16, eval_freq=0, log_freq=50, progress_freq=1000, track_wsr_freq=0,
+                    checkpoint_freq=1000, runs_dir=str(tmp_path))
+    run_dir = sac.main(args)
+    with open(glob.glob(os.path.join(run_dir, "checkpoints", "*.msgpack"))[-1], "rb") as f:
+        counters = serialization.msgpack_restore(f.read())["counters"]
+    s = scalars(run_dir)
+    buffer = dict(s["charts/buffer_size"])
+    assert counters["memory_resets"] == 2  # at 400 and 800
+    if counted:
+        assert len(calls) == 1000
+        assert counters["grad_steps"] == 800 - 2 * 149  # paused until 150 fresh transitions: 401-549, 801-949
+        assert buffer[400] == 0 and buffer[450] == 50
+    else:
+        assert len(calls) == 1000 + 2 * 150
+        assert counters["grad_steps"] == 800  # one per step from 201 to 1000
+        assert buffer[400] == 150 and buffer[450] == 200
+        assert dict(s["charts/extra_env_steps"]) == {400: 150, 800: 300}
+
+
+@pytest.mark.parametrize("clock, reached_at", [("env", 500), ("grad", 800)])
+def test_schedule_clock_reaches_the_target_at_the_right_step(tmp_path, clock, reached_at):
+    """--prune-end 500: at env step 500 on the env clock; at the 500th gradient step on the grad
+    clock, which with learning from step 301 is env step 800."""
+    args = args_for(env_id="Hopper-v4", prune_method="magnitude", schedule_clock=clock, total_timesteps=1000,
+                    learning_starts=300, prune_start=0, prune_end=500, prune_freq=100, batch_size=32, hidden_dim=32,
+                    eval_freq=0, log_freq=100, progress_freq=1000, track_wsr_freq=0, runs_dir=str(tmp_path))
+    sparsity = dict(scalars(sac.main(args))["sparsity/actor"])
+    assert sparsity[reached_at] == pytest.approx(0.9, abs=0.002)
+    assert sparsity[reached_at - 100] < 0.899  # the schedule's last step before the end: 0.9 * (1 - 0.2^3)
+    if clock == "grad":
+        assert sparsity[400] == pytest.approx(0.9 * (1 - (1 - 100 / 500) ** 3), abs=0.002)  # 100 gradient steps
