@@ -354,7 +354,7 @@ def test_post_reset_collection_counted_or_extra_env_steps(tmp_path, monkeypatch,
     assert counters["memory_resets"] == 2  # at 400 and 800
     if counted:
         assert len(calls) == 1000
-        assert counters["grad_steps"] == 800 - 2 * 149  # paused until 150 fresh transitions: 401-549, 801-949
+        assert counters["grad_steps"] == 800 - 2 * 150  # paused from the reset until 150 fresh: 400-549, 800-949
         assert buffer[400] == 0 and buffer[450] == 50
     else:
         assert len(calls) == 1000 + 2 * 150
