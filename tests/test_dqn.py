@@ -52,15 +52,24 @@ def test_frame_memory_rebuilds_the_env_stacks_across_episodes_and_wraparound():
 
 
 def test_memory_reset_leaves_nothing_to_sample_from_before():
-    env = dqn.make_env("BreakoutNoFrameskip-v4", seed=1)
-    rb = dqn.FrameReplayMemory(500, seed=0)
-    collect(env, rb, 50, seed=1)
-    rb.clear()
-    assert rb.size == 0 and not rb.can_sample(1)
-    produced = collect(env, rb, 30, seed=2)
-    batch_slots = np.arange(rb.oldest, rb.next_slot)
-    assert rb.valid(batch_slots).sum() > 0
-    assert all(s >= rb.oldest for s in produced)
+    """Bug caught: a stack whose older frames were written before a memory reset (the episode
+    runs across it) is sampled, or a transition from before the reset is. Every frame here holds
+    its own slot number, so each sampled frame says where it came from."""
+    rb = dqn.FrameReplayMemory(500, frame_shape=(2, 2), seed=0)
+    frame = lambda slot: np.full((1, 2, 2), slot, np.uint8)  # noqa: E731
+    rb.start_episode(frame(0))  # slot 0; one episode for the whole test
+    for slot in range(1, 51):
+        rb.add(0, float(slot), frame(slot), False)
+    rb.clear()  # reset at slot 51, mid-episode
+    for slot in range(51, 81):
+        rb.add(0, float(slot), frame(slot), False)
+    batch = rb.sample(512)
+    slots = batch.rewards.astype(np.int64)  # the reward of the transition in slot s is s
+    assert set(slots.tolist()) == set(range(55, 81))  # 51-54 need frames from before the reset
+    expected_obs = slots[:, None] + np.arange(-4, 0)  # frames of slots s-4 .. s-1, all after the reset
+    np.testing.assert_array_equal(batch.obs[:, :, 0, 0], expected_obs)
+    np.testing.assert_array_equal(batch.next_obs[:, :, 0, 0], expected_obs + 1)
+    assert batch.obs.min() >= 51
 
 
 def test_replay_memory_takes_at_most_8kb_per_transition():
@@ -86,7 +95,7 @@ def test_end_to_end_trains_prunes_and_logs_plasticity(tmp_path):
     args = dataclasses.replace(
         dqn.Args(), total_timesteps=700, learning_starts=200, buffer_size=1000, batch_size=8, train_frequency=4,
         target_network_frequency=100, prune_method="magnitude", prune_start=200, prune_end=500, prune_freq=100,
-        track_wsr_freq=200, probe_batch_size=16, log_freq=100, progress_freq=700, checkpoint_freq=350,
+        track_wsr_freq=175, probe_batch_size=16, log_freq=100, progress_freq=700, checkpoint_freq=175,
         save_model=True, runs_dir=str(tmp_path))
     run_dir = dqn.main(args)
     ea = EventAccumulator(run_dir, size_guidance={"scalars": 0})
@@ -96,14 +105,21 @@ def test_end_to_end_trains_prunes_and_logs_plasticity(tmp_path):
                 "plasticity/wsr_mean", "plasticity/grad_shrinkage", "plasticity/overlap", "plasticity/wsr/conv1/kernel"):
         assert tag in tags, tag
     assert ea.Scalars("sparsity/q_network")[-1].value == pytest.approx(0.9, abs=0.002)
-    assert 0.0 <= ea.Scalars("plasticity/wsr_mean")[-1].value <= 1.0
     with open(os.path.join(run_dir, "plad_dqn_jax.cleanrl_model"), "rb") as f:
         model = serialization.msgpack_restore(f.read())
     kernels = [v["kernel"] for v in model["params"].values()]
     zeros = sum(int(np.sum(k == 0)) for k in kernels)
     assert zeros / sum(k.size for k in kernels) == pytest.approx(0.9, abs=0.002)
     ckpts = sorted(glob.glob(os.path.join(run_dir, "checkpoints", "*.msgpack")))
-    assert [os.path.basename(c) for c in ckpts] == ["step_00000350.msgpack", "step_00000700.msgpack"]
+    assert [os.path.basename(c) for c in ckpts] == [f"step_{s:08d}.msgpack" for s in (175, 350, 525, 700)]
     with open(ckpts[-1], "rb") as f:
         ckpt = serialization.msgpack_restore(f.read())
     assert ckpt["algorithm"] == "dqn" and ckpt["probe_gradients"] is not None
+    # the online WSR at 700 (k = 175) against Eq. 2 computed here from the two checkpoints' weights
+    with open(ckpts[-2], "rb") as f:
+        old = serialization.msgpack_restore(f.read())
+    kernels = lambda c: [v["kernel"] for v in c["state"]["q_params"]["params"].values()]  # noqa: E731
+    per_layer = [np.mean(np.abs(new) < np.abs(prev)) for new, prev in zip(kernels(ckpt), kernels(old))]
+    assert ea.Scalars("plasticity/wsr_mean")[-1].step == 700
+    assert ea.Scalars("plasticity/wsr_mean")[-1].value == pytest.approx(np.mean(per_layer), abs=1e-6)
+    assert ea.Scalars("plasticity/wsr")[-1].value == pytest.approx(np.sum(per_layer), abs=1e-5)

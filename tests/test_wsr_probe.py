@@ -139,8 +139,17 @@ def test_curves_and_feasible_read_dqn_checkpoints_with_gradient_shrinkage(tmp_pa
     wsr_probe.curves([run])
     rows = read_csv(os.path.join(run, "curves.csv"))
     assert {r["network"] for r in rows} == {"q_network"}
-    grad = [float(r["value"]) for r in rows if r["metric"] == "grad_shrinkage_mean"]
-    assert len(grad) == 2 and all(0.0 <= g <= 1.0 for g in grad)  # checkpoints 200, 400, 600 carry probe gradients
+    grad = {int(r["step"]): float(r["value"]) for r in rows if r["metric"] == "grad_shrinkage_mean"}
+    assert sorted(grad) == [400, 600]  # checkpoints 200, 400, 600 carry probe gradients
+    # Eq. 2 on the probe gradients, computed here from the checkpoint files
+    probe = {}
+    for step in (200, 400, 600):
+        with open(os.path.join(run, "checkpoints", f"step_{step:08d}.msgpack"), "rb") as f:
+            g = serialization.msgpack_restore(f.read())["probe_gradients"]["params"]
+        probe[step] = [g[layer]["kernel"] for layer in sorted(g)]
+    for step, prev in ((400, 200), (600, 400)):
+        expected = np.mean([np.mean(np.abs(a) < np.abs(b)) for a, b in zip(probe[step], probe[prev])])
+        assert grad[step] == pytest.approx(expected, abs=1e-6)
     assert os.path.getsize(os.path.join(run, "grad_shrinkage.png")) > 0
     wsr_probe.feasible(run, ratios=(0.9,), eval_episodes=1, checkpoints=[600], max_eval_steps=50)
     assert [r["ratio"] for r in read_csv(os.path.join(run, "feasible.csv"))] == ["0.0", "0.9"]
