@@ -1,21 +1,25 @@
-"""Pruning pieces shared by `plad_sac_jax.py` and `plad_dqn_jax.py`.
+"""Pruning, DWR and the plasticity metrics, the one module `plad_sac_jax.py` and `plad_dqn_jax.py`
+share (and `wsr_probe.py` reads its metrics from).
 
-Everything here is a pure function over pytrees of parameters. A *mask tree* has the
-structure of a parameter tree: a 0/1 array (same shape and dtype as the weight) for each
-prunable kernel, `None` for every leaf that is never pruned (biases, scalars). Kernels are
-the leaves with `ndim > 1`: dense `(in, out)` and conv `(h, w, in, out)` weights.
+A *mask tree* has the structure of a parameter tree: a 0/1 array (same shape and dtype as the
+weight) for each prunable kernel, `None` for every leaf that is never pruned (biases, scalars,
+LayerNorm scales). Kernels are the leaves with `ndim > 1`: dense `(in, out)` and conv
+`(h, w, in, out)` weights. The mask rules and DWR are pure JAX functions over such trees, jittable;
+the rest is said where it is defined.
 
 Contents, each the one definition the project uses:
 - sparsity distributions: `erk_densities` (Evci et al. 2020), `uniform_densities`;
-- the polynomial schedule of Zhu & Gupta (2017): `resolve_schedule`, `polynomial_sparsity`, `is_prune_step`,
-  `target_counts`;
+- the polynomial schedule of Zhu & Gupta (2017): `polynomial_sparsity`, `is_prune_step`,
+  `target_counts`; and `resolve_schedule`, the two scripts' shared check and defaults of its flags
+  (plain Python, raises ValueError);
 - mask rules: `topk_mask`, `magnitude_prune`, `random_prune`, `random_masks`;
-- dynamic sparse training: `cosine_drop_fraction`, `drop_and_grow`, `set_update`,
-  `rigl_update`, `restart_multipliers`, `restart_moments`;
-- `apply_masks`, `sparsity_report`;
+- dynamic sparse training (SET, RigL, RLx2; only the SAC script uses them): `cosine_drop_fraction`,
+  `drop_and_grow`, `set_update`, `rigl_update`, `restart_multipliers`, and `restart_moments`,
+  which zeroes an optax optimizer's per-weight moments;
+- `apply_masks`; `sparsity_report` (host floats, for logging);
 - dynamic weight rescaling, Eq. 4 of the PlaD paper: `dwr_kernel`, `dwr`, `used_weights`;
-- the plasticity metrics of Section 4: `weight_shrinkage_ratio` (Eq. 2), `layer_wsr`,
-  `model_wsr`, `shrinking_set`, `overlap_coefficient`.
+- the plasticity metrics of Section 4 (host floats, measured every k steps): `weight_shrinkage_ratio`
+  (Eq. 2), `layer_wsr`, `model_wsr`, `shrinking_set`, `overlap_coefficient`.
 """
 
 import math

@@ -359,6 +359,13 @@ def used_network_params(raw: dict, masks: dict, args: Args) -> dict:
                            masked=True)
 
 
+def format_duration(seconds: float) -> str:
+    """'1h02m03s' (or '2m03s') for the progress line."""
+    m, s = divmod(int(seconds), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
+
+
 def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> float:
     return max(end_e, start_e + (end_e - start_e) * t / duration)
 
@@ -543,7 +550,10 @@ def main(args: Args) -> str:
             save_atomic(os.path.join(ckpt_dir, f"step_{global_step:08d}.msgpack"), serialization.msgpack_serialize(payload))
         if global_step % args.progress_freq == 0:
             sparsity = cp.sparsity_report(masks)["total"] if sparse else 0.0
-            print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {global_step / (time.time() - start_time):6.1f}  "
+            elapsed = time.time() - start_time
+            eta = elapsed / global_step * (args.total_timesteps - global_step)
+            print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {global_step / elapsed:6.1f}  "
+                  f"elapsed {format_duration(elapsed)}  ETA {format_duration(eta)}  "
                   f"return {last_return:7.1f}  epsilon {epsilon:.3f}  sparsity {sparsity:.3f}  memory {rb.size}  "
                   f"resets {memory_resets}", flush=True)
 

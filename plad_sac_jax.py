@@ -226,9 +226,6 @@ def resolve_args(args: Args) -> Args:
         args.dwr = args.prune_method == "plad"
     if args.memory_reset and args.collection_counts_steps and args.memory_reset_interval <= args.collection_after_reset:
         fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset ({args.collection_after_reset})")
-    if args.memory_reset and args.collection_after_reset > args.buffer_size:
-        fail(f"--collection-after-reset ({args.collection_after_reset}) must not exceed --buffer-size ({args.buffer_size}): "
-             "the buffer could never hold it")
     if not (np.isfinite(args.target_entropy_scale) and args.target_entropy_scale >= 0.0):
         fail(f"--target-entropy-scale must be a finite number >= 0, got {args.target_entropy_scale}")
     if args.dwr_heads and args.dwr_form != "weights":
@@ -244,6 +241,9 @@ def resolve_args(args: Args) -> Args:
                   f"({args.prune_end}); the schedule reaches sparsity {reached:.4f} of the target {args.target_sparsity}")
     if args.batch_size > args.buffer_size:
         fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
+    if args.memory_reset and args.collection_after_reset > args.buffer_size:
+        fail(f"--collection-after-reset ({args.collection_after_reset}) must not exceed --buffer-size ({args.buffer_size}): "
+             "the buffer could never hold it")
     return args
 
 
@@ -266,6 +266,13 @@ class SummaryWriter:
 
     def close(self):
         self._writer.close()
+
+
+def format_duration(seconds: float) -> str:
+    """'1h02m03s' (or '2m03s') for the progress line."""
+    m, s = divmod(int(seconds), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
 
 
 def make_env(env_id: str, seed: int) -> gym.Env:
@@ -892,7 +899,10 @@ def main(args: Args) -> str:
                                      "memory_resets": memory_resets, "mask_updates": mask_updates})
         if global_step % args.progress_freq == 0:
             sparsity = cp.sparsity_report(masks.actor)["total"] if use_masks else 0.0
-            print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {global_step / (time.time() - start_time):6.1f}  "
+            elapsed = time.time() - start_time
+            eta = elapsed / global_step * (args.total_timesteps - global_step)
+            print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {global_step / elapsed:6.1f}  "
+                  f"elapsed {format_duration(elapsed)}  ETA {format_duration(eta)}  "
                   f"return {last_return:8.1f}  eval {last_eval:8.1f}  sparsity(actor) {sparsity:.3f}  "
                   f"buffer {rb.size}  resets {memory_resets}", flush=True)
 

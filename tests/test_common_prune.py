@@ -27,7 +27,7 @@ ANT_CRITIC = [(35, 256), (256, 256), (256, 1)]
 
 @pytest.mark.parametrize(
     "sparsity, actor, critic",
-    [  # Jaxpruner's own output for SAC on Ant-v4 (shared/notes/baselines.md)
+    [  # Jaxpruner's own output for SAC on Ant-v4 (google-research/jaxpruner, jaxpruner/sparsity_distributions.py)
         (0.5, [1.0, 0.4160, 1.0, 1.0], [1.0, 0.4297, 1.0]),
         (0.8, [0.5776, 0.1102, 1.0, 1.0], [0.5944, 0.1430, 1.0]),
         (0.9, [0.2369, 0.0452, 0.7460, 0.7460], [0.2920, 0.0702, 1.0]),

@@ -91,6 +91,7 @@ def test_bad_input_is_one_clear_line_and_writes_nothing(tmp_path, overrides, fla
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.slow
 def test_end_to_end_trains_prunes_and_logs_plasticity(tmp_path):
     args = dataclasses.replace(
         dqn.Args(), total_timesteps=700, learning_starts=200, buffer_size=1000, batch_size=8, train_frequency=4,

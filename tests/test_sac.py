@@ -205,6 +205,7 @@ def scalars(run_dir: str) -> dict:
     return {tag: [(e.step, e.value) for e in ea.Scalars(tag)] for tag in ea.Tags()["scalars"]}
 
 
+@pytest.mark.slow
 def test_end_to_end_plad_on_hopper(tmp_path):
     """A few thousand steps with a compressed schedule and a small reset interval."""
     args = args_for(env_id="Hopper-v4", total_timesteps=2500, learning_starts=300, batch_size=64, hidden_dim=64,
@@ -260,6 +261,7 @@ def test_end_to_end_plad_on_hopper(tmp_path):
     assert not glob.glob(os.path.join(run_dir, "**", "*.tmp"), recursive=True)
 
 
+@pytest.mark.slow
 def test_end_to_end_rigl_updates_topology_on_schedule(tmp_path):
     args = args_for(env_id="Hopper-v4", prune_method="rigl", total_timesteps=900, learning_starts=200, batch_size=32,
                     hidden_dim=32, mask_update_freq=200, mask_update_end=700, eval_freq=0, log_freq=100,
@@ -336,6 +338,7 @@ def env_step_counter(monkeypatch) -> list:
     return calls
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("counted", [True, False])
 def test_post_reset_collection_counted_or_extra_env_steps(tmp_path, monkeypatch, counted):
     """Table 7's reading: the collection is part of the run's steps and gradient steps pause.
@@ -363,6 +366,7 @@ def test_post_reset_collection_counted_or_extra_env_steps(tmp_path, monkeypatch,
         assert dict(s["charts/extra_env_steps"]) == {400: 150, 800: 300}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("clock, reached_at", [("env", 500), ("grad", 800)])
 def test_schedule_clock_reaches_the_target_at_the_right_step(tmp_path, clock, reached_at):
     """--prune-end 500: at env step 500 on the env clock; at the 500th gradient step on the grad

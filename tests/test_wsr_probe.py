@@ -31,6 +31,7 @@ def read_csv(path):
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_curves_writes_csv_plots_and_scalars(tiny_run):
     wsr_probe.curves([tiny_run])
     rows = read_csv(os.path.join(tiny_run, "curves.csv"))
@@ -52,6 +53,7 @@ def test_curves_writes_csv_plots_and_scalars(tiny_run):
         assert value == pytest.approx(online_wsr[step], abs=1e-5)
 
 
+@pytest.mark.slow
 def test_feasible_writes_csv_and_plot(tiny_run):
     wsr_probe.feasible(tiny_run, ratios=(0.5, 0.9), eval_episodes=1, checkpoints=[300, 900])
     rows = read_csv(os.path.join(tiny_run, "feasible.csv"))
@@ -131,6 +133,7 @@ def test_bad_runs_get_one_line_and_nothing_is_written(tmp_path):
     assert os.listdir(empty) == []
 
 
+@pytest.mark.slow
 def test_curves_and_feasible_read_dqn_checkpoints_with_gradient_shrinkage(tmp_path):
     args = dataclasses.replace(dqn.Args(), total_timesteps=600, learning_starts=100, buffer_size=1000, batch_size=8,
                                track_wsr_freq=200, probe_batch_size=16, checkpoint_freq=200, progress_freq=600,

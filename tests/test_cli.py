@@ -1,0 +1,88 @@
+"""The command line as users type it: each script in a subprocess, through tyro. Bugs caught: a
+flag the README spells (--no-dwr, --dwr-gain none, --no-memory-reset, --dwr-form layernorm,
+--no-collection-counts-steps, ...) that no longer parses or no longer reaches args.json, and a
+--help that stops listing a flag."""
+
+import glob
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run(*argv, timeout=600):
+    return subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.mark.parametrize("script, flags", [
+    ("plad_sac_jax.py", ["--prune-method", "--target-sparsity", "--memory-reset", "--no-memory-reset", "--dwr",
+                         "--no-dwr", "--dwr-form", "--dwr-gain", "--collection-counts-steps",
+                         "--no-collection-counts-steps", "--schedule-clock", "--target-entropy-scale",
+                         "--checkpoint-freq"]),
+    ("plad_dqn_jax.py", ["--prune-method", "--memory-reset", "--no-memory-reset", "--dwr", "--no-dwr",
+                         "--track-wsr-freq", "--activation"]),
+])
+def test_help_lists_the_flags(script, flags):
+    out = run(script, "--help", timeout=120)
+    assert out.returncode == 0, out.stderr
+    for flag in flags:
+        assert flag in out.stdout, flag
+
+
+def test_wsr_probe_help_lists_its_subcommands():
+    out = run("wsr_probe.py", "--help", timeout=120)
+    assert out.returncode == 0, out.stderr
+    for sub in ("curves", "feasible", "gaussian-demo"):
+        assert sub in out.stdout
+
+
+def test_bad_flag_value_is_refused_before_anything_is_written(tmp_path):
+    out = run("plad_sac_jax.py", "--dwr-form", "batchnorm", "--runs-dir", str(tmp_path / "runs"), timeout=120)
+    assert out.returncode != 0 and "--dwr-form" in out.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def resolved_args(runs_dir) -> dict:
+    (path,) = glob.glob(os.path.join(runs_dir, "*", "args.json"))
+    with open(path) as f:
+        return json.load(f)
+
+
+@pytest.mark.slow
+def test_sac_command_line_spelled_as_the_readme_spells_it(tmp_path):
+    out = run("plad_sac_jax.py", "--env-id", "Hopper-v4", "--total-timesteps", "600", "--learning-starts", "200",
+              "--batch-size", "32", "--hidden-dim", "16", "--no-memory-reset", "--dwr", "--dwr-form", "layernorm",
+              "--no-collection-counts-steps", "--schedule-clock", "grad", "--target-entropy-scale", "0.5",
+              "--prune-start", "0", "--prune-end", "300", "--prune-freq", "100", "--eval-freq", "0",
+              "--progress-freq", "300", "--runs-dir", str(tmp_path))
+    assert out.returncode == 0, out.stderr[-2000:]
+    args = resolved_args(tmp_path)
+    assert (args["memory_reset"], args["dwr"], args["dwr_form"], args["collection_counts_steps"]) == \
+        (False, True, "layernorm", False)
+    assert (args["schedule_clock"], args["target_entropy_scale"], args["target_sparsity"]) == ("grad", 0.5, 0.9)
+    assert "step      600/600" in out.stdout and "ETA 0m00s" in out.stdout
+
+
+@pytest.mark.slow
+def test_sac_ablation_flags_reach_args(tmp_path):
+    out = run("plad_sac_jax.py", "--env-id", "Hopper-v4", "--prune-method", "plad", "--no-dwr", "--dwr-gain", "none",
+              "--total-timesteps", "300", "--learning-starts", "300", "--hidden-dim", "16", "--eval-freq", "0",
+              "--track-wsr-freq", "0", "--progress-freq", "300", "--runs-dir", str(tmp_path))
+    assert out.returncode == 0, out.stderr[-2000:]
+    args = resolved_args(tmp_path)
+    assert (args["prune_method"], args["dwr"], args["dwr_gain"], args["memory_reset"]) == ("plad", False, "none", True)
+
+
+@pytest.mark.slow
+def test_dqn_command_line(tmp_path):
+    out = run("plad_dqn_jax.py", "--env-id", "BreakoutNoFrameskip-v4", "--prune-method", "plad", "--no-memory-reset",
+              "--total-timesteps", "300", "--learning-starts", "100", "--buffer-size", "500", "--batch-size", "8",
+              "--prune-start", "100", "--prune-end", "200", "--prune-freq", "50", "--track-wsr-freq", "0",
+              "--progress-freq", "300", "--runs-dir", str(tmp_path))
+    assert out.returncode == 0, out.stderr[-2000:]
+    args = resolved_args(tmp_path)
+    assert (args["prune_method"], args["memory_reset"], args["dwr"]) == ("plad", False, True)
