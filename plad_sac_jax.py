@@ -16,6 +16,10 @@ import random
 import time
 import dataclasses
 import functools
+import glob
+import io
+import signal
+import sys
 from dataclasses import asdict, dataclass
 from typing import Literal, NamedTuple, Optional
 
@@ -34,7 +38,7 @@ from tensorboard.util import tensor_util
 
 import common_prune as cp
 
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2  # 2: replay buffer, env states and loop state, for an exact resume
 
 
 PruneMethod = Literal[  # the choices of --prune-method (and of the SPS benchmark's --methods)
@@ -161,8 +165,16 @@ class Args:
     """env steps between checkpoints in runs/{run_name}/checkpoints/ (0: off)"""
     save_model: bool = False
     """save the final actor and critics, masked and rescaled, to runs/{run_name}/{exp_name}.cleanrl_model"""
+    keep_checkpoints: int = 0
+    """parameter checkpoints kept on disk, newest first (0: all, as wsr_probe.py needs); the buffer is kept once"""
     runs_dir: str = "runs"
     """folder under which runs/{run_name} is created"""
+    run_name: Optional[str] = None
+    """the run's folder name; None = {env_id}__{exp_name}__{method}{sparsity}__{seed}__{unix time}. An existing
+    folder is refused unless --resume"""
+    resume: Optional[str] = None
+    """continue a run from its newest complete checkpoint (a run folder) or from one checkpoint file; its
+    arguments come from the checkpoint: only --total-timesteps and logging/output flags may be given"""
 
 
 def resolve_args(args: Args) -> Args:
@@ -209,7 +221,7 @@ def resolve_args(args: Args) -> Args:
         fail(f"--mask-update-freq must be a positive integer, got {args.mask_update_freq}")
     if args.prune_method in DYNAMIC_TOPOLOGY and not 0 < args.mask_update_end <= args.total_timesteps:
         fail(f"--mask-update-end must be in (0, --total-timesteps={args.total_timesteps}], got {args.mask_update_end}")
-    if not rlx2 and (args.nstep is not None or args.nstep_delay is not None or args.dynamic_buffer):
+    if not rlx2 and (args.nstep not in (None, 1) or args.nstep_delay not in (None, 0) or args.dynamic_buffer):
         fail("--nstep, --nstep-delay and --dynamic-buffer are RLx2's; use them with --prune-method rlx2")
     args.nstep = (3 if rlx2 else 1) if args.nstep is None else args.nstep
     args.nstep_delay = (300_000 if rlx2 else 0) if args.nstep_delay is None else args.nstep_delay
@@ -263,6 +275,15 @@ class SummaryWriter:
             tensor=tensor_util.make_tensor_proto(np.array(text, dtype=object)),
         )
         self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=step, summary=summary_pb2.Summary(value=[value])))
+
+    def purge_from(self, step: int):
+        """A resumed run: TensorBoard drops the events of earlier sessions at `step` and after
+        (a SessionLog START event, the mechanism of torch's SummaryWriter(purge_step=...))."""
+        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=int(step),
+                                               session_log=event_pb2.SessionLog(status=event_pb2.SessionLog.START)))
+
+    def flush(self):
+        self._writer.flush()
 
     def close(self):
         self._writer.close()
@@ -357,22 +378,41 @@ class ReplayBuffer:
         self.terminations = np.zeros(capacity, np.float32)
         self.episode_ends = np.zeros(capacity, np.float32)  # terminated or truncated: n-step returns stop here
         self.rng = np.random.default_rng(seed)
-        self.clear()
+        self.written, self.size = 0, 0  # transitions ever added; live ones (the newest `size`)
+
+    FIELDS = ("obs", "next_obs", "actions", "policy_actions", "rewards", "terminations", "episode_ends")
 
     def clear(self):
         """Memory reset (Section 5): the buffer is emptied; the arrays are reused."""
-        self.ptr, self.size = 0, 0
+        self.size = 0
 
     def drop_oldest(self, fraction: float):
         """RLx2's dynamic buffer: forget the oldest `fraction` of the live data."""
         self.size -= int(fraction * self.size)
 
+    @property
+    def ptr(self) -> int:
+        """The slot of the next write: the n-th transition ever added lives in slot n % capacity."""
+        return self.written % self.capacity
+
     def add(self, obs, action, reward, next_obs, terminated, episode_end, policy_action):
         i = self.ptr
         self.obs[i], self.actions[i], self.rewards[i], self.next_obs[i] = obs, action, reward, next_obs
         self.terminations[i], self.episode_ends[i], self.policy_actions[i] = terminated, episode_end, policy_action
-        self.ptr = (self.ptr + 1) % self.capacity
+        self.written += 1
         self.size = min(self.size + 1, self.capacity)
+
+    def rows(self, first: int, last: int) -> dict:
+        """The transitions added as the first..last-1 ever (those still in the ring), for a checkpoint."""
+        first = max(first, last - self.capacity)
+        slots = np.arange(first, last) % self.capacity
+        return {"first": np.int64(first), "last": np.int64(last), **{k: getattr(self, k)[slots] for k in self.FIELDS}}
+
+    def write_rows(self, rows: dict):
+        """Put back transitions saved by `rows` (in the order they were added)."""
+        slots = np.arange(int(rows["first"]), int(rows["last"])) % self.capacity
+        for k in self.FIELDS:
+            getattr(self, k)[slots] = rows[k]
 
     def _slots(self, offsets: np.ndarray) -> np.ndarray:
         """Array slots of live entries counted from the oldest (offset 0)."""
@@ -479,13 +519,20 @@ class Masks(NamedTuple):
 
 
 def save_atomic(path: str, data: bytes):
-    """Write to a temporary file in the same folder, then rename: never a half-written file."""
+    """Write to a temporary file in the same folder, fsync, then rename: never a half-written
+    file. On failure (disk full, unwritable folder) the temporary file is removed and whatever
+    `path` held before is left as it was."""
     tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 class SAC(NamedTuple):
@@ -716,7 +763,196 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
                diagnostics, target_entropy)
 
 
+
+# --- Checkpoints and exact resume ------------------------------------------------------
+# A checkpoint is runs/{run}/checkpoints/step_{N:08d}.msgpack (everything but the buffer) plus
+# the buffer's rows added since the previous checkpoint, checkpoints/buffer/rows_{first}_{last}.npz,
+# written first: a checkpoint's cost grows with the steps since the last one, not with the
+# buffer. A checkpoint is complete when its msgpack reads and every row file it lists exists.
+RESUMABLE_FLAGS = ("total_timesteps", "eval_freq", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
+                   "keep_checkpoints", "save_model", "runs_dir", "run_name", "resume")  # the rest must match
+
+
+def rows_range(name: str) -> tuple:
+    """(first, last) of a buffer file rows_{first}_{last}.npz: the transitions first..last-1 ever added."""
+    first, last = name[len("rows_"):-len(".npz")].split("_")
+    return int(first), int(last)
+
+
+def saved_rows_end(files: list) -> int:
+    return max((rows_range(f)[1] for f in files), default=0)
+
+
+def rng_state(generator: np.random.Generator) -> str:
+    return json.dumps(generator.bit_generator.state)
+
+
+def set_rng_state(generator: np.random.Generator, state: str):
+    generator.bit_generator.state = json.loads(state)
+
+
+def find_wrapper(env: gym.Env, kind: type):
+    while not isinstance(env, kind):
+        env = env.env
+    return env
+
+
+def mujoco_env_state(env: gym.Env) -> dict:
+    """All that the next steps of a (wrapped) gymnasium MuJoCo env depend on: MuJoCo's full
+    integration state (qpos, qvel, act, warm start, time, ...), the env's and its action space's
+    RNGs, the time-limit counter and the episode statistics of the episode in progress."""
+    import mujoco
+
+    u = env.unwrapped
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    physics = np.empty(mujoco.mj_stateSize(u.model, spec))
+    mujoco.mj_getState(u.model, u.data, physics, spec)
+    stats = find_wrapper(env, gym.wrappers.RecordEpisodeStatistics)
+    return {"physics": physics, "np_random": rng_state(u.np_random), "action_space": rng_state(u.action_space.np_random),
+            "elapsed_steps": find_wrapper(env, gym.wrappers.TimeLimit)._elapsed_steps,
+            "episode_return": float(stats.episode_returns), "episode_length": int(stats.episode_lengths)}
+
+
+def restore_mujoco_env_state(env: gym.Env, saved: dict):
+    import mujoco
+
+    u = env.unwrapped
+    mujoco.mj_setState(u.model, u.data, np.asarray(saved["physics"]), mujoco.mjtState.mjSTATE_INTEGRATION)
+    set_rng_state(u.np_random, saved["np_random"])
+    set_rng_state(u.action_space.np_random, saved["action_space"])
+    find_wrapper(env, gym.wrappers.TimeLimit)._elapsed_steps = int(saved["elapsed_steps"])
+    stats = find_wrapper(env, gym.wrappers.RecordEpisodeStatistics)
+    stats.episode_returns, stats.episode_lengths = np.float64(saved["episode_return"]), int(saved["episode_length"])
+
+
+def load_checkpoint_file(path: str) -> dict:
+    """A checkpoint's dict; ValueError (one line) if it cannot be read, is of another format, or
+    misses a buffer file it lists."""
+    try:
+        with open(path, "rb") as f:
+            ckpt = serialization.msgpack_restore(f.read())
+    except Exception as e:  # noqa: BLE001 - a truncated or corrupt file: the same one-line answer
+        raise ValueError(f"checkpoint {path} cannot be read ({type(e).__name__}: truncated or corrupt)")
+    if ckpt.get("algorithm") != "sac" or ckpt.get("format_version") != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint {path} is format {ckpt.get('format_version')!r} of {ckpt.get('algorithm')!r}; "
+                         f"--resume reads format {CHECKPOINT_FORMAT} of 'sac'")
+    missing = [f for f in ckpt["buffer"]["files"] if not os.path.exists(os.path.join(os.path.dirname(path), "buffer", f))]
+    if missing:
+        raise ValueError(f"checkpoint {path} misses its buffer file(s) {', '.join(missing)}")
+    return ckpt
+
+
+def newest_complete_checkpoint(resume: str):
+    """(path, checkpoint) of --resume: that file, or the newest complete checkpoint of a run
+    folder (an incomplete newer one is skipped with a warning). SystemExit if there is none."""
+    if os.path.isfile(resume):
+        try:
+            return resume, load_checkpoint_file(resume)
+        except ValueError as e:
+            raise SystemExit(f"error: --resume: {e}")
+    ckpt_dir = os.path.join(resume, "checkpoints")
+    paths = sorted(glob.glob(os.path.join(ckpt_dir, "step_*.msgpack")), reverse=True)
+    for path in paths:
+        try:
+            return path, load_checkpoint_file(path)
+        except ValueError as e:
+            if "format" in str(e) and "cannot be read" not in str(e):
+                raise SystemExit(f"error: --resume: {e}")
+            print(f"warning: skipping {e}; trying the previous checkpoint", flush=True)
+    raise SystemExit(f"error: --resume {resume!r}: no complete checkpoint (a run folder with checkpoints/step_*.msgpack "
+                     "written with --checkpoint-freq, or one checkpoint file)")
+
+
+def resume_args(given: Args, stored: dict) -> Args:
+    """The run's own arguments from its checkpoint; of the flags given now, only those in
+    RESUMABLE_FLAGS may differ (a flag left at its default takes the checkpoint's value)."""
+    defaults = asdict(Args())
+    known = {f.name for f in dataclasses.fields(Args)}
+    unknown = set(stored) - known
+    if unknown:
+        raise SystemExit(f"error: --resume: the checkpoint was written by a version with other flags ({', '.join(sorted(unknown))})")
+    merged = dict(stored)
+    for name, value in asdict(given).items():
+        if value == defaults[name] or value == stored.get(name, defaults[name]):
+            continue
+        if name not in RESUMABLE_FLAGS:
+            raise SystemExit(f"error: --resume: --{name.replace('_', '-')} {value} differs from the run's "
+                             f"{stored.get(name)!r}; only --total-timesteps and logging/output flags may change")
+        merged[name] = value
+    merged["resume"] = given.resume
+    return Args(**merged)
+
+
+def default_run_name(args: Args) -> str:
+    """{env}__{exp}__{method}{sparsity}__{seed}__{unix time}: says which method a folder holds."""
+    method = args.prune_method if args.prune_method == "dense" else f"{args.prune_method}{args.target_sparsity:g}"
+    return f"{args.env_id}__{args.exp_name}__{method}__{args.seed}__{int(time.time())}"
+
+
+def make_run_dir(args: Args) -> str:
+    """Create the run's folder: --run-name exactly (refused if it exists), or the default name,
+    with -2, -3, ... appended while that exists (mkdir is atomic, so parallel launches never clash)."""
+    try:
+        os.makedirs(args.runs_dir, exist_ok=True)
+        if args.run_name:
+            run_dir = os.path.join(args.runs_dir, args.run_name)
+            try:
+                os.mkdir(run_dir)
+            except FileExistsError:
+                raise SystemExit(f"error: --run-name {args.run_name!r}: {run_dir} exists; continue it with --resume {run_dir}")
+            return run_dir
+        base = os.path.join(args.runs_dir, default_run_name(args))
+        for i in range(1, 10_000):
+            run_dir = base if i == 1 else f"{base}-{i}"
+            try:
+                os.mkdir(run_dir)
+                return run_dir
+            except FileExistsError:
+                continue
+    except OSError as e:
+        raise SystemExit(f"error: --runs-dir {args.runs_dir!r} is not a writable folder ({e.strerror})")
+    raise SystemExit(f"error: --runs-dir {args.runs_dir!r}: no free run folder name for {base}")
+
+
+class StopRequest:
+    """SIGTERM, SIGINT (Ctrl-C), SIGUSR1 and SIGUSR2 (what SLURM and submitit send before a time
+    limit or a preemption) ask the run to stop after the current step, with a checkpoint; a second
+    signal exits at once."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1, signal.SIGUSR2)
+
+    def __init__(self):
+        self.signum = None
+        self.previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
+
+    def _handle(self, signum, frame):
+        if self.signum is not None:
+            os._exit(128 + signum)
+        self.signum = signum
+
+    def restore(self):
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+
+EXIT_STOPPED = 75  # stopped by a signal after writing a checkpoint: resume it (EX_TEMPFAIL)
+EXIT_NONFINITE = 3  # a loss or a parameter became NaN or infinite: the last good checkpoint is kept
+
+
 def main(args: Args) -> str:
+    """Train one run (or continue one with --resume); returns its folder."""
+    stop = StopRequest()  # from here on, a stop signal ends the run after a step, with a checkpoint
+    try:
+        return train(args, stop)
+    finally:
+        stop.restore()
+
+
+def train(args: Args, stop: StopRequest) -> str:
+    resumed = None
+    if args.resume:
+        ckpt_path, resumed = newest_complete_checkpoint(args.resume)
+        args = resume_args(args, json.loads(resumed["args"]))
     args = resolve_args(args)
 
     # Environments (made before anything is written, so a broken env id writes nothing)
@@ -729,13 +965,16 @@ def main(args: Args) -> str:
     obs_dim = int(np.prod(env.observation_space.shape))
     action_dim = int(np.prod(env.action_space.shape))
 
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join(args.runs_dir, run_name)
-    os.makedirs(run_dir)
+    if resumed is None:
+        run_dir = make_run_dir(args)
+    else:
+        run_dir = os.path.dirname(os.path.dirname(os.path.abspath(ckpt_path)))
     writer = SummaryWriter(run_dir)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    with open(os.path.join(run_dir, "args.json"), "w") as f:
-        json.dump(asdict(args), f, indent=2)
+    if resumed is None:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    else:  # TensorBoard drops every event of an earlier session from this step on (torch's purge_step)
+        writer.purge_from(int(resumed["step"]) + 1)
+    save_atomic(os.path.join(run_dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
     action_scale = (env.action_space.high - env.action_space.low) / 2.0
     action_bias = (env.action_space.high + env.action_space.low) / 2.0
     sac = make_sac(args, obs_dim, action_dim, action_scale, action_bias)
@@ -758,29 +997,100 @@ def main(args: Args) -> str:
             running &= ~(terminations | truncations)
         return float(returns.mean())
 
-    def checkpoint(step: int, counters: dict):
-        """Raw params, masks, optimizer states, RNG keys and counters: enough to resume."""
-        payload = {
-            "format_version": CHECKPOINT_FORMAT, "algorithm": "sac", "step": step, "args": json.dumps(asdict(args)),
-            "state": serialization.to_state_dict(state._asdict()), "masks": serialization.to_state_dict(masks._asdict()),
-            "counters": counters, "numpy_rng": json.dumps(rb.rng.bit_generator.state),
-        }
-        save_atomic(os.path.join(ckpt_dir, f"step_{step:08d}.msgpack"), serialization.msgpack_serialize(payload))
-
     rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, args.seed)
     ckpt_dir = os.path.join(run_dir, "checkpoints")
-    if args.checkpoint_freq:
-        os.makedirs(ckpt_dir, exist_ok=True)
     acting_params = used_params(state, masks)[0]
     wsr_reference = used_params(state, masks) if args.track_wsr_freq else None
     act_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 1)
     prune_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 2)
+    collect_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 4)
+    diagnostics_rng = np.random.default_rng([args.seed, 5])
     obs, _ = env.reset(seed=args.seed)
     eval_envs.reset(seed=args.seed + 10_000)  # evaluation episodes: their own seed stream
-    memory_resets, grad_steps, mask_updates, prune_due = 0, 0, 0, False
-    last_return, last_eval = float("nan"), float("nan")
-    start_time, window_time, window_step = time.time(), time.time(), 0
-    info = None
+    # the loop's counters; with the state, masks, buffer and envs they are all a checkpoint holds
+    loop = dict(global_step=0, grad_steps=0, memory_resets=0, mask_updates=0, extra_env_steps=0, prune_due=False,
+                last_return=float("nan"), last_eval=float("nan"))
+    info = None  # the losses of the last update, logged at the next --log-freq step
+    saved_rows, previous_files = [], []  # buffer files of the newest and of the previous checkpoint
+
+    def checkpoint_payload() -> dict:
+        return {
+            "format_version": CHECKPOINT_FORMAT, "algorithm": "sac", "step": loop["global_step"],
+            "args": json.dumps(asdict(args)),
+            "state": serialization.to_state_dict(state._asdict()), "masks": serialization.to_state_dict(masks._asdict()),
+            "acting_params": serialization.to_state_dict(acting_params),
+            "wsr_reference": None if wsr_reference is None else serialization.to_state_dict(wsr_reference),
+            "counters": {k: loop[k] for k in ("global_step", "grad_steps", "memory_resets", "mask_updates", "extra_env_steps")},
+            "loop": {"prune_due": loop["prune_due"], "last_return": loop["last_return"], "last_eval": loop["last_eval"],
+                     "obs": obs,
+                     "pending_info": None if info is None else {k: np.asarray(v) for k, v in jax.device_get(info).items()}},
+            "numpy_rng": rng_state(rb.rng), "diagnostics_rng": rng_state(diagnostics_rng),
+            "env": mujoco_env_state(env),
+            "eval_envs": [rng_state(e.unwrapped.np_random) for e in eval_envs.envs],
+            "buffer": {"written": rb.written, "size": rb.size, "files": list(saved_rows)},
+        }
+
+    def checkpoint():
+        """Write checkpoint step_{N}: the buffer rows added since the last one, then the rest
+        (atomically, last). Row files no checkpoint of the last two needs are deleted."""
+        nonlocal saved_rows, previous_files
+        for tree in (state, acting_params):
+            if not all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(tree)):
+                stop_nonfinite("a parameter")
+        step = loop["global_step"]
+        os.makedirs(os.path.join(ckpt_dir, "buffer"), exist_ok=True)
+        first = saved_rows_end(saved_rows)
+        floor = rb.written - rb.size  # the oldest live row
+        rows = rb.rows(max(first, floor), rb.written)
+        name = f"rows_{int(rows['first']):012d}_{int(rows['last']):012d}.npz"
+        buf = io.BytesIO()
+        np.savez(buf, **rows)
+        save_atomic(os.path.join(ckpt_dir, "buffer", name), buf.getvalue())
+        files = [f for f in saved_rows if rows_range(f)[1] > floor] + [name]
+        saved_rows = files
+        save_atomic(os.path.join(ckpt_dir, f"step_{step:08d}.msgpack"), serialization.msgpack_serialize(checkpoint_payload()))
+        for f in os.listdir(os.path.join(ckpt_dir, "buffer")):  # keep what this and the previous checkpoint list
+            if f.endswith(".npz") and f not in files and f not in previous_files:
+                os.remove(os.path.join(ckpt_dir, "buffer", f))
+        previous_files = files
+        if args.keep_checkpoints:
+            for old in sorted(glob.glob(os.path.join(ckpt_dir, "step_*.msgpack")))[:-args.keep_checkpoints]:
+                os.remove(old)
+
+    def stop_nonfinite(what: str):
+        writer.close()
+        print(f"error: step {loop['global_step']}: {what} is not finite (NaN or inf); stopping. The last good "
+              f"checkpoint is kept: resume from it with --resume {run_dir}", file=sys.stderr, flush=True)
+        raise SystemExit(EXIT_NONFINITE)
+
+    if resumed is not None:  # put everything back as it was after step N
+        template = make_sac(args, obs_dim, action_dim, action_scale, action_bias)
+        state = SACState(**serialization.from_state_dict(template.state._asdict(), resumed["state"]))
+        masks = Masks(**serialization.from_state_dict(template.masks._asdict(), resumed["masks"]))
+        acting_params = serialization.from_state_dict(acting_params, resumed["acting_params"])
+        if wsr_reference is not None and resumed["wsr_reference"] is not None:
+            wsr_reference = serialization.from_state_dict(wsr_reference, resumed["wsr_reference"])
+        loop.update(resumed["counters"])
+        loop.update({k: resumed["loop"][k] for k in ("prune_due", "last_return", "last_eval")})
+        obs = np.asarray(resumed["loop"]["obs"])
+        if resumed["loop"]["pending_info"] is not None:
+            info = {k: jnp.asarray(v) for k, v in resumed["loop"]["pending_info"].items()}
+        set_rng_state(rb.rng, resumed["numpy_rng"])
+        set_rng_state(diagnostics_rng, resumed["diagnostics_rng"])
+        restore_mujoco_env_state(env, resumed["env"])
+        for e, saved in zip(eval_envs.envs, resumed["eval_envs"]):
+            set_rng_state(e.unwrapped.np_random, saved)
+        saved_rows = list(resumed["buffer"]["files"])
+        for f in saved_rows:
+            with np.load(os.path.join(ckpt_dir, "buffer", f)) as rows:
+                rb.write_rows(dict(rows))
+        rb.written, rb.size = int(resumed["buffer"]["written"]), int(resumed["buffer"]["size"])
+        previous_files = list(saved_rows)
+        print(f"resumed from {ckpt_path} at step {loop['global_step']} (of {args.total_timesteps})", flush=True)
+    memory_resets, grad_steps, mask_updates, prune_due = (loop[k] for k in ("memory_resets", "grad_steps", "mask_updates", "prune_due"))
+    extra_env_steps, last_return, last_eval = loop["extra_env_steps"], loop["last_return"], loop["last_eval"]
+    start_step = loop["global_step"]
+    start_time, window_time, window_step = time.time(), time.time(), start_step
 
     def env_step(action, policy_action, global_step: int):
         """One step of the training env into the buffer; a finished episode is logged and restarted."""
@@ -797,11 +1107,7 @@ def main(args: Args) -> str:
     def policy_step(key, i: int):
         """The stochastic policy's action (and its mean action) at the current observation."""
         return (x[0] for x in jax.device_get(sac.act(acting_params, obs[None], key, i)))
-
-    diagnostics_rng = np.random.default_rng([args.seed, 5])
-    extra_env_steps = 0  # --no-collection-counts-steps: env steps taken outside the step counter
-    collect_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 4)
-    for global_step in range(1, args.total_timesteps + 1):
+    for global_step in range(start_step + 1, args.total_timesteps + 1):
         # Act: uniform random actions before learning starts, the stochastic policy after
         if global_step <= args.learning_starts:
             action = policy_action = env.action_space.sample()
@@ -871,6 +1177,8 @@ def main(args: Args) -> str:
                 if rb.size:  # (not right after a memory reset)
                     info.update(sac.diagnostics(state, masks, rb.sample(args.batch_size, rng=diagnostics_rng)))
                 for tag, value in jax.device_get(info).items():
+                    if not np.isfinite(value):
+                        stop_nonfinite(tag)
                     writer.add_scalar(tag, value, global_step)
                 info = None
             if use_masks:
@@ -894,14 +1202,25 @@ def main(args: Args) -> str:
             last_eval = evaluate(acting_params)
             writer.add_scalar("eval/episodic_return", last_eval, global_step)
             window_time += time.time() - t0  # keep evaluation out of the training SPS
-        if args.checkpoint_freq and global_step % args.checkpoint_freq == 0:
-            checkpoint(global_step, {"global_step": global_step, "grad_steps": grad_steps,
-                                     "memory_resets": memory_resets, "mask_updates": mask_updates})
+        loop.update(global_step=global_step, grad_steps=grad_steps, memory_resets=memory_resets,
+                    mask_updates=mask_updates, extra_env_steps=extra_env_steps, prune_due=prune_due,
+                    last_return=last_return, last_eval=last_eval)
+        if (args.checkpoint_freq and global_step % args.checkpoint_freq == 0) or stop.signum is not None:
+            try:
+                checkpoint()
+            except OSError as e:
+                raise SystemExit(f"error: step {global_step}: checkpoint not written to {ckpt_dir} ({e.strerror}); "
+                                 "the previous checkpoint is intact")
+        if stop.signum is not None:
+            writer.close()
+            print(f"stopped by {signal.Signals(stop.signum).name} after step {global_step}; checkpoint written. "
+                  f"Continue with: python {os.path.basename(__file__)} --resume {run_dir}", flush=True)
+            raise SystemExit(EXIT_STOPPED)
         if global_step % args.progress_freq == 0:
             sparsity = cp.sparsity_report(masks.actor)["total"] if use_masks else 0.0
             elapsed = time.time() - start_time
-            eta = elapsed / global_step * (args.total_timesteps - global_step)
-            print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {global_step / elapsed:6.1f}  "
+            eta = elapsed / (global_step - start_step) * (args.total_timesteps - global_step)
+            print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {(global_step - start_step) / elapsed:6.1f}  "
                   f"elapsed {format_duration(elapsed)}  ETA {format_duration(eta)}  "
                   f"return {last_return:8.1f}  eval {last_eval:8.1f}  sparsity(actor) {sparsity:.3f}  "
                   f"buffer {rb.size}  resets {memory_resets}", flush=True)

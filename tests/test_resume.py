@@ -1,0 +1,149 @@
+"""Resume (plad_sac_jax.py --resume): a run killed after a checkpoint and resumed ends with the
+same parameters, masks and logged scalars, bit for bit, as the run that was never stopped. Bugs
+caught: any piece of the state a step depends on (buffer, env physics and RNGs, time-limit
+counter, eval env seeds, JAX keys, the pending losses, the pruning schedule's due flag) left out
+of the checkpoint or put back wrong; TensorBoard points duplicated after a resume."""
+
+import glob
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from flax import serialization
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# PlaD with a pruning step, a memory reset (at 1000) and an evaluation between the checkpoint at
+# 600 and the end at 1200
+FLAGS = ["--env-id", "Hopper-v4", "--total-timesteps", "1200", "--learning-starts", "200", "--batch-size", "32",
+         "--hidden-dim", "32", "--prune-start", "300", "--prune-end", "1100", "--prune-freq", "100",
+         "--memory-reset-interval", "500", "--collection-after-reset", "100", "--eval-freq", "300",
+         "--eval-episodes", "2", "--log-freq", "100", "--track-wsr-freq", "300", "--progress-freq", "100",
+         "--checkpoint-freq", "600"]
+
+
+def start(runs, name, *extra):
+    return subprocess.Popen([sys.executable, "plad_sac_jax.py", *FLAGS, "--runs-dir", str(runs), "--run-name", name, *extra],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def resume(run_dir, *extra):
+    return subprocess.run([sys.executable, "plad_sac_jax.py", "--resume", str(run_dir), *extra], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
+
+
+def wait_for(path, proc, timeout=600):
+    t0 = time.time()
+    while not os.path.exists(path):
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        assert time.time() - t0 < timeout
+        time.sleep(0.05)
+
+
+def final_checkpoint(run_dir):
+    with open(os.path.join(run_dir, "checkpoints", "step_00001200.msgpack"), "rb") as f:
+        return serialization.msgpack_restore(f.read())
+
+
+def logged(run_dir) -> dict:
+    ea = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    ea.Reload()
+    return {tag: [(e.step, e.value) for e in ea.Scalars(tag)] for tag in ea.Tags()["scalars"] if tag != "charts/SPS"}
+
+
+def assert_same_run(a, b):
+    ca, cb = final_checkpoint(a), final_checkpoint(b)
+    for part in ("state", "masks", "acting_params"):
+        flat_a = {k: v for k, v in serialization.to_state_dict(ca[part]).items()}
+        leaves_a, leaves_b = (jax_leaves(c[part]) for c in (ca, cb))
+        assert len(leaves_a) == len(leaves_b) > 0 and flat_a is not None
+        for x, y in zip(leaves_a, leaves_b):
+            np.testing.assert_array_equal(x, y)
+    assert ca["counters"] == cb["counters"]
+    la, lb = logged(a), logged(b)
+    assert la.keys() == lb.keys()
+    for tag in la:
+        steps = [s for s, _ in lb[tag]]
+        assert len(steps) == len(set(steps)), f"{tag}: a step logged twice"
+        assert la[tag] == lb[tag], tag
+
+
+def jax_leaves(tree):
+    import jax
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory):
+    runs = tmp_path_factory.mktemp("runs")
+    proc = start(runs, "straight")
+    out, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err[-2000:]
+    return runs / "straight"
+
+
+@pytest.mark.slow
+def test_sigkill_after_a_checkpoint_then_resume_is_bit_exact(tmp_path, straight):
+    proc = start(tmp_path, "killed")
+    wait_for(tmp_path / "killed" / "checkpoints" / "step_00000600.msgpack", proc)
+    time.sleep(0.5)  # let it log a few steps past the checkpoint, which the resume must purge
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not os.path.exists(tmp_path / "killed" / "checkpoints" / "step_00001200.msgpack")
+    out = resume(tmp_path / "killed")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "resumed from" in out.stdout and "at step 600" in out.stdout
+    assert_same_run(straight, tmp_path / "killed")
+
+
+@pytest.mark.slow
+def test_sigterm_stops_with_a_checkpoint_and_resume_is_bit_exact(tmp_path, straight):
+    proc = start(tmp_path, "stopped", "--checkpoint-freq", "0")
+    for line in proc.stdout:  # somewhere inside the run
+        if line.startswith("step      300/1200"):
+            break
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 75, out[-2000:]
+    assert "--resume" in out
+    (ckpt,) = glob.glob(str(tmp_path / "stopped" / "checkpoints" / "step_*.msgpack"))
+    step = int(os.path.basename(ckpt)[5:13])
+    assert 0 < step < 1200
+    out = resume(tmp_path / "stopped", "--checkpoint-freq", "600")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert_same_run(straight, tmp_path / "stopped")
+
+
+@pytest.mark.slow
+def test_truncated_newest_checkpoint_falls_back_to_the_previous_one(tmp_path, straight):
+    run = tmp_path / "run"
+    proc = start(tmp_path, "run")
+    wait_for(run / "checkpoints" / "step_00001200.msgpack", proc)
+    proc.communicate(timeout=600)
+    newest = run / "checkpoints" / "step_00001200.msgpack"
+    data = newest.read_bytes()
+    newest.write_bytes(data[: len(data) // 2])
+    out = resume(run)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "warning: skipping" in out.stdout and "at step 600" in out.stdout
+    assert_same_run(straight, run)
+
+
+def test_resume_refuses_a_changed_flag_and_a_run_without_checkpoint(tmp_path, straight):
+    before = sorted(os.listdir(straight))
+    out = resume(straight, "--batch-size", "64")
+    assert out.returncode != 0 and "--batch-size" in out.stderr and len(out.stderr.strip().splitlines()) == 1
+    assert sorted(os.listdir(straight)) == before
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    out = resume(empty)
+    assert out.returncode != 0 and "no complete checkpoint" in out.stderr
+    assert os.listdir(empty) == []
+    out = subprocess.run([sys.executable, "plad_sac_jax.py", *FLAGS, "--runs-dir", str(straight.parent), "--run-name",
+                          "straight"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0 and "--run-name" in out.stderr and "--resume" in out.stderr
