@@ -10,8 +10,8 @@ the rest is said where it is defined.
 Contents, each the one definition the project uses:
 - sparsity distributions: `erk_densities` (Evci et al. 2020), `uniform_densities`;
 - the polynomial schedule of Zhu & Gupta (2017): `polynomial_sparsity`, `is_prune_step`,
-  `target_counts`; and `resolve_schedule`, the two scripts' shared check and defaults of its flags
-  (plain Python, raises ValueError);
+  `target_counts`; and `resolve_schedule`, the two scripts' shared check and defaults of its flags,
+  and `check_run_flags`, their shared check that a run can train at all (plain Python, ValueError);
 - mask rules: `topk_mask`, `magnitude_prune`, `random_prune`, `random_masks`;
 - dynamic sparse training (SET, RigL, RLx2; only the SAC script uses them): `cosine_drop_fraction`,
   `drop_and_grow`, `set_update`, `rigl_update`, `restart_multipliers`, and `restart_moments`,
@@ -148,6 +148,28 @@ def resolve_schedule(prune_method: str, target_sparsity, total_timesteps: int, s
         raise ValueError(f"--prune-start and --prune-end need 0 <= start < end <= --total-timesteps ({total_timesteps}), "
                          f"got {start} and {end}")
     return target, start, end
+
+
+def check_run_flags(total_timesteps: int, learning_starts: int, buffer_size: int, memory_reset: bool,
+                    collection_after_reset: int, positive: Dict[str, float], periodic: Dict[str, int]) -> list:
+    """The two scripts' shared check that a run can train at all (plain Python). Raises ValueError,
+    one line naming the flags, for a run that would never take a gradient step or a coefficient that
+    cannot work (`positive`: flag name -> value that must be finite and > 0); returns warnings for
+    periodic outputs (`periodic`: flag name -> frequency) that the run would never reach."""
+    for flag, value in positive.items():
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"--{flag} must be a finite number > 0, got {value}")
+    if learning_starts >= total_timesteps:
+        raise ValueError(f"--learning-starts ({learning_starts}) must be below --total-timesteps ({total_timesteps}): "
+                         "no gradient step would ever happen")
+    if learning_starts > buffer_size:
+        raise ValueError(f"--learning-starts ({learning_starts}) must not exceed --buffer-size ({buffer_size}): the buffer "
+                         "could never hold that many transitions, so no gradient step would ever happen")
+    if memory_reset and collection_after_reset > buffer_size:
+        raise ValueError(f"--collection-after-reset ({collection_after_reset}) must not exceed --buffer-size "
+                         f"({buffer_size}): after the first memory reset no gradient step would ever happen")
+    return [f"warning: --{flag} {freq} is beyond --total-timesteps {total_timesteps}: it never happens"
+            for flag, freq in periodic.items() if freq > total_timesteps]
 
 
 def target_counts(target_densities: PyTree, masks: PyTree, step: int, start: int, end: int) -> PyTree:

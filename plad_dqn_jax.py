@@ -154,6 +154,18 @@ def resolve_args(args: Args) -> Args:
              f"({args.collection_after_reset})")
     if args.batch_size > args.buffer_size:
         fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
+    if not (0.0 <= args.end_e <= args.start_e <= 1.0):
+        fail(f"--start-e and --end-e need 0 <= end <= start <= 1, got {args.start_e} and {args.end_e}")
+    if not 0.0 <= args.gamma <= 1.0:
+        fail(f"--gamma must be in [0, 1], got {args.gamma}")
+    positive = {"learning-rate": args.learning_rate, "dwr-eps": args.dwr_eps}
+    periodic = {"checkpoint-freq": args.checkpoint_freq, "track-wsr-freq": args.track_wsr_freq}
+    try:
+        for warning in cp.check_run_flags(args.total_timesteps, args.learning_starts, args.buffer_size, args.memory_reset,
+                                          args.collection_after_reset, positive, periodic):
+            print(warning)
+    except ValueError as e:
+        fail(str(e))
     return args
 
 
@@ -388,13 +400,24 @@ def main(args: Args) -> str:
     env = make_env(args.env_id, args.seed)
     n_actions = int(env.action_space.n)
 
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join(args.runs_dir, run_name)
-    os.makedirs(run_dir)
+    # {env}__{exp}__{method}{sparsity}__{seed}__{time}, with -2, -3, ... while that exists (mkdir is atomic)
+    method = args.prune_method if not sparse else f"{args.prune_method}{args.target_sparsity:g}"
+    base = os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}__{method}__{args.seed}__{int(time.time())}")
+    run_dir = None
+    try:
+        os.makedirs(args.runs_dir, exist_ok=True)
+        for i in range(1, 10_000):
+            try:
+                os.mkdir(base if i == 1 else f"{base}-{i}")
+                run_dir = base if i == 1 else f"{base}-{i}"
+                break
+            except FileExistsError:
+                continue
+    except OSError as e:
+        raise SystemExit(f"error: --runs-dir {args.runs_dir!r} is not a writable folder ({e.strerror})")
     writer = SummaryWriter(run_dir)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    with open(os.path.join(run_dir, "args.json"), "w") as f:
-        json.dump(asdict(args), f, indent=2)
+    save_atomic(os.path.join(run_dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
 
     # Q-network, target, optimizer, masks
     key = jax.random.PRNGKey(args.seed)

@@ -202,8 +202,6 @@ def resolve_args(args: Args) -> Args:
         fail(f"--tau must be in (0, 1], got {args.tau}")
     if not 0.0 <= args.gamma <= 1.0:
         fail(f"--gamma must be in [0, 1], got {args.gamma}")
-    if args.dwr_eps <= 0.0:
-        fail(f"--dwr-eps must be > 0, got {args.dwr_eps}")
 
     try:
         args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
@@ -253,9 +251,16 @@ def resolve_args(args: Args) -> Args:
                   f"({args.prune_end}); the schedule reaches sparsity {reached:.4f} of the target {args.target_sparsity}")
     if args.batch_size > args.buffer_size:
         fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
-    if args.memory_reset and args.collection_after_reset > args.buffer_size:
-        fail(f"--collection-after-reset ({args.collection_after_reset}) must not exceed --buffer-size ({args.buffer_size}): "
-             "the buffer could never hold it")
+    positive = {"policy-lr": args.policy_lr, "q-lr": args.q_lr, "dwr-eps": args.dwr_eps, "alpha": args.alpha}
+    periodic = {"eval-freq": args.eval_freq, "checkpoint-freq": args.checkpoint_freq, "track-wsr-freq": args.track_wsr_freq}
+    try:
+        for warning in cp.check_run_flags(args.total_timesteps, args.learning_starts, args.buffer_size, args.memory_reset,
+                                          args.collection_after_reset, positive, periodic):
+            print(warning)
+    except ValueError as e:
+        fail(str(e))
+    if args.keep_checkpoints < 0:
+        fail(f"--keep-checkpoints must be >= 0, got {args.keep_checkpoints}")
     return args
 
 

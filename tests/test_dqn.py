@@ -83,10 +83,14 @@ def test_replay_memory_takes_at_most_8kb_per_transition():
     (dict(target_sparsity=1.5, prune_method="plad"), "--target-sparsity"),
     (dict(prune_method="dense", target_sparsity=0.5), "--prune-method dense"),
     (dict(memory_reset=True, memory_reset_interval=100, collection_after_reset=100), "--memory-reset-interval"),
+    (dict(buffer_size=2000, learning_starts=4000), "--learning-starts"),
+    (dict(learning_rate=float("nan")), "--learning-rate"),
+    (dict(learning_rate=-1e-4), "--learning-rate"),
+    (dict(runs_dir="/proc/nope"), "--runs-dir"),
 ])
 def test_bad_input_is_one_clear_line_and_writes_nothing(tmp_path, overrides, flag):
     with pytest.raises(SystemExit) as exc:
-        dqn.main(dataclasses.replace(dqn.Args(), runs_dir=str(tmp_path / "runs"), **overrides))
+        dqn.main(dataclasses.replace(dqn.Args(), **{"runs_dir": str(tmp_path / "runs"), **overrides}))
     assert str(exc.value).startswith("error: ") and flag in str(exc.value)
     assert not (tmp_path / "runs").exists()
 

@@ -46,15 +46,26 @@ def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> sac.Batch:
         (dict(prune_method="plad", nstep=3), "--nstep"),
         (dict(prune_method="rigl", dynamic_buffer=True), "--dynamic-buffer"),
         (dict(prune_method="rigl", total_timesteps=1000, mask_update_end=2000), "--mask-update-end"),
+        (dict(buffer_size=1000, learning_starts=1500), "--learning-starts"),  # the buffer never holds 1500
+        (dict(learning_starts=2_000_000), "--learning-starts"),  # beyond the run: random actions only
+        (dict(total_timesteps=100), "--learning-starts"),  # the default 5000 is beyond it
+        (dict(buffer_size=4000, learning_starts=1000, collection_after_reset=5000), "--collection-after-reset"),
+        (dict(policy_lr=-1.0), "--policy-lr"),
+        (dict(q_lr=float("nan")), "--q-lr"),
+        (dict(dwr_eps=float("nan")), "--dwr-eps"),
+        (dict(target_entropy_scale=float("inf")), "--target-entropy-scale"),
+        (dict(dwr_form="layernorm", dwr_heads=True), "--dwr-heads"),
+        (dict(prune_method="rigl", schedule_clock="grad"), "--schedule-clock"),
+        (dict(runs_dir="/proc/nope"), "--runs-dir"),
     ],
 )
 def test_bad_input_is_one_clear_line_and_writes_nothing(tmp_path, overrides, flag):
     runs = tmp_path / "runs"
     with pytest.raises(SystemExit) as exc:
-        sac.main(args_for(runs_dir=str(runs), **overrides))
+        sac.main(args_for(**{"runs_dir": str(runs), **overrides}))
     message = str(exc.value)
     assert message.startswith("error: ") and flag in message and "\n" not in message
-    assert not runs.exists()
+    assert not runs.exists() and not os.path.exists("/proc/nope")
 
 
 def test_method_dependent_defaults():
