@@ -1,0 +1,92 @@
+"""What a checkpoint of plad_sac_jax.py costs: bytes on disk and seconds to write, for the
+parameter file and for the replay buffer's row file, with a partial and a full buffer.
+
+The buffer part of a checkpoint holds only the rows added since the previous checkpoint (the
+ring is append-only between resets), so with `--checkpoint-freq 50000` each checkpoint writes
+50k rows whatever the buffer's size; a resumed run reads every row file the checkpoint lists.
+The same functions the script uses (ReplayBuffer.rows, np.savez, save_atomic, flax msgpack)
+are timed here on random data.
+
+    python benchmarks/checkpoint_cost.py [--env-ids Hopper-v4 Ant-v4] [--sps 100]
+"""
+
+import dataclasses
+import io
+import os
+import sys
+import tempfile
+import time
+
+import gymnasium as gym
+import numpy as np
+import tyro
+from flax import serialization
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import plad_sac_jax as sac  # noqa: E402
+
+
+@dataclasses.dataclass
+class Bench:
+    env_ids: tuple[str, ...] = ("Hopper-v4", "Ant-v4")
+    """MuJoCo envs (their observation and action sizes set the row size)"""
+    buffer_size: int = 1_000_000
+    """capacity of the replay buffer (Table 7: 1M)"""
+    rows: tuple[int, ...] = (50_000, 1_000_000)
+    """rows written by one checkpoint: 50k (--checkpoint-freq 50000) and a full buffer (a first checkpoint at 1M)"""
+    sps: float = 100.0
+    """training steps per second the overhead is computed at (the learning checks ran at 80-100 on this CPU)"""
+    checkpoint_freq: int = 50_000
+    """env steps between checkpoints, for the overhead figure"""
+
+
+def time_write(path: str, data: bytes) -> float:
+    t0 = time.perf_counter()
+    sac.save_atomic(path, data)
+    return time.perf_counter() - t0
+
+
+def main(b: Bench):
+    print(f"machine: {cpu_model()}")
+    for env_id in b.env_ids:
+        env = gym.make(env_id)
+        obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+        rb = sac.ReplayBuffer(b.buffer_size, obs_dim, act_dim, seed=0)
+        rng = np.random.default_rng(0)
+        for k in sac.ReplayBuffer.FIELDS:  # a full buffer of random rows
+            arr = getattr(rb, k)
+            arr[...] = rng.standard_normal(arr.shape).astype(arr.dtype)
+        rb.written, rb.size = b.buffer_size, b.buffer_size
+        args = sac.resolve_args(sac.Args(env_id=env_id))
+        agent = sac.make_sac(args, obs_dim, act_dim, np.ones(act_dim), np.zeros(act_dim))
+        params = serialization.msgpack_serialize({"state": serialization.to_state_dict(agent.state._asdict()),
+                                                  "masks": serialization.to_state_dict(agent.masks._asdict())})
+        with tempfile.TemporaryDirectory(dir=".") as tmp:
+            t_params = time_write(os.path.join(tmp, "params.msgpack"), params)
+            print(f"{env_id}: parameter file {len(params) / 1e6:.1f} MB, written in {t_params:.3f} s")
+            for n in b.rows:
+                t0 = time.perf_counter()
+                buf = io.BytesIO()
+                np.savez(buf, **rb.rows(rb.written - n, rb.written))
+                t_pack = time.perf_counter() - t0
+                data = buf.getvalue()
+                t_write = time_write(os.path.join(tmp, f"rows_{n}.npz"), data)
+                total = t_params + t_pack + t_write
+                line = (f"{env_id}: {n:>9,d} buffer rows: {len(data) / 1e6:7.1f} MB, {t_pack + t_write:.2f} s "
+                        f"(pack {t_pack:.2f} s, write+fsync {t_write:.2f} s)")
+                if n == min(b.checkpoint_freq, b.buffer_size):
+                    overhead = total / (b.checkpoint_freq / b.sps)
+                    line += f"; every {b.checkpoint_freq} steps at {b.sps:g} SPS: {100 * overhead:.2f}% of the run"
+                print(line)
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return "unknown"
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Bench))
