@@ -12,9 +12,14 @@ same rules as `plad_sac_jax.py` (`--prune-method {dense,plad,magnitude,random}`)
 
 import dataclasses
 import functools
+import glob
+import io
 import json
 import os
+import pickle
 import random
+import signal
+import sys
 import time
 from dataclasses import asdict, dataclass
 from typing import Literal, NamedTuple, Optional
@@ -36,7 +41,7 @@ from tensorboard.util import tensor_util
 import common_prune as cp
 
 gym.register_envs(ale_py)
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2  # 2: replay memory, env state and loop state, for an exact resume
 
 
 @dataclass
@@ -67,6 +72,8 @@ class Args:
     """final exploration epsilon"""
     exploration_fraction: float = 0.1
     """fraction of --total-timesteps over which epsilon decays linearly"""
+    exploration_steps: Optional[int] = None
+    """env steps of the epsilon decay; None = --exploration-fraction x --total-timesteps (fixed at the start)"""
     learning_starts: int = 80_000
     """env steps before learning starts"""
     train_frequency: int = 4
@@ -115,8 +122,16 @@ class Args:
     """env steps between checkpoints in runs/{run_name}/checkpoints/ (0: off)"""
     save_model: bool = False
     """save the final Q-network, masked and rescaled, to runs/{run_name}/{exp_name}.cleanrl_model"""
+    keep_checkpoints: int = 0
+    """parameter checkpoints kept on disk, newest first (0: all, as wsr_probe.py needs); the memory is kept once"""
     runs_dir: str = "runs"
     """folder under which runs/{run_name} is created"""
+    run_name: Optional[str] = None
+    """the run's folder name; None = {env_id}__{exp_name}__{method}{sparsity}__{seed}__{unix time}. An existing
+    folder is refused unless --resume"""
+    resume: Optional[str] = None
+    """continue a run from its newest complete checkpoint (a run folder) or from one checkpoint file; its
+    arguments come from the checkpoint: only --total-timesteps and logging/output flags may be given"""
 
 
 def resolve_args(args: Args) -> Args:
@@ -142,6 +157,12 @@ def resolve_args(args: Args) -> Args:
             fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not 0.0 < args.exploration_fraction <= 1.0:
         fail(f"--exploration-fraction must be in (0, 1], got {args.exploration_fraction}")
+    if args.exploration_steps is None:
+        args.exploration_steps = max(1, int(args.exploration_fraction * args.total_timesteps))
+    if args.exploration_steps <= 0:
+        fail(f"--exploration-steps must be a positive integer, got {args.exploration_steps}")
+    if args.keep_checkpoints < 0:
+        fail(f"--keep-checkpoints must be >= 0, got {args.keep_checkpoints}")
     try:
         args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
             args.prune_method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end)
@@ -185,6 +206,12 @@ class SummaryWriter:
             tensor=tensor_util.make_tensor_proto(np.array(text, dtype=object)),
         )
         self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=step, summary=summary_pb2.Summary(value=[value])))
+
+    def purge_from(self, step: int):
+        """A resumed run: TensorBoard drops the events of earlier sessions at `step` and after
+        (a SessionLog START event, the mechanism of torch's SummaryWriter(purge_step=...))."""
+        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=int(step),
+                                               session_log=event_pb2.SessionLog(status=event_pb2.SessionLog.START)))
 
     def close(self):
         self._writer.close()
@@ -352,6 +379,19 @@ class FrameReplayMemory:
         return Batch(obs, self.actions[rows].astype(np.int32), self.rewards[rows], next_obs,
                      self.terminations[rows].astype(np.float32))
 
+    FIELDS = ("frames", "actions", "rewards", "terminations", "has_transition", "episode_start")
+
+    def rows(self, first: int, last: int) -> dict:
+        """Slots first..last-1 (those still in the ring), for a checkpoint."""
+        first = max(first, last - self.capacity)
+        rows = np.arange(first, last) % self.capacity
+        return {"first": np.int64(first), "last": np.int64(last), **{k: getattr(self, k)[rows] for k in self.FIELDS}}
+
+    def write_rows(self, saved: dict):
+        rows = np.arange(int(saved["first"]), int(saved["last"])) % self.capacity
+        for k in self.FIELDS:
+            getattr(self, k)[rows] = saved[k]
+
     def can_sample(self, n: int = 1) -> bool:
         slots = np.arange(self.oldest, self.next_slot)
         return int(self.valid(slots[-4 * n:]).sum()) >= n if len(slots) else False
@@ -383,6 +423,158 @@ def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> floa
 
 
 def save_atomic(path: str, data: bytes):
+    """Write to a temporary file in the same folder, fsync, then rename: never a half-written
+    file; on failure the temporary file is removed and `path` is left as it was."""
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+# --- Checkpoints and exact resume (the same scheme as plad_sac_jax.py) -------------------
+RESUMABLE_FLAGS = ("total_timesteps", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
+                   "keep_checkpoints", "save_model", "runs_dir", "run_name", "resume")
+EXIT_STOPPED, EXIT_NONFINITE = 75, 3  # stopped by a signal after a checkpoint; a non-finite loss or parameter
+ENV_STATE = {  # wrapper -> the attributes its next steps depend on
+    gym.wrappers.RecordEpisodeStatistics: ("episode_returns", "episode_lengths"),
+    gym.wrappers.AtariPreprocessing: ("obs_buffer", "lives", "game_over"),
+    "EpisodicLife": ("lives", "game_over"),
+    gym.wrappers.FrameStackObservation: ("obs_queue",),
+}
+
+
+def _env_chain(env):
+    while True:
+        yield env
+        if not hasattr(env, "env"):
+            return
+        env = env.env
+
+
+def _state_attrs(wrapper) -> tuple:
+    for kind, attrs in ENV_STATE.items():
+        if (isinstance(kind, str) and type(wrapper).__name__ == kind) or (not isinstance(kind, str) and isinstance(wrapper, kind)):
+            return attrs
+    return ()
+
+
+def host_state(env) -> bytes:
+    """The training env (ALE's state with its RNG, the env's and its action space's RNGs, each
+    wrapper's episode state: frame stack, max-pool buffer, lives) and Python's `random` (epsilon-
+    greedy), pickled: written and read only by this script."""
+    u = env.unwrapped
+    wrappers = [{a: getattr(w, a) for a in _state_attrs(w)} for w in _env_chain(env)]
+    return pickle.dumps({"ale": u.ale.cloneState(include_rng=True), "np_random": u.np_random.bit_generator.state,
+                         "action_space": u.action_space.np_random.bit_generator.state, "wrappers": wrappers,
+                         "random": random.getstate()})
+
+
+def restore_host_state(env, blob: bytes):
+    saved = pickle.loads(blob)
+    u = env.unwrapped
+    u.ale.restoreState(saved["ale"])
+    u.np_random.bit_generator.state = saved["np_random"]
+    u.action_space.np_random.bit_generator.state = saved["action_space"]
+    for w, attrs in zip(_env_chain(env), saved["wrappers"]):
+        for a, v in attrs.items():
+            setattr(w, a, v)
+    random.setstate(saved["random"])
+
+
+class StopRequest:
+    """SIGTERM, SIGINT, SIGUSR1, SIGUSR2: stop after the current step with a checkpoint; a second
+    signal exits at once."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1, signal.SIGUSR2)
+
+    def __init__(self):
+        self.signum = None
+        self.previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
+
+    def _handle(self, signum, frame):
+        if self.signum is not None:
+            os._exit(128 + signum)
+        self.signum = signum
+
+    def restore(self):
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+
+def rows_range(name: str) -> tuple:
+    first, last = name[len("rows_"):-len(".npz")].split("_")
+    return int(first), int(last)
+
+
+def load_checkpoint_file(path: str) -> dict:
+    try:
+        with open(path, "rb") as f:
+            ckpt = serialization.msgpack_restore(f.read())
+    except Exception as e:  # noqa: BLE001 - a truncated or corrupt file: the same one-line answer
+        raise ValueError(f"checkpoint {path} cannot be read ({type(e).__name__}: truncated or corrupt)")
+    if ckpt.get("algorithm") != "dqn" or ckpt.get("format_version") != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint {path} is format {ckpt.get('format_version')!r} of {ckpt.get('algorithm')!r}; "
+                         f"--resume reads format {CHECKPOINT_FORMAT} of 'dqn'")
+    missing = [f for f in ckpt["memory"]["files"] if not os.path.exists(os.path.join(os.path.dirname(path), "memory", f))]
+    if missing:
+        raise ValueError(f"checkpoint {path} misses its memory file(s) {', '.join(missing)}")
+    return ckpt
+
+
+def newest_complete_checkpoint(resume: str):
+    if os.path.isfile(resume):
+        try:
+            return resume, load_checkpoint_file(resume)
+        except ValueError as e:
+            raise SystemExit(f"error: --resume: {e}")
+    for path in sorted(glob.glob(os.path.join(resume, "checkpoints", "step_*.msgpack")), reverse=True):
+        try:
+            return path, load_checkpoint_file(path)
+        except ValueError as e:
+            if "cannot be read" not in str(e) and "misses" not in str(e):
+                raise SystemExit(f"error: --resume: {e}")
+            print(f"warning: skipping {e}; trying the previous checkpoint", flush=True)
+    raise SystemExit(f"error: --resume {resume!r}: no complete checkpoint (a run folder with checkpoints/step_*.msgpack "
+                     "written with --checkpoint-freq, or one checkpoint file)")
+
+
+def resume_args(given: Args, stored: dict) -> Args:
+    """The run's own arguments from its checkpoint; only RESUMABLE_FLAGS may differ."""
+    defaults = asdict(Args())
+    unknown = set(stored) - set(defaults)
+    if unknown:
+        raise SystemExit(f"error: --resume: the checkpoint was written by a version with other flags ({', '.join(sorted(unknown))})")
+    merged = dict(stored)
+    for name, value in asdict(given).items():
+        if value == defaults[name] or value == stored.get(name, defaults[name]):
+            continue
+        if name not in RESUMABLE_FLAGS:
+            raise SystemExit(f"error: --resume: --{name.replace('_', '-')} {value} differs from the run's "
+                             f"{stored.get(name)!r}; only --total-timesteps and logging/output flags may change")
+        merged[name] = value
+    merged["resume"] = given.resume
+    return Args(**merged)
+
+
+def format_duration(seconds: float) -> str:
+    """'1h02m03s' (or '2m03s') for the progress line."""
+    m, s = divmod(int(seconds), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
+
+
+def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> float:
+    return max(end_e, start_e + (end_e - start_e) * t / duration)
+
+
+def save_atomic(path: str, data: bytes):
     """Write to a temporary file in the same folder, then rename: never a half-written file."""
     tmp = f"{path}.tmp"
     with open(tmp, "wb") as f:
@@ -392,7 +584,39 @@ def save_atomic(path: str, data: bytes):
     os.replace(tmp, path)
 
 
+def make_run_dir(args: Args, sparse: bool) -> str:
+    """--run-name exactly (refused if it exists), or {env}__{exp}__{method}{sparsity}__{seed}__{time}
+    with -2, -3, ... appended while that exists (mkdir is atomic: parallel launches never clash)."""
+    method = args.prune_method if not sparse else f"{args.prune_method}{args.target_sparsity:g}"
+    base = os.path.join(args.runs_dir, args.run_name or f"{args.env_id}__{args.exp_name}__{method}__{args.seed}__{int(time.time())}")
+    try:
+        os.makedirs(args.runs_dir, exist_ok=True)
+        for i in range(1, 10_000):
+            try:
+                os.mkdir(base if i == 1 else f"{base}-{i}")
+                return base if i == 1 else f"{base}-{i}"
+            except FileExistsError:
+                if args.run_name:
+                    raise SystemExit(f"error: --run-name {args.run_name!r}: {base} exists; continue it with --resume {base}")
+    except OSError as e:
+        raise SystemExit(f"error: --runs-dir {args.runs_dir!r} is not a writable folder ({e.strerror})")
+    raise SystemExit(f"error: --runs-dir {args.runs_dir!r}: no free run folder name for {base}")
+
+
 def main(args: Args) -> str:
+    """Train one run (or continue one with --resume); returns its folder."""
+    stop = StopRequest()
+    try:
+        return train(args, stop)
+    finally:
+        stop.restore()
+
+
+def train(args: Args, stop: StopRequest) -> str:
+    resumed = None
+    if args.resume:
+        ckpt_path, resumed = newest_complete_checkpoint(args.resume)
+        args = resume_args(args, json.loads(resumed["args"]))
     args = resolve_args(args)
     sparse = args.prune_method != "dense"
     random.seed(args.seed)
@@ -400,23 +624,12 @@ def main(args: Args) -> str:
     env = make_env(args.env_id, args.seed)
     n_actions = int(env.action_space.n)
 
-    # {env}__{exp}__{method}{sparsity}__{seed}__{time}, with -2, -3, ... while that exists (mkdir is atomic)
-    method = args.prune_method if not sparse else f"{args.prune_method}{args.target_sparsity:g}"
-    base = os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}__{method}__{args.seed}__{int(time.time())}")
-    run_dir = None
-    try:
-        os.makedirs(args.runs_dir, exist_ok=True)
-        for i in range(1, 10_000):
-            try:
-                os.mkdir(base if i == 1 else f"{base}-{i}")
-                run_dir = base if i == 1 else f"{base}-{i}"
-                break
-            except FileExistsError:
-                continue
-    except OSError as e:
-        raise SystemExit(f"error: --runs-dir {args.runs_dir!r} is not a writable folder ({e.strerror})")
+    run_dir = make_run_dir(args, sparse) if resumed is None else os.path.dirname(os.path.dirname(os.path.abspath(ckpt_path)))
     writer = SummaryWriter(run_dir)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    if resumed is None:
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    else:  # TensorBoard drops every event of an earlier session from this step on
+        writer.purge_from(int(resumed["step"]) + 1)
     save_atomic(os.path.join(run_dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
 
     # Q-network, target, optimizer, masks
@@ -470,19 +683,89 @@ def main(args: Args) -> str:
     print(f"run: {run_dir}  method={args.prune_method} target_sparsity={args.target_sparsity} memory_reset={args.memory_reset} "
           f"dwr={args.dwr}  replay memory {rb.nbytes / 1e9:.2f} GB ({rb.nbytes / args.buffer_size:.0f} bytes per transition)  "
           f"devices={jax.devices()}", flush=True)
-    writer.add_scalar("charts/replay_bytes_per_transition", rb.nbytes / args.buffer_size, 0)
+    if resumed is None:
+        writer.add_scalar("charts/replay_bytes_per_transition", rb.nbytes / args.buffer_size, 0)
     ckpt_dir = os.path.join(run_dir, "checkpoints")
-    if args.checkpoint_freq:
-        os.makedirs(ckpt_dir, exist_ok=True)
 
     acting_params = network_params(state.q_params, masks)
     probe_batch, wsr_reference = None, None  # fixed probe batch; (weights, gradient, shrinking set) of the last measurement
     memory_resets, grad_steps, mask_updates, prune_due = 0, 0, 0, False
     last_return, loss, q_mean = float("nan"), None, None
-    start_time, window_time, window_step = time.time(), time.time(), 0
+    saved_rows, previous_files, start_step = [], [], 0  # memory files of the newest and the previous checkpoint
 
-    for global_step in range(1, args.total_timesteps + 1):
-        epsilon = linear_schedule(args.start_e, args.end_e, int(args.exploration_fraction * args.total_timesteps), global_step)
+    def checkpoint(global_step: int):
+        """The memory's slots added since the last checkpoint, then everything else (atomically, last)."""
+        nonlocal saved_rows, previous_files
+        if not all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(state)):
+            stop_nonfinite(global_step, "a parameter")
+        os.makedirs(os.path.join(ckpt_dir, "memory"), exist_ok=True)
+        floor = max(rb.oldest, rb.next_slot - rb.capacity)
+        rows = rb.rows(max(floor, max((rows_range(f)[1] for f in saved_rows), default=0)), rb.next_slot)
+        name = f"rows_{int(rows['first']):012d}_{int(rows['last']):012d}.npz"
+        buf = io.BytesIO()
+        np.savez(buf, **rows)
+        save_atomic(os.path.join(ckpt_dir, "memory", name), buf.getvalue())
+        files = [f for f in saved_rows if rows_range(f)[1] > floor] + [name]
+        payload = {
+            "format_version": CHECKPOINT_FORMAT, "algorithm": "dqn", "step": global_step, "args": json.dumps(asdict(args)),
+            "state": serialization.to_state_dict(state._asdict()), "masks": {"q_network": serialization.to_state_dict(masks)},
+            "acting_params": serialization.to_state_dict(acting_params),
+            "counters": {"global_step": global_step, "grad_steps": grad_steps, "memory_resets": memory_resets,
+                         "mask_updates": mask_updates},
+            "loop": {"prune_due": prune_due, "last_return": last_return, "obs": np.asarray(obs),
+                     "pending": None if loss is None else {"loss": np.asarray(loss), "q_mean": np.asarray(q_mean)},
+                     "probe_batch": None if probe_batch is None else probe_batch._asdict(),
+                     "wsr_reference": None if wsr_reference is None else serialization.to_state_dict(
+                         {"weights": wsr_reference[0], "grads": wsr_reference[1], "shrinking": wsr_reference[2]})},
+            "numpy_rng": json.dumps(rb.rng.bit_generator.state),
+            "host_state": host_state(env),
+            "memory": {"next_slot": rb.next_slot, "oldest": rb.oldest, "current_start": rb.current_start, "files": files},
+            "probe_gradients": None if wsr_reference is None else serialization.to_state_dict(wsr_reference[1]),
+        }
+        save_atomic(os.path.join(ckpt_dir, f"step_{global_step:08d}.msgpack"), serialization.msgpack_serialize(payload))
+        for f in os.listdir(os.path.join(ckpt_dir, "memory")):
+            if f.endswith(".npz") and f not in files and f not in previous_files:
+                os.remove(os.path.join(ckpt_dir, "memory", f))
+        saved_rows, previous_files = files, files
+        if args.keep_checkpoints:
+            for old in sorted(glob.glob(os.path.join(ckpt_dir, "step_*.msgpack")))[:-args.keep_checkpoints]:
+                os.remove(old)
+
+    def stop_nonfinite(global_step: int, what: str):
+        writer.close()
+        print(f"error: step {global_step}: {what} is not finite (NaN or inf); stopping. The last good checkpoint is "
+              f"kept: resume from it with --resume {run_dir}", file=sys.stderr, flush=True)
+        raise SystemExit(EXIT_NONFINITE)
+
+    if resumed is not None:  # put everything back as it was after step N
+        state = DQNState(**serialization.from_state_dict(state._asdict(), resumed["state"]))
+        masks = serialization.from_state_dict(masks, resumed["masks"]["q_network"])
+        acting_params = serialization.from_state_dict(acting_params, resumed["acting_params"])
+        c, lp = resumed["counters"], resumed["loop"]
+        start_step, grad_steps, memory_resets, mask_updates = c["global_step"], c["grad_steps"], c["memory_resets"], c["mask_updates"]
+        prune_due, last_return, obs = lp["prune_due"], lp["last_return"], np.asarray(lp["obs"])
+        if lp["pending"] is not None:
+            loss, q_mean = jnp.asarray(lp["pending"]["loss"]), jnp.asarray(lp["pending"]["q_mean"])
+        if lp["probe_batch"] is not None:
+            probe_batch = Batch(**{k: np.asarray(v) for k, v in lp["probe_batch"].items()})
+        if lp["wsr_reference"] is not None:
+            ref = lp["wsr_reference"]
+            like = jax.device_get(acting_params)
+            wsr_reference = (serialization.from_state_dict(like, ref["weights"]), serialization.from_state_dict(like, ref["grads"]),
+                             None if ref["shrinking"] is None else np.asarray(ref["shrinking"]))
+        rb.rng.bit_generator.state = json.loads(resumed["numpy_rng"])
+        restore_host_state(env, resumed["host_state"])
+        mem = resumed["memory"]
+        for f in mem["files"]:
+            with np.load(os.path.join(ckpt_dir, "memory", f)) as rows:
+                rb.write_rows(dict(rows))
+        rb.next_slot, rb.oldest, rb.current_start = int(mem["next_slot"]), int(mem["oldest"]), int(mem["current_start"])
+        saved_rows, previous_files = list(mem["files"]), list(mem["files"])
+        print(f"resumed from {ckpt_path} at step {start_step} (of {args.total_timesteps})", flush=True)
+    start_time, window_time, window_step = time.time(), time.time(), start_step
+
+    for global_step in range(start_step + 1, args.total_timesteps + 1):
+        epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_steps, global_step)
         if random.random() < epsilon:
             action = env.action_space.sample()
         else:
@@ -556,26 +839,29 @@ def main(args: Args) -> str:
             writer.add_scalar("charts/epsilon", epsilon, global_step)
             writer.add_scalar("charts/buffer_size", rb.size, global_step)
             if loss is not None:
+                if not np.isfinite(float(loss)):
+                    stop_nonfinite(global_step, "losses/td_loss")
                 writer.add_scalar("losses/td_loss", float(loss), global_step)
                 writer.add_scalar("losses/q_values", float(q_mean), global_step)
                 loss = None
             if sparse or args.dwr:
                 writer.add_scalar("sparsity/q_network", cp.sparsity_report(masks)["total"], global_step)
-        if args.checkpoint_freq and global_step % args.checkpoint_freq == 0:
-            payload = {
-                "format_version": CHECKPOINT_FORMAT, "algorithm": "dqn", "step": global_step, "args": json.dumps(asdict(args)),
-                "state": serialization.to_state_dict(state._asdict()), "masks": {"q_network": serialization.to_state_dict(masks)},
-                "counters": {"global_step": global_step, "grad_steps": grad_steps, "memory_resets": memory_resets,
-                             "mask_updates": mask_updates},
-                "numpy_rng": json.dumps(rb.rng.bit_generator.state),
-                "probe_gradients": None if wsr_reference is None else serialization.to_state_dict(wsr_reference[1]),
-            }
-            save_atomic(os.path.join(ckpt_dir, f"step_{global_step:08d}.msgpack"), serialization.msgpack_serialize(payload))
+        if (args.checkpoint_freq and global_step % args.checkpoint_freq == 0) or stop.signum is not None:
+            try:
+                checkpoint(global_step)
+            except OSError as e:
+                raise SystemExit(f"error: step {global_step}: checkpoint not written to {ckpt_dir} ({e.strerror}); "
+                                 "the previous checkpoint is intact")
+        if stop.signum is not None:
+            writer.close()
+            print(f"stopped by {signal.Signals(stop.signum).name} after step {global_step}; checkpoint written. "
+                  f"Continue with: python {os.path.basename(__file__)} --resume {run_dir}", flush=True)
+            raise SystemExit(EXIT_STOPPED)
         if global_step % args.progress_freq == 0:
             sparsity = cp.sparsity_report(masks)["total"] if sparse else 0.0
             elapsed = time.time() - start_time
-            eta = elapsed / global_step * (args.total_timesteps - global_step)
-            print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {global_step / elapsed:6.1f}  "
+            eta = elapsed / (global_step - start_step) * (args.total_timesteps - global_step)
+            print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {(global_step - start_step) / elapsed:6.1f}  "
                   f"elapsed {format_duration(elapsed)}  ETA {format_duration(eta)}  "
                   f"return {last_return:7.1f}  epsilon {epsilon:.3f}  sparsity {sparsity:.3f}  memory {rb.size}  "
                   f"resets {memory_resets}", flush=True)

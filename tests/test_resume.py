@@ -147,3 +147,45 @@ def test_resume_refuses_a_changed_flag_and_a_run_without_checkpoint(tmp_path, st
     out = subprocess.run([sys.executable, "plad_sac_jax.py", *FLAGS, "--runs-dir", str(straight.parent), "--run-name",
                           "straight"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode != 0 and "--run-name" in out.stderr and "--resume" in out.stderr
+
+
+DQN_FLAGS = ["--env-id", "BreakoutNoFrameskip-v4", "--prune-method", "plad", "--total-timesteps", "400",
+             "--learning-starts", "100", "--buffer-size", "1000", "--batch-size", "8", "--prune-start", "100",
+             "--prune-end", "350", "--prune-freq", "50", "--memory-reset-interval", "300", "--collection-after-reset", "50",
+             "--target-network-frequency", "100", "--track-wsr-freq", "100", "--probe-batch-size", "8",
+             "--log-freq", "50", "--progress-freq", "50", "--checkpoint-freq", "200"]
+
+
+def dqn_final(run_dir):
+    with open(os.path.join(run_dir, "checkpoints", "step_00000400.msgpack"), "rb") as f:
+        return serialization.msgpack_restore(f.read())
+
+
+@pytest.mark.slow
+def test_dqn_sigkill_after_a_checkpoint_then_resume_is_bit_exact(tmp_path):
+    """DQN: the frame memory, ALE's state and RNG, the wrappers' frame stack and lives, Python's
+    epsilon-greedy RNG, the probe batch and the WSR reference all come back."""
+    def start_dqn(name):
+        return subprocess.Popen([sys.executable, "plad_dqn_jax.py", *DQN_FLAGS, "--runs-dir", str(tmp_path), "--run-name", name],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    straight = start_dqn("straight")
+    _, err = straight.communicate(timeout=600)
+    assert straight.returncode == 0, err[-2000:]
+    killed = start_dqn("killed")
+    wait_for(tmp_path / "killed" / "checkpoints" / "step_00000200.msgpack", killed)
+    time.sleep(0.5)
+    killed.send_signal(signal.SIGKILL)
+    killed.wait()
+    out = subprocess.run([sys.executable, "plad_dqn_jax.py", "--resume", str(tmp_path / "killed")], cwd=ROOT,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "at step 200" in out.stdout
+    a, b = dqn_final(tmp_path / "straight"), dqn_final(tmp_path / "killed")
+    for part in ("state", "masks", "acting_params"):
+        for x, y in zip(jax_leaves(a[part]), jax_leaves(b[part])):
+            np.testing.assert_array_equal(x, y)
+    assert a["counters"] == b["counters"] and a["counters"]["memory_resets"] == 1
+    la, lb = logged(tmp_path / "straight"), logged(tmp_path / "killed")
+    assert la.keys() == lb.keys() and "plasticity/overlap" in la
+    for tag in la:
+        assert la[tag] == lb[tag], tag
