@@ -403,7 +403,7 @@ class DQNState(NamedTuple):
     opt_state: optax.OptState
 
 
-def used_network_params(raw: dict, masks: dict, args: Args) -> dict:
+def used_weights(raw: dict, masks: dict, args: Args) -> dict:
     """The weights the Q-network computes with (masks, and DWR with --dwr; the head only masked by default).
     The raw weights are 0 where the masks are (re-masked after every step and prune; the target is
     a copy), so the masking itself is not repeated here."""
@@ -563,27 +563,6 @@ def resume_args(given: Args, stored: dict) -> Args:
     return Args(**merged)
 
 
-def format_duration(seconds: float) -> str:
-    """'1h02m03s' (or '2m03s') for the progress line."""
-    m, s = divmod(int(seconds), 60)
-    h, m = divmod(m, 60)
-    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
-
-
-def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> float:
-    return max(end_e, start_e + (end_e - start_e) * t / duration)
-
-
-def save_atomic(path: str, data: bytes):
-    """Write to a temporary file in the same folder, then rename: never a half-written file."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def make_run_dir(args: Args, sparse: bool) -> str:
     """--run-name exactly (refused if it exists), or {env}__{exp}__{method}{sparsity}__{seed}__{time}
     with -2, -3, ... appended while that exists (mkdir is atomic: parallel launches never clash)."""
@@ -642,7 +621,7 @@ def train(args: Args, stop: StopRequest) -> str:
     state = DQNState(q_params, q_params, tx.init(q_params))
     masks = cp.init_masks(q_params) if sparse or args.dwr else jax.tree_util.tree_map(lambda _: None, q_params)
     target_density = cp.SPARSITY_DISTRIBUTIONS[args.sparsity_distribution](q_params, args.target_sparsity)
-    network_params = functools.partial(used_network_params, args=args)
+    used = functools.partial(used_weights, args=args)
 
     def td_loss(used: dict, target_used: dict, batch: Batch):
         next_q = q_network.apply(target_used, batch.next_obs).max(-1)
@@ -652,22 +631,22 @@ def train(args: Args, stop: StopRequest) -> str:
 
     @jax.jit
     def update(state: DQNState, masks: dict, batch: Batch):
-        target_used = network_params(state.target_params, masks)
+        target_used = used(state.target_params, masks)
         (loss, q_mean), grads = jax.value_and_grad(
-            lambda raw: td_loss(network_params(raw, masks), target_used, batch), has_aux=True)(state.q_params)
+            lambda raw: td_loss(used(raw, masks), target_used, batch), has_aux=True)(state.q_params)
         updates, opt_state = tx.update(grads, state.opt_state)
         q_params = cp.apply_masks(optax.apply_updates(state.q_params, updates), masks)  # pruned stay exactly 0
-        return state._replace(q_params=q_params, opt_state=opt_state), network_params(q_params, masks), loss, q_mean
+        return state._replace(q_params=q_params, opt_state=opt_state), used(q_params, masks), loss, q_mean
 
     @jax.jit
     def probe_gradient(state: DQNState, masks: dict, batch: Batch):
         """The TD-loss gradient on the fixed probe batch, w.r.t. the weights as the network uses them."""
-        used, target_used = network_params(state.q_params, masks), network_params(state.target_params, masks)
-        return jax.grad(lambda p: td_loss(p, target_used, batch)[0])(used)
+        online_used, target_used = used(state.q_params, masks), used(state.target_params, masks)
+        return jax.grad(lambda p: td_loss(p, target_used, batch)[0])(online_used)
 
     @jax.jit
-    def greedy(acting_params, obs):
-        return jnp.argmax(q_network.apply(acting_params, obs), axis=-1)
+    def greedy(acting_weights, obs):
+        return jnp.argmax(q_network.apply(acting_weights, obs), axis=-1)
 
     @jax.jit
     def prune(state: DQNState, masks: dict, counts: dict, key: jax.Array):
@@ -687,7 +666,7 @@ def train(args: Args, stop: StopRequest) -> str:
         writer.add_scalar("charts/replay_bytes_per_transition", rb.nbytes / args.buffer_size, 0)
     ckpt_dir = os.path.join(run_dir, "checkpoints")
 
-    acting_params = network_params(state.q_params, masks)
+    acting_weights = used(state.q_params, masks)
     probe_batch, wsr_reference = None, None  # fixed probe batch; (weights, gradient, shrinking set) of the last measurement
     memory_resets, grad_steps, mask_updates, prune_due = 0, 0, 0, False
     last_return, loss, q_mean = float("nan"), None, None
@@ -709,7 +688,7 @@ def train(args: Args, stop: StopRequest) -> str:
         payload = {
             "format_version": CHECKPOINT_FORMAT, "algorithm": "dqn", "step": global_step, "args": json.dumps(asdict(args)),
             "state": serialization.to_state_dict(state._asdict()), "masks": {"q_network": serialization.to_state_dict(masks)},
-            "acting_params": serialization.to_state_dict(acting_params),
+            "acting_weights": serialization.to_state_dict(acting_weights),
             "counters": {"global_step": global_step, "grad_steps": grad_steps, "memory_resets": memory_resets,
                          "mask_updates": mask_updates},
             "loop": {"prune_due": prune_due, "last_return": last_return, "obs": np.asarray(obs),
@@ -740,7 +719,7 @@ def train(args: Args, stop: StopRequest) -> str:
     if resumed is not None:  # put everything back as it was after step N
         state = DQNState(**serialization.from_state_dict(state._asdict(), resumed["state"]))
         masks = serialization.from_state_dict(masks, resumed["masks"]["q_network"])
-        acting_params = serialization.from_state_dict(acting_params, resumed["acting_params"])
+        acting_weights = serialization.from_state_dict(acting_weights, resumed["acting_weights"])
         c, lp = resumed["counters"], resumed["loop"]
         start_step, grad_steps, memory_resets, mask_updates = c["global_step"], c["grad_steps"], c["memory_resets"], c["mask_updates"]
         prune_due, last_return, obs = lp["prune_due"], lp["last_return"], np.asarray(lp["obs"])
@@ -750,7 +729,7 @@ def train(args: Args, stop: StopRequest) -> str:
             probe_batch = Batch(**{k: np.asarray(v) for k, v in lp["probe_batch"].items()})
         if lp["wsr_reference"] is not None:
             ref = lp["wsr_reference"]
-            like = jax.device_get(acting_params)
+            like = jax.device_get(acting_weights)
             wsr_reference = (serialization.from_state_dict(like, ref["weights"]), serialization.from_state_dict(like, ref["grads"]),
                              None if ref["shrinking"] is None else np.asarray(ref["shrinking"]))
         rb.rng.bit_generator.state = json.loads(resumed["numpy_rng"])
@@ -769,7 +748,7 @@ def train(args: Args, stop: StopRequest) -> str:
         if random.random() < epsilon:
             action = env.action_space.sample()
         else:
-            action = int(greedy(acting_params, obs[None])[0])
+            action = int(greedy(acting_weights, obs[None])[0])
         next_obs, reward, terminated, truncated, info = env.step(action)
         rb.add(action, reward, next_obs, terminated)
         obs = next_obs
@@ -792,7 +771,7 @@ def train(args: Args, stop: StopRequest) -> str:
         trained = global_step > args.learning_starts and rb.size >= max(min_memory, args.batch_size) and \
             global_step % args.train_frequency == 0
         if trained:
-            state, acting_params, loss, q_mean = update(state, masks, rb.sample(args.batch_size))
+            state, acting_weights, loss, q_mean = update(state, masks, rb.sample(args.batch_size))
             grad_steps += 1
         if global_step > args.learning_starts and global_step % args.target_network_frequency == 0:
             state = state._replace(target_params=state.q_params)
@@ -804,7 +783,7 @@ def train(args: Args, stop: StopRequest) -> str:
         if prune_due and trained:
             counts = cp.target_counts(target_density, masks, global_step, args.prune_start, args.prune_end)
             state, masks = prune(state, masks, counts, jax.random.fold_in(prune_key, global_step))
-            acting_params = network_params(state.q_params, masks)
+            acting_weights = used(state.q_params, masks)
             mask_updates += 1
             prune_due = False
 
@@ -812,7 +791,7 @@ def train(args: Args, stop: StopRequest) -> str:
         if args.track_wsr_freq and global_step % args.track_wsr_freq == 0 and rb.can_sample(args.probe_batch_size):
             if probe_batch is None:
                 probe_batch = rb.sample(args.probe_batch_size)
-            weights = jax.device_get(network_params(state.q_params, masks))
+            weights = jax.device_get(used(state.q_params, masks))
             grads = jax.device_get(probe_gradient(state, masks, probe_batch))
             if wsr_reference is not None:
                 old_weights, old_grads, old_shrinking = wsr_reference
@@ -868,7 +847,7 @@ def train(args: Args, stop: StopRequest) -> str:
 
     if args.save_model:
         model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
-        save_atomic(model_path, serialization.to_bytes(network_params(state.q_params, masks)))
+        save_atomic(model_path, serialization.to_bytes(used(state.q_params, masks)))
         print(f"model saved to {model_path}")
     env.close()
     writer.close()

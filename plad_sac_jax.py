@@ -497,7 +497,10 @@ def adjust_dynamic_buffer(rb: ReplayBuffer, policy_mean_action, action_scale: np
     return distance
 
 
-def used_network_params(raw: dict, net_masks: dict, heads: tuple, args: Args) -> dict:
+# --- PlaD, part 3: dynamic weight rescaling (DWR). Eq. 4 on the weights here (and in
+# common_prune.dwr); --dwr-form layernorm is the LayerNorm inside the networks (hidden_layer).
+# Parts 1 (memory reset) and 2 (iterative magnitude pruning) are steps of the training loop.
+def used_weights(raw: dict, net_masks: dict, heads: tuple, args: Args) -> dict:
     """The weights a network computes with (masks, and Eq. 4's DWR with --dwr --dwr-form weights;
     heads only masked by default; --dwr-form layernorm acts inside the network, not on the weights).
     Every raw tree this script holds is 0 where its mask is (re-masked after every optimizer step,
@@ -518,9 +521,11 @@ class SACState(NamedTuple):
     key: jax.Array
 
 
-class Masks(NamedTuple):
+class PerNetwork(NamedTuple):
+    """One tree per network, shaped like its parameters: the masks (Eq. 3), each kernel's
+    target density, or each kernel's count of kept weights."""
     actor: dict
-    critic: dict  # one mask tree for {"qf1", "qf2"}; the target critics share it
+    critic: dict  # one tree for {"qf1", "qf2"}; the target critics share the critics' masks
 
 
 def save_atomic(path: str, data: bytes):
@@ -543,14 +548,14 @@ def save_atomic(path: str, data: bytes):
 class SAC(NamedTuple):
     """The initial state and masks, and the jitted functions of one configured SAC agent."""
     state: SACState
-    masks: Masks
-    target_density: Masks  # each network's per-kernel density at the target sparsity
+    masks: PerNetwork
+    target_density: PerNetwork  # each network's per-kernel density at the target sparsity
     act: callable
     act_deterministic: callable
     update: callable
     prune: callable
     topology_update: callable
-    used_params: callable
+    used_weights_of: callable
     diagnostics: callable
     target_entropy: float  # of the autotuned temperature
 
@@ -577,24 +582,24 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
     # Masks (Eq. 3). Each network's ERK is solved on its own tree; on the twin-critic tree it
     # equals the per-critic solve (duplicating every layer leaves the ERK epsilon unchanged).
     distribution = cp.SPARSITY_DISTRIBUTIONS[args.sparsity_distribution]
-    target_density = Masks(distribution(actor_params, args.target_sparsity), distribution(critic_params, args.target_sparsity))
+    target_density = PerNetwork(distribution(actor_params, args.target_sparsity), distribution(critic_params, args.target_sparsity))
     if args.prune_method in SPARSE_TO_SPARSE:  # sparse at the target from the start
         counts = [cp.target_counts(d, cp.init_masks(p), 1, 0, 1) for d, p in zip(target_density, (actor_params, critic_params))]
         if args.prune_method == "rlx2":  # RLx2 keeps the largest initial weights
-            masks = Masks(*(cp.magnitude_prune(p, cp.init_masks(p), c) for p, c in zip((actor_params, critic_params), counts)))
+            masks = PerNetwork(*(cp.magnitude_prune(p, cp.init_masks(p), c) for p, c in zip((actor_params, critic_params), counts)))
         else:  # static sparse (Lee et al. 2019, as the paper uses it), SET, RigL: a random mask
             mask_key_a, mask_key_c = jax.random.split(jax.random.fold_in(key, 3))
-            masks = Masks(cp.random_masks(mask_key_a, actor_params, counts[0]), cp.random_masks(mask_key_c, critic_params, counts[1]))
+            masks = PerNetwork(cp.random_masks(mask_key_a, actor_params, counts[0]), cp.random_masks(mask_key_c, critic_params, counts[1]))
         actor_params, critic_params = cp.apply_masks(actor_params, masks.actor), cp.apply_masks(critic_params, masks.critic)
     elif sparse or (args.dwr and args.dwr_form == "weights"):  # dense-to-sparse: all ones at the start
-        masks = Masks(cp.init_masks(actor_params), cp.init_masks(critic_params))
+        masks = PerNetwork(cp.init_masks(actor_params), cp.init_masks(critic_params))
     else:  # plain dense SAC: no masks at all
-        masks = Masks(*(jax.tree_util.tree_map(lambda _: None, p) for p in (actor_params, critic_params)))
+        masks = PerNetwork(*(jax.tree_util.tree_map(lambda _: None, p) for p in (actor_params, critic_params)))
 
     state = SACState(actor_params, critic_params, critic_params, actor_tx.init(actor_params),
                      critic_tx.init(critic_params), log_alpha, alpha_tx.init(log_alpha), key)
 
-    network_params = functools.partial(used_network_params, args=args)
+    used = functools.partial(used_weights, args=args)
 
     def sample_action(mean, log_std, key):
         """Tanh-squashed Gaussian action and its log-probability."""
@@ -606,25 +611,25 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
         return y * action_scale + action_bias, log_prob.sum(-1)
 
     @jax.jit
-    def act(acting_params, obs, key, step):
+    def act(acting_weights, obs, key, step):
         """A sampled action, and the policy's mean action (stored for RLx2's buffer distance)."""
-        mean, log_std = actor.apply(acting_params, obs)
+        mean, log_std = actor.apply(acting_weights, obs)
         action = sample_action(mean, log_std, jax.random.fold_in(key, step))[0]
         return action, jnp.tanh(mean) * action_scale + action_bias
 
     @jax.jit
-    def act_deterministic(acting_params, obs):
-        mean, _ = actor.apply(acting_params, obs)
+    def act_deterministic(acting_weights, obs):
+        mean, _ = actor.apply(acting_weights, obs)
         return jnp.tanh(mean) * action_scale + action_bias
 
-    def soft_td_target(state: SACState, masks: Masks, batch: Batch, key: jax.Array):
+    def soft_td_target(state: SACState, masks: PerNetwork, batch: Batch, key: jax.Array):
         """Eq. 1 with SAC's entropy term, from the target critics. For an n-step batch (RLx2):
         the soft n-step return, i.e. the next n rewards and entropy bonuses, cut at a termination
         or an episode's end, then the bootstrap from the last state reached."""
         alpha = jnp.exp(state.log_alpha)
-        next_mean, next_log_std = actor.apply(network_params(state.actor_params, masks.actor, ACTOR_HEADS), batch.next_obs)
+        next_mean, next_log_std = actor.apply(used(state.actor_params, masks.actor, ACTOR_HEADS), batch.next_obs)
         next_actions, next_log_prob = sample_action(next_mean, next_log_std, key)
-        target_p = network_params(state.target_params, masks.critic, CRITIC_HEADS)
+        target_p = used(state.target_params, masks.critic, CRITIC_HEADS)
         min_q = lambda o, a: jnp.minimum(qf.apply(target_p["qf1"], o, a), qf.apply(target_p["qf2"], o, a))  # noqa: E731
         if batch.rewards.ndim == 1:
             next_q = min_q(batch.next_obs, next_actions)
@@ -650,7 +655,7 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
         return jnp.mean(alpha * log_prob - q), log_prob
 
     @jax.jit
-    def update(state: SACState, masks: Masks, batch: Batch):
+    def update(state: SACState, masks: PerNetwork, batch: Batch):
         """One SAC gradient step: both critics, actor, temperature, Polyak target, masking."""
         key, next_key, pi_key = jax.random.split(state.key, 3)
         alpha = jnp.exp(state.log_alpha)
@@ -658,16 +663,16 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
         # Critics: regress both on the soft Bellman target
         td_target = soft_td_target(state, masks, batch, next_key)
         (_, (qf1_loss, qf2_loss, q1_mean, q2_mean)), grads = jax.value_and_grad(
-            lambda raw: critic_loss(network_params(raw, masks.critic, CRITIC_HEADS), batch, td_target), has_aux=True
+            lambda raw: critic_loss(used(raw, masks.critic, CRITIC_HEADS), batch, td_target), has_aux=True
         )(state.critic_params)
         updates, critic_opt_state = critic_tx.update(grads, state.critic_opt_state)
         # Pruned weights stay exactly 0 after every optimizer step (Adam moments may not be 0)
         critic_params = cp.apply_masks(optax.apply_updates(state.critic_params, updates), masks.critic)
 
         # Actor, under the updated critics
-        critic_used = network_params(critic_params, masks.critic, CRITIC_HEADS)
+        critic_used = used(critic_params, masks.critic, CRITIC_HEADS)
         (actor_loss_value, log_prob), grads = jax.value_and_grad(
-            lambda raw: actor_loss(network_params(raw, masks.actor, ACTOR_HEADS), critic_used, batch, alpha, pi_key),
+            lambda raw: actor_loss(used(raw, masks.actor, ACTOR_HEADS), critic_used, batch, alpha, pi_key),
             has_aux=True,
         )(state.actor_params)
         updates, actor_opt_state = actor_tx.update(grads, state.actor_opt_state)
@@ -690,11 +695,12 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
                 "losses/qf2_values": q2_mean, "losses/actor_loss": actor_loss_value, "losses/alpha": jnp.exp(log_alpha),
                 "losses/alpha_loss": alpha_loss}
         # Acting uses these, computed once per update (masking in the batch-1 forward is slow)
-        return new_state, network_params(actor_params, masks.actor, ACTOR_HEADS), info
+        return new_state, used(actor_params, masks.actor, ACTOR_HEADS), info
 
     @jax.jit
-    def topology_update(state: SACState, masks: Masks, batch: Batch, drop_fraction: jax.Array, key: jax.Array):
-        """SET / RigL: drop and grow in every kernel; replaces the gradient step of its env step.
+    def topology_update(state: SACState, masks: PerNetwork, batch: Batch, drop_fraction: jax.Array, key: jax.Array):
+        """Baselines SET / RigL / RLx2 (RLx2 grows as RigL): drop and grow in every kernel; replaces
+        the gradient step of its env step.
         Grown weights start at 0 with zeroed Adam moments, in the target critics too."""
         if args.prune_method == "set":
             ka, kc = jax.random.split(key)
@@ -703,8 +709,8 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
                 cp.set_update(kc, state.critic_params, masks.critic, drop_fraction))
         else:  # rigl: the gradient of this batch's losses w.r.t. the dense weights as the networks use them
             key, next_key, pi_key = jax.random.split(key, 3)
-            actor_used = network_params(state.actor_params, masks.actor, ACTOR_HEADS)
-            critic_used = network_params(state.critic_params, masks.critic, CRITIC_HEADS)
+            actor_used = used(state.actor_params, masks.actor, ACTOR_HEADS)
+            critic_used = used(state.critic_params, masks.critic, CRITIC_HEADS)
             td_target = soft_td_target(state, masks, batch, next_key)
             critic_grads = jax.grad(lambda p: critic_loss(p, batch, td_target)[0])(critic_used)
             actor_grads = jax.grad(lambda p: actor_loss(p, critic_used, batch, jnp.exp(state.log_alpha), pi_key)[0])(actor_used)
@@ -719,17 +725,17 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
             target_params=mul(state.target_params, critic_keep),
             actor_opt_state=cp.restart_moments(actor_tx, state.actor_opt_state, actor_keep),
             critic_opt_state=cp.restart_moments(critic_tx, state.critic_opt_state, critic_keep))
-        new_masks = Masks(actor_masks, critic_masks)
-        return state, new_masks, network_params(state.actor_params, new_masks.actor, ACTOR_HEADS)
+        new_masks = PerNetwork(actor_masks, critic_masks)
+        return state, new_masks, used(state.actor_params, new_masks.actor, ACTOR_HEADS)
 
     @jax.jit
-    def prune(state: SACState, masks: Masks, counts: Masks, key: jax.Array):
+    def prune(state: SACState, masks: PerNetwork, counts: PerNetwork, key: jax.Array):
         """One mask update of the schedule; the pruned weights (also of the target) are zeroed."""
         if args.prune_method == "random":
             ka, kc = jax.random.split(key)
-            new_masks = Masks(cp.random_prune(ka, masks.actor, counts.actor), cp.random_prune(kc, masks.critic, counts.critic))
+            new_masks = PerNetwork(cp.random_prune(ka, masks.actor, counts.actor), cp.random_prune(kc, masks.critic, counts.critic))
         else:  # plad, magnitude: score the raw weights' magnitudes
-            new_masks = Masks(cp.magnitude_prune(state.actor_params, masks.actor, counts.actor),
+            new_masks = PerNetwork(cp.magnitude_prune(state.actor_params, masks.actor, counts.actor),
                               cp.magnitude_prune(state.critic_params, masks.critic, counts.critic))
         state = state._replace(actor_params=cp.apply_masks(state.actor_params, new_masks.actor),
                                critic_params=cp.apply_masks(state.critic_params, new_masks.critic),
@@ -737,9 +743,9 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
         return state, new_masks
 
     @jax.jit
-    def used_params(state: SACState, masks: Masks):
-        return (network_params(state.actor_params, masks.actor, ACTOR_HEADS),
-                network_params(state.critic_params, masks.critic, CRITIC_HEADS))
+    def used_weights_of(state: SACState, masks: PerNetwork):
+        return (used(state.actor_params, masks.actor, ACTOR_HEADS),
+                used(state.critic_params, masks.critic, CRITIC_HEADS))
 
     def preactivations(module, params, *inputs) -> dict:
         """Each hidden layer's input to its activation (after the LayerNorm, if any), by layer."""
@@ -748,11 +754,11 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
         return {f"fc{i}": inter[f"ln{i}" if layer_norm else f"fc{i}"]["__call__"][0] for i in (1, 2)}
 
     @jax.jit
-    def diagnostics(state: SACState, masks: Masks, batch: Batch) -> dict:
+    def diagnostics(state: SACState, masks: PerNetwork, batch: Batch) -> dict:
         """What the networks compute on a batch (logged every --log-freq steps): each hidden layer's
         pre-activation RMS and its fraction of dead units (ReLU: no positive pre-activation on the
         whole batch), and the policy's entropy estimate -mean log pi."""
-        actor_used, critic_used = used_params(state, masks)
+        actor_used, critic_used = used_weights_of(state, masks)
         out = {}
         nets = {"actor": preactivations(actor, actor_used, batch.obs),
                 "critic": preactivations(qf, critic_used["qf1"], batch.obs, batch.actions)}  # qf1 stands for both
@@ -764,7 +770,7 @@ def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray
         out["diagnostics/entropy"] = -jnp.mean(sample_action(mean, log_std, state.key)[1])
         return out
 
-    return SAC(state, masks, target_density, act, act_deterministic, update, prune, topology_update, used_params,
+    return SAC(state, masks, target_density, act, act_deterministic, update, prune, topology_update, used_weights_of,
                diagnostics, target_entropy)
 
 
@@ -982,21 +988,21 @@ def train(args: Args, stop: StopRequest) -> str:
     save_atomic(os.path.join(run_dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
     action_scale = (env.action_space.high - env.action_space.low) / 2.0
     action_bias = (env.action_space.high + env.action_space.low) / 2.0
-    sac = make_sac(args, obs_dim, action_dim, action_scale, action_bias)
-    state, masks, update, prune, used_params = sac.state, sac.masks, sac.update, sac.prune, sac.used_params
-    topology_update, dynamic = sac.topology_update, args.prune_method in DYNAMIC_TOPOLOGY
+    agent = make_sac(args, obs_dim, action_dim, action_scale, action_bias)
+    state, masks, update, prune, used_weights_of = agent.state, agent.masks, agent.update, agent.prune, agent.used_weights_of
+    topology_update, dynamic = agent.topology_update, args.prune_method in DYNAMIC_TOPOLOGY
     use_masks = bool(cp.named_kernels(masks.actor))
     print(f"run: {run_dir}  method={args.prune_method} target_sparsity={args.target_sparsity} "
           f"memory_reset={args.memory_reset} dwr={args.dwr} ({args.dwr_form}{', ' + args.dwr_gain if args.dwr_form == 'weights' else ''})  "
           f"devices={jax.devices()}")
 
-    def evaluate(acting_params) -> float:
+    def evaluate(acting_weights) -> float:
         """Mean return of the deterministic policy over --eval-episodes parallel episodes."""
         obs, _ = eval_envs.reset()
         returns = np.zeros(args.eval_episodes)
         running = np.ones(args.eval_episodes, bool)
         while running.any():
-            actions = np.asarray(sac.act_deterministic(acting_params, obs))
+            actions = np.asarray(agent.act_deterministic(acting_weights, obs))
             obs, rewards, terminations, truncations, _ = eval_envs.step(actions)
             returns += rewards * running
             running &= ~(terminations | truncations)
@@ -1004,8 +1010,8 @@ def train(args: Args, stop: StopRequest) -> str:
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, args.seed)
     ckpt_dir = os.path.join(run_dir, "checkpoints")
-    acting_params = used_params(state, masks)[0]
-    wsr_reference = used_params(state, masks) if args.track_wsr_freq else None
+    acting_weights = used_weights_of(state, masks)[0]
+    wsr_reference = used_weights_of(state, masks) if args.track_wsr_freq else None
     act_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 1)
     prune_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 2)
     collect_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 4)
@@ -1023,7 +1029,7 @@ def train(args: Args, stop: StopRequest) -> str:
             "format_version": CHECKPOINT_FORMAT, "algorithm": "sac", "step": loop["global_step"],
             "args": json.dumps(asdict(args)),
             "state": serialization.to_state_dict(state._asdict()), "masks": serialization.to_state_dict(masks._asdict()),
-            "acting_params": serialization.to_state_dict(acting_params),
+            "acting_weights": serialization.to_state_dict(acting_weights),
             "wsr_reference": None if wsr_reference is None else serialization.to_state_dict(wsr_reference),
             "counters": {k: loop[k] for k in ("global_step", "grad_steps", "memory_resets", "mask_updates", "extra_env_steps")},
             "loop": {"prune_due": loop["prune_due"], "last_return": loop["last_return"], "last_eval": loop["last_eval"],
@@ -1039,7 +1045,7 @@ def train(args: Args, stop: StopRequest) -> str:
         """Write checkpoint step_{N}: the buffer rows added since the last one, then the rest
         (atomically, last). Row files no checkpoint of the last two needs are deleted."""
         nonlocal saved_rows, previous_files
-        for tree in (state, acting_params):
+        for tree in (state, acting_weights):
             if not all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(tree)):
                 stop_nonfinite("a parameter")
         step = loop["global_step"]
@@ -1071,8 +1077,8 @@ def train(args: Args, stop: StopRequest) -> str:
     if resumed is not None:  # put everything back as it was after step N
         template = make_sac(args, obs_dim, action_dim, action_scale, action_bias)
         state = SACState(**serialization.from_state_dict(template.state._asdict(), resumed["state"]))
-        masks = Masks(**serialization.from_state_dict(template.masks._asdict(), resumed["masks"]))
-        acting_params = serialization.from_state_dict(acting_params, resumed["acting_params"])
+        masks = PerNetwork(**serialization.from_state_dict(template.masks._asdict(), resumed["masks"]))
+        acting_weights = serialization.from_state_dict(acting_weights, resumed["acting_weights"])
         if wsr_reference is not None and resumed["wsr_reference"] is not None:
             wsr_reference = serialization.from_state_dict(wsr_reference, resumed["wsr_reference"])
         loop.update(resumed["counters"])
@@ -1111,7 +1117,7 @@ def train(args: Args, stop: StopRequest) -> str:
 
     def policy_step(key, i: int):
         """The stochastic policy's action (and its mean action) at the current observation."""
-        return (x[0] for x in jax.device_get(sac.act(acting_params, obs[None], key, i)))
+        return (x[0] for x in jax.device_get(agent.act(acting_weights, obs[None], key, i)))
     for global_step in range(start_step + 1, args.total_timesteps + 1):
         # Act: uniform random actions before learning starts, the stochastic policy after
         if global_step <= args.learning_starts:
@@ -1137,19 +1143,19 @@ def train(args: Args, stop: StopRequest) -> str:
         min_buffer = args.collection_after_reset if memory_resets else args.learning_starts
         learning = global_step > args.learning_starts and rb.size >= max(min_buffer, 1)
         if learning and dynamic and global_step % args.mask_update_freq == 0 and global_step <= args.mask_update_end:
-            # SET / RigL: a topology update takes the place of this step's gradient step
+            # Baselines SET / RigL / RLx2: a topology update takes the place of this step's gradient step
             drop_fraction = cp.cosine_drop_fraction(global_step, args.drop_fraction, args.mask_update_end)
-            state, masks, acting_params = topology_update(state, masks, rb.sample(args.batch_size), jnp.float32(drop_fraction),
+            state, masks, acting_weights = topology_update(state, masks, rb.sample(args.batch_size), jnp.float32(drop_fraction),
                                                           jax.random.fold_in(prune_key, global_step))
             mask_updates += 1
         elif learning:
             nstep = args.nstep if grad_steps >= args.nstep_delay else 1  # RLx2's delayed multi-step target
-            state, acting_params, info = update(state, masks, rb.sample(args.batch_size, nstep))
+            state, acting_weights, info = update(state, masks, rb.sample(args.batch_size, nstep))
             grad_steps += 1
 
-        # RLx2's dynamic buffer: forget the oldest data while it is far from the current policy
+        # Baseline RLx2's dynamic buffer: forget the oldest data while it is far from the current policy
         if args.dynamic_buffer and global_step % args.buffer_adjust_interval == 0 and rb.size:
-            distance = adjust_dynamic_buffer(rb, lambda o: np.asarray(sac.act_deterministic(acting_params, o)),
+            distance = adjust_dynamic_buffer(rb, lambda o: np.asarray(agent.act_deterministic(acting_weights, o)),
                                              action_scale, args)
             writer.add_scalar("charts/rlx2_buffer_distance", distance, global_step)
 
@@ -1163,10 +1169,10 @@ def train(args: Args, stop: StopRequest) -> str:
         if args.prune_method in DENSE_TO_SPARSE and (args.schedule_clock == "env" or learning):
             prune_due |= cp.is_prune_step(schedule_step, args.prune_start, args.prune_end, args.prune_freq)
         if prune_due and learning:
-            counts = Masks(*(cp.target_counts(d, m, schedule_step, args.prune_start, args.prune_end)
-                             for d, m in zip(sac.target_density, masks)))
+            counts = PerNetwork(*(cp.target_counts(d, m, schedule_step, args.prune_start, args.prune_end)
+                             for d, m in zip(agent.target_density, masks)))
             state, masks = prune(state, masks, counts, jax.random.fold_in(prune_key, global_step))
-            acting_params = used_params(state, masks)[0]
+            acting_weights = used_weights_of(state, masks)[0]
             mask_updates += 1
             prune_due = False
 
@@ -1180,7 +1186,7 @@ def train(args: Args, stop: StopRequest) -> str:
             writer.add_scalar("charts/mask_updates", mask_updates, global_step)
             if info is not None:  # losses of the last update, if one happened since the last log
                 if rb.size:  # (not right after a memory reset)
-                    info.update(sac.diagnostics(state, masks, rb.sample(args.batch_size, rng=diagnostics_rng)))
+                    info.update(agent.diagnostics(state, masks, rb.sample(args.batch_size, rng=diagnostics_rng)))
                 for tag, value in jax.device_get(info).items():
                     if not np.isfinite(value):
                         stop_nonfinite(tag)
@@ -1190,7 +1196,7 @@ def train(args: Args, stop: StopRequest) -> str:
                 writer.add_scalar("sparsity/actor", cp.sparsity_report(masks.actor)["total"], global_step)
                 writer.add_scalar("sparsity/critic", cp.sparsity_report(masks.critic)["total"], global_step)
         if args.track_wsr_freq and global_step % args.track_wsr_freq == 0:
-            current = used_params(state, masks)
+            current = used_weights_of(state, masks)
             for net, new, old in zip(("actor", "critic"), current, wsr_reference):
                 layers = cp.layer_wsr(new, old)
                 wsr = cp.model_wsr(layers, members=WSR_MEMBERS[net])
@@ -1200,11 +1206,11 @@ def train(args: Args, stop: StopRequest) -> str:
             wsr_reference = current
             if rb.size:  # App. B.2: how far the oldest data in the buffer is from the current policy
                 oldest_obs, oldest_actions, _ = rb.oldest(POLICY_DISTANCE_K)
-                distance = policy_distance(np.asarray(sac.act_deterministic(acting_params, oldest_obs)), oldest_actions)
+                distance = policy_distance(np.asarray(agent.act_deterministic(acting_weights, oldest_obs)), oldest_actions)
                 writer.add_scalar("plasticity/policy_distance", distance, global_step)
         if args.eval_freq and global_step % args.eval_freq == 0:
             t0 = time.time()
-            last_eval = evaluate(acting_params)
+            last_eval = evaluate(acting_weights)
             writer.add_scalar("eval/episodic_return", last_eval, global_step)
             window_time += time.time() - t0  # keep evaluation out of the training SPS
         loop.update(global_step=global_step, grad_steps=grad_steps, memory_resets=memory_resets,
@@ -1233,7 +1239,7 @@ def train(args: Args, stop: StopRequest) -> str:
     if args.save_model:
         # The networks as they compute: masked weights exactly 0, DWR applied; load with
         # flax.serialization.from_bytes and run with a plain Actor(...).apply.
-        actor_used, critic_used = used_params(state, masks)
+        actor_used, critic_used = used_weights_of(state, masks)
         model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
         save_atomic(model_path, serialization.to_bytes({"actor": actor_used, "critic": critic_used}))
         print(f"model saved to {model_path}")

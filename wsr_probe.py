@@ -83,11 +83,11 @@ def load_checkpoint(path: str) -> Checkpoint:
     state, masks = raw["state"], raw["masks"]
     if algorithm == "sac":
         networks = {
-            "actor": sac.used_network_params(state["actor_params"], masks["actor"], sac.ACTOR_HEADS, args),
-            "critic": sac.used_network_params(state["critic_params"], masks["critic"], sac.CRITIC_HEADS, args),
+            "actor": sac.used_weights(state["actor_params"], masks["actor"], sac.ACTOR_HEADS, args),
+            "critic": sac.used_weights(state["critic_params"], masks["critic"], sac.CRITIC_HEADS, args),
         }
     else:
-        networks = {"q_network": dqn.used_network_params(state["q_params"], masks["q_network"], args)}
+        networks = {"q_network": dqn.used_weights(state["q_params"], masks["q_network"], args)}
     return Checkpoint(int(raw["step"]), algorithm, args, jax.tree_util.tree_map(np.asarray, networks),
                       raw.get("probe_gradients"))
 

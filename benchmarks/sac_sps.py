@@ -67,7 +67,7 @@ def update_timer(args: sac.Args):
     agent = sac.make_sac(args, obs_dim, act_dim, np.ones(act_dim), np.zeros(act_dim))
     state, masks = agent.state, agent.masks
     if args.prune_method in sac.DENSE_TO_SPARSE:
-        counts = sac.Masks(*(cp.target_counts(d, m, args.prune_end, args.prune_start, args.prune_end)
+        counts = sac.PerNetwork(*(cp.target_counts(d, m, args.prune_end, args.prune_start, args.prune_end)
                              for d, m in zip(agent.target_density, masks)))
         state, masks = agent.prune(state, masks, counts, jax.random.PRNGKey(0))
     rb = sac.ReplayBuffer(10_000, obs_dim, act_dim, seed=0)

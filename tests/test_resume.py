@@ -5,7 +5,6 @@ counter, eval env seeds, JAX keys, the pending losses, the pruning schedule's du
 of the checkpoint or put back wrong; TensorBoard points duplicated after a resume."""
 
 import glob
-import json
 import os
 import signal
 import subprocess
@@ -58,7 +57,7 @@ def logged(run_dir) -> dict:
 
 def assert_same_run(a, b):
     ca, cb = final_checkpoint(a), final_checkpoint(b)
-    for part in ("state", "masks", "acting_params"):
+    for part in ("state", "masks", "acting_weights"):
         flat_a = {k: v for k, v in serialization.to_state_dict(ca[part]).items()}
         leaves_a, leaves_b = (jax_leaves(c[part]) for c in (ca, cb))
         assert len(leaves_a) == len(leaves_b) > 0 and flat_a is not None
@@ -181,7 +180,7 @@ def test_dqn_sigkill_after_a_checkpoint_then_resume_is_bit_exact(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     assert "at step 200" in out.stdout
     a, b = dqn_final(tmp_path / "straight"), dqn_final(tmp_path / "killed")
-    for part in ("state", "masks", "acting_params"):
+    for part in ("state", "masks", "acting_weights"):
         for x, y in zip(jax_leaves(a[part]), jax_leaves(b[part])):
             np.testing.assert_array_equal(x, y)
     assert a["counters"] == b["counters"] and a["counters"]["memory_resets"] == 1

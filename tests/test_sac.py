@@ -102,7 +102,7 @@ def test_replay_buffer_memory_reset_empties_it():
 @pytest.mark.parametrize("dwr, dwr_form", [(False, "weights"), (True, "weights"), (True, "layernorm")])
 def test_update_keeps_pruned_weights_exactly_zero(dwr, dwr_form):
     args = sac.resolve_args(args_for(prune_method="plad", dwr=dwr, dwr_form=dwr_form, hidden_dim=32, batch_size=16,
-                                     total_timesteps=100, prune_start=0, prune_end=10))
+                                     total_timesteps=100, learning_starts=10, prune_start=0, prune_end=10))
     agent = sac.make_sac(args, obs_dim=5, action_dim=2, action_scale=np.ones(2), action_bias=np.zeros(2))
     state, masks = agent.state, agent.masks
     rng = np.random.default_rng(0)
@@ -110,7 +110,7 @@ def test_update_keeps_pruned_weights_exactly_zero(dwr, dwr_form):
 
     for _ in range(3):  # fill Adam's moments densely, then prune to the target
         state, _, _ = agent.update(state, masks, batch())
-    counts = sac.Masks(*(cp.target_counts(d, m, 10, 0, 10) for d, m in zip(agent.target_density, masks)))
+    counts = sac.PerNetwork(*(cp.target_counts(d, m, 10, 0, 10) for d, m in zip(agent.target_density, masks)))
     state, masks = agent.prune(state, masks, counts, jax.random.PRNGKey(0))
     for _ in range(3):
         state, acting, _ = agent.update(state, masks, batch())
@@ -129,7 +129,7 @@ def test_update_keeps_pruned_weights_exactly_zero(dwr, dwr_form):
     assert np.isfinite(np.asarray(jax.tree_util.tree_leaves(state.critic_params)[0])).all()
 
 
-def alive_per_layer(masks: sac.Masks) -> dict:
+def alive_per_layer(masks: sac.PerNetwork) -> dict:
     return {(net, name): int(m.sum()) for net, tree in zip(("actor", "critic"), masks)
             for name, m in cp.named_kernels(tree).items()}
 
@@ -290,16 +290,16 @@ def test_layernorm_dwr_normalizes_every_hidden_preactivation_and_keeps_the_masks
     variance 1 over the units (scale 1, bias 0 at init), in actor and critics, also after
     pruning; the output layers are not normalized; the LayerNorm's scale and bias are never masked."""
     args = sac.resolve_args(args_for(dwr_form="layernorm", hidden_dim=32, batch_size=16, total_timesteps=100,
-                                     prune_start=0, prune_end=10))
+                                     learning_starts=10, prune_start=0, prune_end=10))
     agent = sac.make_sac(args, obs_dim=5, action_dim=2, action_scale=np.ones(2), action_bias=np.zeros(2))
     assert set(agent.state.actor_params["params"]) == {"fc1", "ln1", "fc2", "ln2", "fc_mean", "fc_logstd"}
     assert agent.masks.actor["params"]["ln1"]["scale"] is None
     state, masks = agent.state, agent.masks
-    counts = sac.Masks(*(cp.target_counts(d, m, 10, 0, 10) for d, m in zip(agent.target_density, masks)))
+    counts = sac.PerNetwork(*(cp.target_counts(d, m, 10, 0, 10) for d, m in zip(agent.target_density, masks)))
     state, masks = agent.prune(state, masks, counts, jax.random.PRNGKey(0))
     obs = jnp.asarray(np.random.default_rng(1).standard_normal((64, 5)) * 10, jnp.float32)
     act = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, (64, 2)), jnp.float32)
-    actor_used, critic_used = agent.used_params(state, masks)
+    actor_used, critic_used = agent.used_weights_of(state, masks)
     for module, params, inputs in ((sac.Actor(2, 32, "relu", True, args.dwr_eps), actor_used, (obs,)),
                                    (sac.QNetwork(32, "relu", True, args.dwr_eps), critic_used["qf1"], (obs, act))):
         _, inter = module.apply(params, *inputs, capture_intermediates=True, mutable=["intermediates"])
