@@ -13,7 +13,6 @@ same rules as `plad_sac_jax.py` (`--prune-method {dense,plad,magnitude,random}`)
 import dataclasses
 import functools
 import glob
-import io
 import json
 import os
 import pickle
@@ -382,10 +381,12 @@ class FrameReplayMemory:
     FIELDS = ("frames", "actions", "rewards", "terminations", "has_transition", "episode_start")
 
     def rows(self, first: int, last: int) -> dict:
-        """Slots first..last-1 (those still in the ring), for a checkpoint."""
-        first = max(first, last - self.capacity)
-        rows = np.arange(first, last) % self.capacity
-        return {"first": np.int64(first), "last": np.int64(last), **{k: getattr(self, k)[rows] for k in self.FIELDS}}
+        """Slots first..last-1, for a checkpoint: views of the arrays, so [first, last) must not
+        wrap around the ring (see ring_pieces)."""
+        start = first % self.capacity
+        assert last - first <= self.capacity - start, "a range that wraps around the ring"
+        return {"first": np.int64(first), "last": np.int64(last),
+                **{k: getattr(self, k)[start:start + last - first] for k in self.FIELDS}}
 
     def write_rows(self, saved: dict):
         rows = np.arange(int(saved["first"]), int(saved["last"])) % self.capacity
@@ -422,13 +423,14 @@ def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> floa
     return max(end_e, start_e + (end_e - start_e) * t / duration)
 
 
-def save_atomic(path: str, data: bytes):
-    """Write to a temporary file in the same folder, fsync, then rename: never a half-written
-    file; on failure the temporary file is removed and `path` is left as it was."""
+def save_atomic(path: str, data):
+    """Write `data` (bytes, or a function that writes to a file object) to a temporary file in the
+    same folder, fsync, then rename: never a half-written file. On failure (disk full, unwritable
+    folder) the temporary file is removed and whatever `path` held before is left as it was."""
     tmp = f"{path}.tmp"
     try:
         with open(tmp, "wb") as f:
-            f.write(data)
+            data(f) if callable(data) else f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -436,6 +438,17 @@ def save_atomic(path: str, data: bytes):
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+def ring_pieces(first: int, last: int, capacity: int) -> list:
+    """[first, last) split where it wraps around a ring of `capacity` slots: each piece is one
+    contiguous slice of the arrays (written without a copy)."""
+    pieces = []
+    while first < last:
+        end = min(last, (first // capacity + 1) * capacity)
+        pieces.append((first, end))
+        first = end
+    return pieces
 
 
 # --- Checkpoints and exact resume (the same scheme as plad_sac_jax.py) -------------------
@@ -679,12 +692,12 @@ def train(args: Args, stop: StopRequest) -> str:
             stop_nonfinite(global_step, "a parameter")
         os.makedirs(os.path.join(ckpt_dir, "memory"), exist_ok=True)
         floor = max(rb.oldest, rb.next_slot - rb.capacity)
-        rows = rb.rows(max(floor, max((rows_range(f)[1] for f in saved_rows), default=0)), rb.next_slot)
-        name = f"rows_{int(rows['first']):012d}_{int(rows['last']):012d}.npz"
-        buf = io.BytesIO()
-        np.savez(buf, **rows)
-        save_atomic(os.path.join(ckpt_dir, "memory", name), buf.getvalue())
-        files = [f for f in saved_rows if rows_range(f)[1] > floor] + [name]
+        first = max(floor, max((rows_range(f)[1] for f in saved_rows), default=0))
+        new = []
+        for a, b in ring_pieces(first, rb.next_slot, rb.capacity):
+            new.append(f"rows_{a:012d}_{b:012d}.npz")
+            save_atomic(os.path.join(ckpt_dir, "memory", new[-1]), lambda f: np.savez(f, **rb.rows(a, b)))
+        files = [f for f in saved_rows if rows_range(f)[1] > floor] + new
         payload = {
             "format_version": CHECKPOINT_FORMAT, "algorithm": "dqn", "step": global_step, "args": json.dumps(asdict(args)),
             "state": serialization.to_state_dict(state._asdict()), "masks": {"q_network": serialization.to_state_dict(masks)},

@@ -17,7 +17,6 @@ import time
 import dataclasses
 import functools
 import glob
-import io
 import signal
 import sys
 from dataclasses import asdict, dataclass
@@ -408,10 +407,12 @@ class ReplayBuffer:
         self.size = min(self.size + 1, self.capacity)
 
     def rows(self, first: int, last: int) -> dict:
-        """The transitions added as the first..last-1 ever (those still in the ring), for a checkpoint."""
-        first = max(first, last - self.capacity)
-        slots = np.arange(first, last) % self.capacity
-        return {"first": np.int64(first), "last": np.int64(last), **{k: getattr(self, k)[slots] for k in self.FIELDS}}
+        """The transitions added as the first..last-1 ever, for a checkpoint: views of the arrays,
+        so [first, last) must not wrap around the ring (see ring_pieces)."""
+        start = first % self.capacity
+        assert last - first <= self.capacity - start, "a range that wraps around the ring"
+        return {"first": np.int64(first), "last": np.int64(last),
+                **{k: getattr(self, k)[start:start + last - first] for k in self.FIELDS}}
 
     def write_rows(self, rows: dict):
         """Put back transitions saved by `rows` (in the order they were added)."""
@@ -528,14 +529,14 @@ class PerNetwork(NamedTuple):
     critic: dict  # one tree for {"qf1", "qf2"}; the target critics share the critics' masks
 
 
-def save_atomic(path: str, data: bytes):
-    """Write to a temporary file in the same folder, fsync, then rename: never a half-written
-    file. On failure (disk full, unwritable folder) the temporary file is removed and whatever
-    `path` held before is left as it was."""
+def save_atomic(path: str, data):
+    """Write `data` (bytes, or a function that writes to a file object) to a temporary file in the
+    same folder, fsync, then rename: never a half-written file. On failure (disk full, unwritable
+    folder) the temporary file is removed and whatever `path` held before is left as it was."""
     tmp = f"{path}.tmp"
     try:
         with open(tmp, "wb") as f:
-            f.write(data)
+            data(f) if callable(data) else f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -543,6 +544,17 @@ def save_atomic(path: str, data: bytes):
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+def ring_pieces(first: int, last: int, capacity: int) -> list:
+    """[first, last) split where it wraps around a ring of `capacity` slots: each piece is one
+    contiguous slice of the arrays (written without a copy)."""
+    pieces = []
+    while first < last:
+        end = min(last, (first // capacity + 1) * capacity)
+        pieces.append((first, end))
+        first = end
+    return pieces
 
 
 class SAC(NamedTuple):
@@ -1052,12 +1064,11 @@ def train(args: Args, stop: StopRequest) -> str:
         os.makedirs(os.path.join(ckpt_dir, "buffer"), exist_ok=True)
         first = saved_rows_end(saved_rows)
         floor = rb.written - rb.size  # the oldest live row
-        rows = rb.rows(max(first, floor), rb.written)
-        name = f"rows_{int(rows['first']):012d}_{int(rows['last']):012d}.npz"
-        buf = io.BytesIO()
-        np.savez(buf, **rows)
-        save_atomic(os.path.join(ckpt_dir, "buffer", name), buf.getvalue())
-        files = [f for f in saved_rows if rows_range(f)[1] > floor] + [name]
+        new = []
+        for a, b in ring_pieces(max(first, floor), rb.written, rb.capacity):
+            new.append(f"rows_{a:012d}_{b:012d}.npz")
+            save_atomic(os.path.join(ckpt_dir, "buffer", new[-1]), lambda f: np.savez(f, **rb.rows(a, b)))
+        files = [f for f in saved_rows if rows_range(f)[1] > floor] + new
         saved_rows = files
         save_atomic(os.path.join(ckpt_dir, f"step_{step:08d}.msgpack"), serialization.msgpack_serialize(checkpoint_payload()))
         for f in os.listdir(os.path.join(ckpt_dir, "buffer")):  # keep what this and the previous checkpoint list

@@ -1,5 +1,6 @@
-"""What a checkpoint of plad_sac_jax.py costs: bytes on disk and seconds to write, for the
-parameter file and for the replay buffer's row file, with a partial and a full buffer.
+"""What a checkpoint costs: bytes on disk and seconds to write, for plad_sac_jax.py's parameter
+file and replay-buffer rows (partial and full buffer), and for plad_dqn_jax.py's frame memory
+(100k and 1M slots; with the process's peak RSS).
 
 The buffer part of a checkpoint holds only the rows added since the previous checkpoint (the
 ring is append-only between resets), so with `--checkpoint-freq 50000` each checkpoint writes
@@ -7,12 +8,12 @@ ring is append-only between resets), so with `--checkpoint-freq 50000` each chec
 The same functions the script uses (ReplayBuffer.rows, np.savez, save_atomic, flax msgpack)
 are timed here on random data.
 
-    python benchmarks/checkpoint_cost.py [--env-ids Hopper-v4 Ant-v4] [--sps 100]
+    python benchmarks/checkpoint_cost.py [--env-ids Hopper-v4 Ant-v4] [--sps 100] [--dqn-capacities 100000 1000000]
 """
 
 import dataclasses
-import io
 import os
+import resource
 import sys
 import tempfile
 import time
@@ -23,6 +24,7 @@ import tyro
 from flax import serialization
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import plad_dqn_jax as dqn  # noqa: E402
 import plad_sac_jax as sac  # noqa: E402
 
 
@@ -38,6 +40,8 @@ class Bench:
     """training steps per second the overhead is computed at (the learning checks ran at 80-100 on this CPU)"""
     checkpoint_freq: int = 50_000
     """env steps between checkpoints, for the overhead figure"""
+    dqn_capacities: tuple[int, ...] = (100_000, 1_000_000)
+    """DQN frame-memory sizes to measure (a 1M memory takes 7.1 GB of RAM and of disk; () to skip)"""
 
 
 def time_write(path: str, data: bytes) -> float:
@@ -66,18 +70,38 @@ def main(b: Bench):
             print(f"{env_id}: parameter file {len(params) / 1e6:.1f} MB, written in {t_params:.3f} s")
             for n in b.rows:
                 t0 = time.perf_counter()
-                buf = io.BytesIO()
-                np.savez(buf, **rb.rows(rb.written - n, rb.written))
-                t_pack = time.perf_counter() - t0
-                data = buf.getvalue()
-                t_write = time_write(os.path.join(tmp, f"rows_{n}.npz"), data)
-                total = t_params + t_pack + t_write
-                line = (f"{env_id}: {n:>9,d} buffer rows: {len(data) / 1e6:7.1f} MB, {t_pack + t_write:.2f} s "
-                        f"(pack {t_pack:.2f} s, write+fsync {t_write:.2f} s)")
+                path = os.path.join(tmp, f"rows_{n}.npz")
+                sac.save_atomic(path, lambda f: np.savez(f, **rb.rows(rb.written - n, rb.written)))
+                t_rows = time.perf_counter() - t0
+                total = t_params + t_rows
+                line = f"{env_id}: {n:>9,d} buffer rows: {os.path.getsize(path) / 1e6:7.1f} MB, written in {t_rows:.2f} s"
                 if n == min(b.checkpoint_freq, b.buffer_size):
                     overhead = total / (b.checkpoint_freq / b.sps)
                     line += f"; every {b.checkpoint_freq} steps at {b.sps:g} SPS: {100 * overhead:.2f}% of the run"
                 print(line)
+    dqn_memory(b)
+
+
+def dqn_memory(b: Bench):
+    """The frame memory's checkpoint: the slots since the last checkpoint, in ring pieces, each
+    written straight from the arrays (no copy)."""
+    for capacity in b.dqn_capacities:
+        rb = dqn.FrameReplayMemory(capacity, seed=0)
+        rng = np.random.default_rng(0)
+        for start in range(0, capacity, 10_000):  # touch every page, as a full memory does
+            rb.frames[start:start + 10_000] = rng.integers(0, 256, rb.frames[start:start + 10_000].shape, np.uint8)
+        rb.next_slot, rb.oldest = capacity + capacity // 3, capacity // 3  # full, and wrapped around the ring
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
+        with tempfile.TemporaryDirectory(dir=".") as tmp:
+            for n in sorted({min(b.checkpoint_freq, capacity), capacity}):
+                t0, size = time.perf_counter(), 0
+                for a, c in dqn.ring_pieces(rb.next_slot - n, rb.next_slot, capacity):
+                    path = os.path.join(tmp, f"rows_{a}_{c}.npz")
+                    dqn.save_atomic(path, lambda f: np.savez(f, **rb.rows(a, c)))
+                    size += os.path.getsize(path)
+                    os.remove(path)
+                print(f"DQN frame memory of {capacity:,d} ({rb.nbytes / 1e9:.2f} GB, peak RSS {rss:.2f} GB): "
+                      f"{n:>9,d} slots: {size / 1e9:.3f} GB written in {time.perf_counter() - t0:.1f} s")
 
 
 def cpu_model() -> str:

@@ -390,3 +390,20 @@ def test_schedule_clock_reaches_the_target_at_the_right_step(tmp_path, clock, re
     assert sparsity[reached_at - 100] < 0.899  # the schedule's last step before the end: 0.9 * (1 - 0.2^3)
     if clock == "grad":
         assert sparsity[400] == pytest.approx(0.9 * (1 - (1 - 100 / 500) ** 3), abs=0.002)  # 100 gradient steps
+
+
+def test_buffer_rows_saved_in_ring_pieces_restore_the_live_data():
+    """A checkpoint writes the rows since the last one in pieces that never wrap around the ring;
+    put back into a fresh buffer they give the same live data (bug caught: a wrapped range saved
+    with the wrong slots, or a piece left out)."""
+    rb = sac.ReplayBuffer(8, 3, 2, seed=0)
+    fill(rb, 13)  # live: transitions 5..12, in slots 5, 6, 7, 0, ..., 4
+    pieces = sac.ring_pieces(rb.written - rb.size, rb.written, rb.capacity)
+    assert pieces == [(5, 8), (8, 13)]
+    restored = sac.ReplayBuffer(8, 3, 2, seed=0)
+    for a, b in pieces:
+        restored.write_rows({k: v.copy() for k, v in rb.rows(a, b).items()})
+    restored.written, restored.size = rb.written, rb.size
+    np.testing.assert_array_equal(restored.oldest(8)[0], rb.oldest(8)[0])
+    np.testing.assert_array_equal(restored.sample(64).rewards, rb.sample(64).rewards)
+    assert sorted(restored.oldest(8)[0][:, 0].tolist()) == list(range(5, 13))
