@@ -1059,7 +1059,7 @@ def train(args: Args, stop: StopRequest) -> str:
         nonlocal saved_rows, previous_files
         for tree in (state, acting_weights):
             if not all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(tree)):
-                stop_nonfinite("a parameter")
+                stop_nonfinite("a parameter", loop["global_step"])
         step = loop["global_step"]
         os.makedirs(os.path.join(ckpt_dir, "buffer"), exist_ok=True)
         first = saved_rows_end(saved_rows)
@@ -1079,9 +1079,9 @@ def train(args: Args, stop: StopRequest) -> str:
             for old in sorted(glob.glob(os.path.join(ckpt_dir, "step_*.msgpack")))[:-args.keep_checkpoints]:
                 os.remove(old)
 
-    def stop_nonfinite(what: str):
+    def stop_nonfinite(what: str, step: int):
         writer.close()
-        print(f"error: step {loop['global_step']}: {what} is not finite (NaN or inf); stopping. The last good "
+        print(f"error: step {step}: {what} is not finite (NaN or inf); stopping. The last good "
               f"checkpoint is kept: resume from it with --resume {run_dir}", file=sys.stderr, flush=True)
         raise SystemExit(EXIT_NONFINITE)
 
@@ -1200,7 +1200,7 @@ def train(args: Args, stop: StopRequest) -> str:
                     info.update(agent.diagnostics(state, masks, rb.sample(args.batch_size, rng=diagnostics_rng)))
                 for tag, value in jax.device_get(info).items():
                     if not np.isfinite(value):
-                        stop_nonfinite(tag)
+                        stop_nonfinite(tag, global_step)
                     writer.add_scalar(tag, value, global_step)
                 info = None
             if use_masks:

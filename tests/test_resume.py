@@ -188,3 +188,35 @@ def test_dqn_sigkill_after_a_checkpoint_then_resume_is_bit_exact(tmp_path):
     assert la.keys() == lb.keys() and "plasticity/overlap" in la
     for tag in la:
         assert la[tag] == lb[tag], tag
+
+
+@pytest.mark.slow
+def test_nonfinite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
+    """A learning rate of 1e30 blows the critics up within the first gradient steps: the run stops
+    at the next log with one line naming the step and the loss, status 3; the checkpoint from
+    before (step 200) is untouched and no later one is written."""
+    import plad_sac_jax as sac
+    args = sac.Args(env_id="Hopper-v4", total_timesteps=1000, learning_starts=200, q_lr=1e30, policy_lr=1e30,
+                    batch_size=32, hidden_dim=16, eval_freq=0, log_freq=100, progress_freq=1000, track_wsr_freq=0,
+                    checkpoint_freq=200, runs_dir=str(tmp_path), run_name="nan")
+    with pytest.raises(SystemExit) as exc:
+        sac.main(args)
+    assert exc.value.code == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: step 300: ") and "not finite" in err[0]
+    ckpts = sorted(os.listdir(tmp_path / "nan" / "checkpoints"))
+    assert ckpts == ["buffer", "step_00000200.msgpack"]
+    with open(tmp_path / "nan" / "checkpoints" / "step_00000200.msgpack", "rb") as f:
+        ckpt = serialization.msgpack_restore(f.read())
+    assert all(np.isfinite(x).all() for x in jax_leaves(ckpt["state"]))
+
+
+def test_default_run_names_never_clash(tmp_path, monkeypatch):
+    """Two runs of the same env, method and seed started in the same second get two folders, and
+    the name says the method and sparsity."""
+    import plad_sac_jax as sac
+    monkeypatch.setattr(sac.time, "time", lambda: 1797000000.0)
+    args = sac.resolve_args(sac.Args(env_id="HalfCheetah-v4", runs_dir=str(tmp_path)))
+    first, second = sac.make_run_dir(args), sac.make_run_dir(args)
+    assert os.path.basename(first) == "HalfCheetah-v4__plad_sac_jax__plad0.9__1__1797000000"
+    assert second == first + "-2"
