@@ -1086,9 +1086,8 @@ def train(args: Args, stop: StopRequest) -> str:
         raise SystemExit(EXIT_NONFINITE)
 
     if resumed is not None:  # put everything back as it was after step N
-        template = make_sac(args, obs_dim, action_dim, action_scale, action_bias)
-        state = SACState(**serialization.from_state_dict(template.state._asdict(), resumed["state"]))
-        masks = PerNetwork(**serialization.from_state_dict(template.masks._asdict(), resumed["masks"]))
+        state = SACState(**serialization.from_state_dict(agent.state._asdict(), resumed["state"]))
+        masks = PerNetwork(**serialization.from_state_dict(agent.masks._asdict(), resumed["masks"]))
         acting_weights = serialization.from_state_dict(acting_weights, resumed["acting_weights"])
         if wsr_reference is not None and resumed["wsr_reference"] is not None:
             wsr_reference = serialization.from_state_dict(wsr_reference, resumed["wsr_reference"])

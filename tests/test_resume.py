@@ -6,6 +6,7 @@ of the checkpoint or put back wrong; TensorBoard points duplicated after a resum
 
 import glob
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -121,9 +122,7 @@ def test_sigterm_stops_with_a_checkpoint_and_resume_is_bit_exact(tmp_path, strai
 @pytest.mark.slow
 def test_truncated_newest_checkpoint_falls_back_to_the_previous_one(tmp_path, straight):
     run = tmp_path / "run"
-    proc = start(tmp_path, "run")
-    wait_for(run / "checkpoints" / "step_00001200.msgpack", proc)
-    proc.communicate(timeout=600)
+    shutil.copytree(straight, run)  # a finished run, checkpoints at 600 and 1200
     newest = run / "checkpoints" / "step_00001200.msgpack"
     data = newest.read_bytes()
     newest.write_bytes(data[: len(data) // 2])
