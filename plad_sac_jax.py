@@ -1223,10 +1223,10 @@ def train(args: Args, stop: StopRequest) -> str:
             last_eval = evaluate(acting_weights)
             writer.add_scalar("eval/episodic_return", last_eval, global_step)
             window_time += time.time() - t0  # keep evaluation out of the training SPS
-        loop.update(global_step=global_step, grad_steps=grad_steps, memory_resets=memory_resets,
-                    mask_updates=mask_updates, extra_env_steps=extra_env_steps, prune_due=prune_due,
-                    last_return=last_return, last_eval=last_eval)
         if (args.checkpoint_freq and global_step % args.checkpoint_freq == 0) or stop.signum is not None:
+            loop.update(global_step=global_step, grad_steps=grad_steps, memory_resets=memory_resets,
+                        mask_updates=mask_updates, extra_env_steps=extra_env_steps, prune_due=prune_due,
+                        last_return=last_return, last_eval=last_eval)
             try:
                 checkpoint()
             except OSError as e:
