@@ -862,6 +862,8 @@ def train(args: Args, stop: StopRequest) -> str:
         model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
         save_atomic(model_path, serialization.to_bytes(used(state.q_params, masks)))
         print(f"model saved to {model_path}")
+    # The run reached --total-timesteps: sweep.py skips it and report.py counts it as finished
+    save_atomic(os.path.join(run_dir, "done.json"), json.dumps({"total_timesteps": args.total_timesteps}).encode())
     env.close()
     writer.close()
     return run_dir

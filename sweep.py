@@ -1,0 +1,553 @@
+"""The paper's experiments as grids of runs, on one machine or on a SLURM cluster.
+
+    python sweep.py fig5 --dry-run                              # the runs and the compute they need
+    python sweep.py repro --total-timesteps 150000              # a pool of workers, one per core, each pinned
+    python sweep.py custom --envs Hopper-v4 --methods dense plad rigl --sparsities 0.9 --seeds 1 2 -- --eval-freq 10000
+    python sweep.py fig5 --launcher slurm --partition gpu --gpus-per-task 1 --timeout-min 720
+    python sweep.py table1 --launcher print > commands.txt      # one command per line, for any other scheduler
+
+Each run has a deterministic name from its settings, in {sweep_dir}/runs/. Running the same sweep
+again skips finished runs (their done.json), resumes unfinished ones from their newest checkpoint
+(--resume), and retries failed ones up to --retries times; one run's failure never stops the others.
+The state of every run is in {sweep_dir}/sweep.json, its console output in {sweep_dir}/logs/.
+Flags after `--` are passed on to every run. `python report.py {sweep_dir}` makes the tables.
+"""
+
+import dataclasses
+import datetime
+import hashlib
+import json
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Dict, List, Literal, Optional, Tuple
+
+import tyro
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+SAC, DQN = "plad_sac_jax.py", "plad_dqn_jax.py"
+EXIT_STOPPED = 75  # the training scripts' exit status after a stop signal, with a checkpoint written
+
+MUJOCO = ("HalfCheetah-v4", "Hopper-v4", "Walker2d-v4", "Ant-v4")  # Section 6
+ATARI = ("BreakoutNoFrameskip-v4", "PongNoFrameskip-v4")  # Section 4's DQN study
+PAPER_SPARSITIES = (0.5, 0.8, 0.85, 0.9, 0.93)  # Fig. 5, Tables 2-5
+PAPER_SEEDS = (1, 2, 3, 4, 5)  # "5 independent seeds"
+PAPER_STEPS = 1_000_000  # App. B.1: every run 1M steps, except RLx2 (3M)
+
+
+def reference_reading(total: int) -> List[str]:
+    """PlaD as the public reference code (louieworth/jaxrl, branch sparse) runs it, with its
+    intervals as the same fractions of a run of `total` steps (its 1M-step values: reset every 200k,
+    pruning every 10k from 10k to 1M on the optimizer-step clock); the 10k-transition refill,
+    the 10k random steps and the entropy target are not rescaled (see the README)."""
+    return ["--prune-method", "plad", "--dwr-form", "layernorm", "--memory-reset-interval", str(total // 5),
+            "--collection-after-reset", "10000", "--no-collection-counts-steps", "--schedule-clock", "grad",
+            "--prune-start", str(total // 100), "--prune-end", str(total), "--prune-freq", str(total // 100),
+            "--learning-starts", "10000", "--target-entropy-scale", "0.5"]
+
+
+@dataclass(frozen=True)
+class Method:
+    """One line of the paper's tables: the script, its flags, and the step count as a multiple of
+    the sweep's --total-timesteps (RLx2 (3M) trains three times as long)."""
+
+    script: str
+    flags: Tuple[str, ...]
+    sparse: bool = True
+    steps_factor: int = 1
+    scaled: bool = False  # flags come from reference_reading(steps)
+
+
+METHODS: Dict[str, Method] = {
+    "dense": Method(SAC, ("--prune-method", "dense"), sparse=False),
+    "plad": Method(SAC, ("--prune-method", "plad")),
+    "plad-reference": Method(SAC, (), scaled=True),
+    "plad-no-dwr": Method(SAC, ("--prune-method", "plad", "--no-dwr")),  # Table 1
+    "plad-no-reset": Method(SAC, ("--prune-method", "plad", "--no-memory-reset")),  # Table 1
+    "plad-small-buffer": Method(SAC, ("--prune-method", "plad", "--no-memory-reset", "--buffer-size", "200000")),  # Fig. 6
+    "random": Method(SAC, ("--prune-method", "random")),
+    "magnitude": Method(SAC, ("--prune-method", "magnitude")),
+    "static": Method(SAC, ("--prune-method", "static")),
+    "set": Method(SAC, ("--prune-method", "set")),
+    "rigl": Method(SAC, ("--prune-method", "rigl")),
+    "rlx2": Method(SAC, ("--prune-method", "rlx2")),
+    "rlx2-3m": Method(SAC, ("--prune-method", "rlx2"), steps_factor=3),
+    "dqn-dense": Method(DQN, ("--prune-method", "dense"), sparse=False),
+}
+
+FIG5_METHODS = ("random", "magnitude", "static", "set", "rigl", "rlx2", "rlx2-3m", "plad")
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A named experiment: its envs, methods, sparsities and seeds, the steps of its runs, and
+    flags every run gets (`extra`). Dense methods run once per env and seed, whatever the sparsities."""
+
+    envs: Tuple[str, ...]
+    methods: Tuple[str, ...]
+    sparsities: Tuple[float, ...]
+    seeds: Tuple[int, ...] = PAPER_SEEDS
+    total_timesteps: int = PAPER_STEPS
+    extra: Tuple[str, ...] = ()
+    doc: str = ""
+
+
+GRIDS: Dict[str, Grid] = {
+    "table1": Grid(MUJOCO, ("dense", "magnitude", "plad-no-dwr", "plad-no-reset", "plad"), (0.9, 0.93),
+                   doc="Table 1: PlaD's ablations (w/o DWR, w/o reset) beside Magnitude, normalized by dense SAC"),
+    "fig5": Grid(MUJOCO, ("dense",) + FIG5_METHODS, PAPER_SPARSITIES,
+                 doc="Fig. 5 = Tables 2-5: every sparse baseline and PlaD at five sparsities"),
+    "fig6": Grid(MUJOCO, ("dense", "plad", "plad-small-buffer"), (0.9, 0.93),
+                 doc="Fig. 6 and App. B.4 (Fig. 25): reset buffer (PlaD) vs small buffer (0.2M, no reset)"),
+    "wsr-sac": Grid(MUJOCO, ("dense",), (), extra=("--checkpoint-freq", "5000", "--keep-checkpoints", "0"),
+                    doc="Section 4, MuJoCo: dense SAC with a checkpoint every k=5000 steps for wsr_probe.py"),
+    "wsr-dqn": Grid(ATARI, ("dqn-dense",), (), seeds=(1, 2, 3), total_timesteps=10_000_000,
+                    extra=("--checkpoint-freq", "200000", "--keep-checkpoints", "0"),
+                    doc="Section 4, Atari: dense DQN with a checkpoint every k=200k steps for wsr_probe.py"),
+    "repro": Grid(("HalfCheetah-v4", "Hopper-v4"), ("dense", "plad", "plad-reference", "magnitude", "rigl"), (0.9,),
+                  seeds=(1, 2), total_timesteps=150_000,
+                  doc="the README's small reproduction: both readings of PlaD, Magnitude and RigL at 0.9, 2 seeds"),
+}
+
+# Steps per second of one training process, measured on one core of the 2-core Intel Xeon that
+# built this project (charts/SPS medians of the README's learning checks); --sps overrides.
+MEASURED_SPS = {"dense": 101, "plad": 87, "plad-reference": 85, "plad-no-dwr": 95, "plad-no-reset": 87,
+                "plad-small-buffer": 87, "random": 95, "magnitude": 95, "static": 90, "set": 88, "rigl": 82,
+                "rlx2": 66, "rlx2-3m": 66, "dqn-dense": 42}
+
+
+@dataclass
+class Args:
+    grid: tyro.conf.Positional[Literal["table1", "fig5", "fig6", "wsr-sac", "wsr-dqn", "repro", "custom"]]
+    """the experiment: table1, fig5 (= Tables 2-5), fig6 (and App. B.4), wsr-sac, wsr-dqn (Section 4), repro
+    (the README's small reproduction), or custom (give --envs --methods --sparsities --seeds)"""
+    envs: Optional[Tuple[str, ...]] = None
+    """envs of the grid (None: the grid's own)"""
+    methods: Optional[Tuple[str, ...]] = None
+    """methods of the grid (None: the grid's own): dense, plad, plad-reference, plad-no-dwr, plad-no-reset,
+    plad-small-buffer, random, magnitude, static, set, rigl, rlx2, rlx2-3m, dqn-dense"""
+    sparsities: Optional[Tuple[float, ...]] = None
+    """target sparsities of the sparse methods (None: the grid's own)"""
+    seeds: Optional[Tuple[int, ...]] = None
+    """seeds (None: the grid's own; the paper's grids use 1-5)"""
+    total_timesteps: Optional[int] = None
+    """env steps of each run (None: the grid's own, 1M for the paper's grids; RLx2 (3M) runs 3x as long)"""
+    sweep_dir: Optional[str] = None
+    """folder of the sweep: runs/, logs/, sweep.json (None: sweeps/{grid})"""
+    launcher: Literal["local", "slurm", "print"] = "local"
+    """local: a pool of worker processes on this machine; slurm: a submitit job array; print: the commands"""
+    dry_run: bool = False
+    """print the runs, what would happen to each (start, resume, skip) and the compute; run nothing"""
+    retries: int = 1
+    """times a failed run is tried again (resuming from its checkpoint) before it counts as failed"""
+    checkpoint_freq: Optional[int] = None
+    """env steps between the runs' checkpoints, which resume uses (None: 1/20 of a run, at least 5000)"""
+    sps: Optional[float] = None
+    """steps per second of one run, for the compute estimate (None: figures measured here per method)"""
+    # local
+    workers: Optional[int] = None
+    """local: runs at a time (None: one per core this process may use)"""
+    pin: bool = True
+    """local: pin each worker to its own core (XLA on a CPU otherwise splits kernels across cores, and two runs
+    wait on each other's core; see the README's Benchmarks)"""
+    status_freq: float = 300.0
+    """local: seconds between progress tables on the console (a line is printed at every start and end too)"""
+    # slurm
+    partition: Optional[str] = None
+    """slurm: the partition"""
+    gpus_per_task: int = 0
+    """slurm: GPUs per run"""
+    cpus_per_task: int = 2
+    """slurm: CPU cores per run"""
+    mem_gb: int = 16
+    """slurm: memory per run in GB (a 1M SAC buffer is about 0.3 GB; DQN's 1M frame memory 7.1 GB)"""
+    timeout_min: int = 720
+    """slurm: time limit of one job; a run that needs longer checkpoints on submitit's signal and is requeued"""
+    max_parallel: int = 64
+    """slurm: most array jobs running at once"""
+    slurm_executor: Literal["slurm", "local", "debug"] = "slurm"
+    """slurm: submitit's cluster (slurm), or its local / debug executor, which run the same jobs here (tests)"""
+
+
+@dataclass(frozen=True)
+class Run:
+    name: str
+    env_id: str
+    method: str
+    sparsity: Optional[float]
+    seed: int
+    total_timesteps: int
+    script: str
+    flags: Tuple[str, ...]  # everything but the run's folder and checkpointing
+
+    def describe(self) -> dict:
+        return {"env": self.env_id, "method": self.method, "sparsity": self.sparsity, "seed": self.seed,
+                "total_timesteps": self.total_timesteps}
+
+
+def fail(msg: str):
+    raise SystemExit(f"error: {msg}")
+
+
+def expand(args: Args, extra: List[str]) -> List[Run]:
+    """The grid's runs, in launch order: seed-major, so that a grid cut short has whole seeds."""
+    if args.grid == "custom":
+        missing = [f"--{n}" for n in ("envs", "methods", "seeds") if getattr(args, n) is None]
+        if missing:
+            fail(f"grid custom needs {', '.join(missing)}")
+        grid = Grid(args.envs, args.methods, args.sparsities or (), args.seeds, args.total_timesteps or PAPER_STEPS)
+    else:
+        grid = GRIDS[args.grid]
+    envs, methods = args.envs or grid.envs, args.methods or grid.methods
+    sparsities = args.sparsities if args.sparsities is not None else grid.sparsities
+    seeds, steps = args.seeds or grid.seeds, args.total_timesteps or grid.total_timesteps
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        fail(f"--methods {' '.join(unknown)}: unknown; allowed: {', '.join(METHODS)}")
+    bad = [s for s in sparsities if not 0.0 < s < 1.0]
+    if bad:
+        fail(f"--sparsities {bad[0]}: a target sparsity must lie strictly between 0 and 1")
+    if any(METHODS[m].sparse for m in methods) and not sparsities:
+        fail(f"--sparsities: the sparse methods of grid {args.grid} need at least one")
+    if steps <= 0:
+        fail(f"--total-timesteps must be a positive integer, got {steps}")
+    extra = list(grid.extra) + extra
+    tag = "" if not extra else "__x" + hashlib.sha1(" ".join(extra).encode()).hexdigest()[:6]
+    runs = []
+    for seed in seeds:
+        for env_id in envs:
+            for method in methods:
+                spec = METHODS[method]
+                for sparsity in (sparsities if spec.sparse else (None,)):
+                    total = steps * spec.steps_factor
+                    flags = list(reference_reading(total) if spec.scaled else spec.flags)
+                    if sparsity is not None:
+                        flags += ["--target-sparsity", f"{sparsity:g}"]
+                    flags += ["--env-id", env_id, "--seed", str(seed), "--total-timesteps", str(total)] + extra
+                    name = f"{env_id}__{method}" + (f"__{sparsity:g}" if sparsity is not None else "") + f"__s{seed}{tag}"
+                    runs.append(Run(name, env_id, method, sparsity, seed, total, spec.script, tuple(flags)))
+    return runs
+
+
+# --- What to do with one run: start, resume or skip ------------------------------------------
+
+
+def is_done(run_dir: str, total: int) -> bool:
+    try:
+        with open(os.path.join(run_dir, "done.json")) as f:
+            return json.load(f)["total_timesteps"] >= total
+    except (OSError, ValueError, KeyError):
+        return False
+
+
+def has_checkpoint(run_dir: str) -> bool:
+    folder = os.path.join(run_dir, "checkpoints")
+    return os.path.isdir(folder) and any(f.startswith("step_") and f.endswith(".msgpack") for f in os.listdir(folder))
+
+
+def checkpoint_freq(args: Args, total: int) -> int:
+    return args.checkpoint_freq or max(5000, total // 20 // 5000 * 5000)
+
+
+def plan(run: Run, sweep_dir: str, args: Args) -> Tuple[str, List[str]]:
+    """("skip" | "resume" | "start", command). A folder left without any checkpoint (killed in its
+    first minutes) is moved aside to {name}.incomplete-N, never deleted, and the run starts again."""
+    run_dir = os.path.join(sweep_dir, "runs", run.name)
+    python = [sys.executable, os.path.join(HERE, run.script)]
+    if is_done(run_dir, run.total_timesteps):
+        return "skip", []
+    if has_checkpoint(run_dir):
+        return "resume", python + ["--resume", run_dir, "--total-timesteps", str(run.total_timesteps)]
+    ckpt = [] if "--checkpoint-freq" in run.flags else ["--checkpoint-freq", str(checkpoint_freq(args, run.total_timesteps)),
+                                                         "--keep-checkpoints", "2"]
+    return "start", python + list(run.flags) + ckpt + ["--runs-dir", os.path.join(sweep_dir, "runs"), "--run-name", run.name]
+
+
+def move_aside(run_dir: str):
+    if os.path.isdir(run_dir) and not has_checkpoint(run_dir):
+        for i in range(1, 1000):
+            if not os.path.exists(f"{run_dir}.incomplete-{i}"):
+                os.rename(run_dir, f"{run_dir}.incomplete-{i}")
+                return
+
+
+def save_atomic(path: str, text: str):
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def last_step(log_path: str) -> int:
+    """The step of the newest progress line of a run's log (0 if none yet)."""
+    try:
+        with open(log_path, "rb") as f:
+            f.seek(max(0, os.path.getsize(log_path) - 4096))
+            lines = f.read().decode(errors="replace").splitlines()
+    except OSError:
+        return 0
+    for line in reversed(lines):
+        if line.startswith("step "):
+            try:
+                return int(line.split()[1].split("/")[0])
+            except (IndexError, ValueError):
+                continue
+    return 0
+
+
+def format_duration(seconds: float) -> str:
+    seconds = int(seconds)
+    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+# --- The sweep's status: sweep.json ------------------------------------------------------------
+
+
+class Status:
+    """Every run's state (pending, running, done, failed), attempts and exit status, kept in
+    {sweep_dir}/sweep.json (rewritten atomically at every change) and shown as a progress table."""
+
+    def __init__(self, sweep_dir: str, runs: List[Run], args: Args, command: List[str]):
+        self.path = os.path.join(sweep_dir, "sweep.json")
+        self.lock = threading.Lock()
+        self.start = time.time()
+        self.runs = {r.name: r for r in runs}
+        self.state = {r.name: dict(r.describe(), status="pending", attempts=0, returncode=None,
+                                   log=os.path.join("logs", f"{r.name}.log")) for r in runs}
+        self.steps_at_start = {}
+        self.sweep_dir = sweep_dir
+        self.header = {"grid": args.grid, "launcher": args.launcher, "command": command,
+                       "started": datetime.datetime.now().isoformat(timespec="seconds")}
+        self.write()
+
+    def set(self, name: str, **fields):
+        with self.lock:
+            self.state[name].update(fields)
+            self.write()
+
+    def write(self):
+        save_atomic(self.path, json.dumps(dict(self.header, runs=self.state), indent=2))
+
+    def counts(self) -> Dict[str, int]:
+        out = {k: 0 for k in ("done", "running", "failed", "pending")}
+        for s in self.state.values():
+            out[s["status"]] += 1
+        return out
+
+    def eta(self) -> Optional[float]:
+        """Seconds left at the rate the sweep has advanced since it started (None before any step)."""
+        done_steps, left = 0, 0
+        for name, s in self.state.items():
+            total = s["total_timesteps"]
+            now = total if s["status"] == "done" else last_step(os.path.join(self.sweep_dir, s["log"]))
+            first = self.steps_at_start.setdefault(name, now if s["status"] != "pending" else 0)
+            done_steps += max(0, now - first)
+            if s["status"] in ("running", "pending"):
+                left += total - now
+        elapsed = time.time() - self.start
+        return left / (done_steps / elapsed) if done_steps else None
+
+    def line(self) -> str:
+        c, eta = self.counts(), self.eta()
+        return (f"[sweep {format_duration(time.time() - self.start)}] done {c['done']}  running {c['running']}  "
+                f"failed {c['failed']}  left {c['pending']}  ETA {format_duration(eta) if eta is not None else '?'}")
+
+    def table(self) -> str:
+        rows = [f"{'run':<48} {'status':<8} {'step':>9} {'tries':>5}"]
+        for name, s in self.state.items():
+            step = s["total_timesteps"] if s["status"] == "done" else last_step(os.path.join(self.sweep_dir, s["log"]))
+            rows.append(f"{name:<48} {s['status']:<8} {step:>9} {s['attempts']:>5}")
+        return "\n".join(rows + [self.line()])
+
+
+# --- Launchers -----------------------------------------------------------------------------------
+
+
+def run_once(run: Run, sweep_dir: str, args: Args, core: Optional[int], status: Status, children: dict) -> int:
+    """One attempt at a run, its output appended to logs/{name}.log; 0 once it is finished."""
+    action, cmd = plan(run, sweep_dir, args)
+    if action == "skip":
+        return 0
+    if action == "start":
+        move_aside(os.path.join(sweep_dir, "runs", run.name))
+    log_path = os.path.join(sweep_dir, "logs", f"{run.name}.log")
+    with open(log_path, "a") as log:
+        log.write(f"# {datetime.datetime.now().isoformat(timespec='seconds')} {action}: {shlex.join(cmd)}\n")
+        log.flush()
+        pin = (lambda: os.sched_setaffinity(0, {core})) if core is not None else None
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, preexec_fn=pin, cwd=HERE)
+        children[run.name] = proc
+        try:
+            return proc.wait()
+        finally:
+            children.pop(run.name, None)
+
+
+def run_local(runs: List[Run], sweep_dir: str, args: Args, status: Status) -> int:
+    """A pool of worker threads, each starting one training process at a time on its own core."""
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    workers = args.workers or max(1, len(cores))
+    if args.pin and not cores:
+        print("warning: this OS cannot pin processes to cores (no sched_setaffinity); running unpinned", flush=True)
+    pending = [r for r in runs if status.state[r.name]["status"] == "pending"]
+    lock, children, stopping = threading.Lock(), {}, threading.Event()
+
+    def stop(signum, frame):  # forward a stop to the runs: each checkpoints and exits; the next sweep resumes them
+        stopping.set()
+        for proc in list(children.values()):
+            proc.send_signal(signal.SIGTERM)
+
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGINT)}
+
+    def work(i: int):
+        core = cores[i % len(cores)] if args.pin and cores else None
+        while not stopping.is_set():
+            with lock:
+                if not pending:
+                    return
+                run = pending.pop(0)
+            for attempt in range(args.retries + 1):
+                status.set(run.name, status="running", attempts=status.state[run.name]["attempts"] + 1)
+                print(f"start  {run.name}" + (f" (core {core})" if core is not None else "") + f"  {status.line()}", flush=True)
+                rc = run_once(run, sweep_dir, args, core, status, children)
+                if rc == 0 or stopping.is_set():
+                    break
+                print(f"failed {run.name} (exit {rc}; see logs/{run.name}.log)" +
+                      ("; trying again" if attempt < args.retries else ""), flush=True)
+            final = "done" if rc == 0 else ("pending" if stopping.is_set() else "failed")
+            status.set(run.name, status=final, returncode=rc)
+            print(f"{final:<6} {run.name}  {status.line()}", flush=True)
+
+    threads = [threading.Thread(target=work, args=(i,), daemon=True) for i in range(workers)]
+    for t in threads:
+        t.start()
+    last = time.time()
+    while any(t.is_alive() for t in threads):
+        time.sleep(1.0)
+        if time.time() - last >= args.status_freq:
+            print(status.table(), flush=True)
+            last = time.time()
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
+    print(status.table(), flush=True)
+    return 0 if status.counts()["failed"] == 0 and not stopping.is_set() else 1
+
+
+class TrainingJob:
+    """One run as a submitit job. On submitit's timeout / preemption signal, `checkpoint` stops the
+    training process (SIGTERM: it writes a checkpoint and exits), and the job is requeued as a new
+    TrainingJob of the same run, which resumes from that checkpoint (plan() sees it)."""
+
+    def __init__(self, run: Run, sweep_dir: str, args: Args):
+        self.run, self.sweep_dir, self.args = run, sweep_dir, args
+        self.proc = None
+
+    def __call__(self) -> str:
+        action, cmd = plan(self.run, self.sweep_dir, self.args)
+        if action == "skip":
+            return "done"
+        if action == "start":
+            move_aside(os.path.join(self.sweep_dir, "runs", self.run.name))
+        with open(os.path.join(self.sweep_dir, "logs", f"{self.run.name}.log"), "a") as log:
+            log.write(f"# {datetime.datetime.now().isoformat(timespec='seconds')} {action} (submitit): {shlex.join(cmd)}\n")
+            log.flush()
+            self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=HERE)
+            rc = self.proc.wait()
+        if rc == EXIT_STOPPED:  # SLURM signalled the training process itself: give submitit's handler time to requeue
+            time.sleep(60)
+        if rc != 0:
+            raise RuntimeError(f"{self.run.name}: exit status {rc}; see {self.sweep_dir}/logs/{self.run.name}.log")
+        return "done"
+
+    def checkpoint(self):
+        import submitit
+
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=120)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+        return submitit.helpers.DelayedSubmission(TrainingJob(self.run, self.sweep_dir, self.args))
+
+
+def run_slurm(runs: List[Run], sweep_dir: str, args: Args, status: Status) -> int:
+    import submitit
+
+    todo = [r for r in runs if plan(r, sweep_dir, args)[0] != "skip"]
+    cluster = None if args.slurm_executor == "slurm" else args.slurm_executor
+    executor = submitit.AutoExecutor(folder=os.path.join(sweep_dir, "submitit", "%j"), cluster=cluster)
+    params = dict(timeout_min=args.timeout_min, cpus_per_task=args.cpus_per_task, mem_gb=args.mem_gb,
+                  slurm_array_parallelism=args.max_parallel, name=f"sweep-{args.grid}")
+    if args.gpus_per_task:
+        params["gpus_per_node"] = args.gpus_per_task
+    if args.partition:
+        params["slurm_partition"] = args.partition
+    executor.update_parameters(**params)
+    with executor.batch():
+        jobs = [executor.submit(TrainingJob(r, sweep_dir, args)) for r in todo]
+    for run, job in zip(todo, jobs):
+        status.set(run.name, status="running", job_id=str(job.job_id))
+    print(f"submitted {len(jobs)} jobs (submitit folder {sweep_dir}/submitit); {len(runs) - len(todo)} runs already done. "
+          f"Run the same command again after they end: it skips finished runs and resubmits the rest.", flush=True)
+    return 0 if args.slurm_executor == "slurm" else wait_jobs(todo, jobs, status)
+
+
+def wait_jobs(runs: List[Run], jobs: list, status: Status) -> int:
+    """Wait for submitted jobs (the local and debug executors) and record how each ended."""
+    failed = 0
+    for run, job in zip(runs, jobs):
+        try:
+            job.result()
+            status.set(run.name, status="done", returncode=0)
+        except Exception as e:  # noqa: BLE001 - a failed job is recorded; the others go on
+            failed += 1
+            status.set(run.name, status="failed", error=str(e).splitlines()[-1] if str(e) else type(e).__name__)
+    print(status.table(), flush=True)
+    return 1 if failed else 0
+
+
+def main(argv: List[str]) -> int:
+    ours, extra = (argv[: argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
+    args = tyro.cli(Args, args=ours, description=__doc__)
+    if args.retries < 0:
+        fail(f"--retries must be >= 0, got {args.retries}")
+    if args.workers is not None and args.workers <= 0:
+        fail(f"--workers must be a positive integer, got {args.workers}")
+    runs = expand(args, extra)
+    sweep_dir = os.path.abspath(args.sweep_dir or os.path.join("sweeps", args.grid))
+    if args.launcher == "print":
+        for run in runs:
+            print(shlex.join(plan(run, sweep_dir, args)[1] or ["#", "done:", run.name]))
+        return 0
+    actions = {r.name: plan(r, sweep_dir, args)[0] for r in runs}
+    steps_left = {r.name: 0 if actions[r.name] == "skip" else r.total_timesteps for r in runs}
+    hours = sum(steps_left[r.name] / (args.sps or MEASURED_SPS[r.method]) for r in runs) / 3600
+    if args.dry_run:
+        for run in runs:
+            print(f"{actions[run.name]:<7} {run.name:<48} {run.total_timesteps:>9} steps")
+    counts = {a: sum(1 for v in actions.values() if v == a) for a in ("start", "resume", "skip")}
+    print(f"grid {args.grid}: {len(runs)} runs ({counts['start']} to start, {counts['resume']} to resume, "
+          f"{counts['skip']} done); compute left ~{hours:.1f} CPU-core-hours at "
+          f"{'--sps ' + str(args.sps) if args.sps else 'the SPS measured here'} per run "
+          f"(~{hours / max(1, args.workers or len(os.sched_getaffinity(0))):.1f} h on this machine's pool)", flush=True)
+    if args.dry_run:
+        return 0
+    os.makedirs(os.path.join(sweep_dir, "logs"), exist_ok=True)
+    os.makedirs(os.path.join(sweep_dir, "runs"), exist_ok=True)
+    status = Status(sweep_dir, runs, args, [sys.executable] + sys.argv)
+    for run in runs:
+        if actions[run.name] == "skip":
+            status.set(run.name, status="done", returncode=0)
+    return (run_local if args.launcher == "local" else run_slurm)(runs, sweep_dir, args, status)
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
