@@ -1,0 +1,533 @@
+"""The paper's tables and figures from a folder of runs (a sweep folder, a runs/ folder, or run folders).
+
+    python report.py sweeps/repro                       # -> sweeps/repro/report/: report.md, report.csv, PNGs
+    python report.py sweeps/fig5 --last-evals 5         # "final performance" = mean of the last 5 evaluations
+    python report.py sweeps/repro --at-step 50000       # every run as it was at step 50000 (unfinished ones too)
+
+Each run is read from its args.json and its TensorBoard events (eval/episodic_return). Runs are
+grouped by env, method, target sparsity and any other flag that differs between runs of the same
+env, method and sparsity. A cell's score is each seed's final performance divided by the mean final
+performance of dense SAC on the same env (%), reported as mean ± std over seeds with the seed count,
+and the paper's own value beside it where the paper has that cell (paper_results.csv, Tables 1-5).
+Aggregates across envs use rliable: the IQM of normalized scores with 95% stratified-bootstrap CIs,
+and the probability that each PlaD variant improves on each baseline. Unfinished, failed and missing
+runs are listed, never dropped silently; a cell whose runs have different step counts is refused.
+"""
+
+import csv
+import json
+import os
+import sys
+from collections import defaultdict
+from dataclasses import dataclass
+from typing import Dict, List, Optional, Tuple
+
+import numpy as np
+import tyro
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+PAPER_RESULTS = os.path.join(HERE, "paper_results.csv")
+EVAL_TAG = "eval/episodic_return"
+DENSE = "dense"
+PAPER_ROW = {"plad-reference": "plad"}  # both readings of PlaD sit beside the paper's one PlaD row
+# Flags that never make two runs different experiments (seeds, bookkeeping, logging, output).
+NOT_A_SETTING = {"seed", "exp_name", "run_name", "runs_dir", "resume", "eval_freq", "eval_episodes", "log_freq",
+                 "progress_freq", "track_wsr_freq", "checkpoint_freq", "keep_checkpoints", "save_model",
+                 "total_timesteps", "env_id", "prune_method", "target_sparsity"}
+
+
+@dataclass
+class Args:
+    folders: tyro.conf.Positional[Tuple[str, ...]]
+    """sweep folders, runs folders or run folders (searched for run folders: those with an args.json)"""
+    out: Optional[str] = None
+    """folder for report.md, report.csv and the plots (None: {first folder}/report)"""
+    last_evals: int = 3
+    """final performance = the mean of a run's last K evaluations (eval/episodic_return); the paper does not
+    define it"""
+    at_step: Optional[int] = None
+    """score every run as it was at this env step (its evaluations up to it); runs that reached it count
+    whether or not they finished (None: finished runs, at their end)"""
+    bootstrap_reps: int = 2000
+    """rliable's stratified-bootstrap resamples for the 95% CIs"""
+    bootstrap_seed: int = 0
+    """seed of the bootstrap (the report is reproducible)"""
+    plots: bool = True
+    """write the learning-curve and score-vs-sparsity PNGs"""
+
+
+@dataclass
+class RunRecord:
+    path: str
+    env: str
+    method: str
+    sparsity: Optional[float]
+    seed: int
+    total_timesteps: int
+    finished: bool
+    steps: np.ndarray  # evaluation steps
+    returns: np.ndarray  # eval/episodic_return at those steps
+    args: dict
+    variant: str = ""
+
+
+def fail(msg: str):
+    raise SystemExit(f"error: {msg}")
+
+
+# --- Reading runs ----------------------------------------------------------------------------------
+
+
+def read_scalar(run_dir: str, tag: str) -> Tuple[np.ndarray, np.ndarray]:
+    """(steps, values) of one scalar, through TensorBoard's own reader (which drops the events a
+    resumed run purged, as TensorBoard does)."""
+    from tensorboard.backend.event_processing import event_accumulator
+
+    acc = event_accumulator.EventAccumulator(run_dir, size_guidance={event_accumulator.SCALARS: 0})
+    acc.Reload()
+    if tag not in acc.Tags()["scalars"]:
+        return np.zeros(0, dtype=np.int64), np.zeros(0)
+    events = acc.Scalars(tag)
+    return np.array([e.step for e in events], dtype=np.int64), np.array([e.value for e in events], dtype=np.float64)
+
+
+def method_label(args: dict) -> str:
+    """The sweep's method name of a run, read from its arguments (see sweep.METHODS)."""
+    method = args["prune_method"]
+    if method == "plad":
+        if args.get("dwr_form") == "layernorm" and not args.get("collection_counts_steps", True):
+            return "plad-reference"
+        if not args["memory_reset"]:
+            return "plad-small-buffer" if args["buffer_size"] <= 200_000 else "plad-no-reset"
+        if not args["dwr"]:
+            return "plad-no-dwr"
+    return method
+
+
+def sweep_methods(folder: str) -> Dict[str, str]:
+    """run name -> method of a sweep.json in `folder` or its parents (rlx2-3m is only known there)."""
+    for parent in (folder, os.path.dirname(folder), os.path.dirname(os.path.dirname(folder))):
+        path = os.path.join(parent, "sweep.json")
+        if os.path.isfile(path):
+            with open(path) as f:
+                return {name: s["method"] for name, s in json.load(f)["runs"].items()}
+    return {}
+
+
+def find_run_dirs(folders: Tuple[str, ...]) -> List[str]:
+    found = []
+    for folder in folders:
+        if not os.path.isdir(folder):
+            fail(f"{folder!r} is not a folder")
+        for root, dirs, files in os.walk(folder):
+            dirs[:] = sorted(d for d in dirs if ".incomplete-" not in d and d not in ("checkpoints", "report"))
+            if "args.json" in files:
+                found.append(root)
+                dirs[:] = []
+    return found
+
+
+def load_runs(folders: Tuple[str, ...]) -> List[RunRecord]:
+    records = []
+    for run_dir in find_run_dirs(folders):
+        with open(os.path.join(run_dir, "args.json")) as f:
+            args = json.load(f)
+        done = {}
+        if os.path.isfile(os.path.join(run_dir, "done.json")):
+            with open(os.path.join(run_dir, "done.json")) as f:
+                done = json.load(f)
+        method = sweep_methods(os.path.dirname(run_dir)).get(os.path.basename(run_dir)) or method_label(args)
+        sparsity = None if method in (DENSE, "dqn-dense") else float(args["target_sparsity"])
+        steps, returns = read_scalar(run_dir, EVAL_TAG)
+        records.append(RunRecord(run_dir, args["env_id"], method, sparsity, int(args["seed"]), int(args["total_timesteps"]),
+                                 done.get("total_timesteps", -1) >= args["total_timesteps"], steps, returns, args))
+    return records
+
+
+def mark_variants(records: List[RunRecord]):
+    """Runs of one env, method and sparsity whose other settings differ get those settings as a
+    variant label (e.g. "dwr_gain=none"), so that they are never averaged together."""
+    groups = defaultdict(list)
+    for r in records:
+        groups[(r.env, r.method, r.sparsity)].append(r)
+    for group in groups.values():
+        keys = sorted({k for r in group for k in r.args} - NOT_A_SETTING)
+        differing = [k for k in keys if len({json.dumps(r.args.get(k)) for r in group}) > 1]
+        for r in group:
+            r.variant = " ".join(f"{k}={r.args.get(k)}" for k in differing)
+
+
+# --- Final performance and normalized scores --------------------------------------------------------
+
+
+def final_performance(steps: np.ndarray, returns: np.ndarray, last_evals: int, at_step: Optional[int] = None) -> float:
+    """The report's one definition of a run's final performance: the mean of its last `last_evals`
+    evaluations (at or before `at_step` if given). NaN if the run has no evaluation there."""
+    keep = steps <= at_step if at_step is not None else np.ones(len(steps), dtype=bool)
+    values = returns[keep][-last_evals:]
+    return float(np.mean(values)) if len(values) else float("nan")
+
+
+@dataclass
+class Cell:
+    env: str
+    method: str
+    sparsity: Optional[float]
+    variant: str
+    steps: int
+    seeds: List[int]
+    finals: np.ndarray  # per seed
+    normalized: np.ndarray  # per seed, % of dense SAC on the env
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.normalized))
+
+    @property
+    def std(self) -> float:
+        """Sample standard deviation over seeds (ddof=1; 0 for one seed)."""
+        return float(np.std(self.normalized, ddof=1)) if len(self.normalized) > 1 else 0.0
+
+
+def usable(records: List[RunRecord], at_step: Optional[int]) -> Tuple[List[RunRecord], List[Tuple[RunRecord, str]]]:
+    """The runs that count, and (run, why not) for the others."""
+    ok, left_out = [], []
+    for r in records:
+        reached = int(r.steps.max()) if len(r.steps) else 0
+        if at_step is None and not r.finished:
+            left_out.append((r, f"unfinished (last evaluation at step {reached} of {r.total_timesteps})"))
+        elif at_step is not None and reached < at_step:
+            left_out.append((r, f"has not reached step {at_step} (last evaluation at step {reached})"))
+        elif not len(r.steps):
+            left_out.append((r, "no evaluation (eval/episodic_return) in its events"))
+        else:
+            ok.append(r)
+    return ok, left_out
+
+
+def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]) -> Dict[tuple, Cell]:
+    """Cells keyed (env, method, sparsity, variant), each normalized by the mean final performance of
+    dense SAC on its env. Refuses a cell (or a dense reference) whose runs have different step counts."""
+    groups = defaultdict(list)
+    for r in records:
+        groups[(r.env, r.method, r.sparsity, r.variant)].append(r)
+    finals = {}
+    for key, group in groups.items():
+        steps = sorted({at_step or r.total_timesteps for r in group})
+        if len(steps) > 1:
+            fail(f"cell {format_key(key)} mixes runs of {' and '.join(map(str, steps))} steps "
+                 f"({', '.join(os.path.basename(r.path) for r in group)}): report them apart or use --at-step")
+        group.sort(key=lambda r: r.seed)
+        finals[key] = (steps[0], [r.seed for r in group],
+                       np.array([final_performance(r.steps, r.returns, last_evals, at_step) for r in group]))
+    dense = {}
+    for (env, method, sparsity, variant), (steps, _, values) in finals.items():
+        if method == DENSE:
+            if env in dense:
+                fail(f"env {env}: more than one dense SAC setting ({variant!r} and another): the normalization would be ambiguous")
+            dense[env] = float(np.mean(values))
+    cells = {}
+    for key, (steps, seeds, values) in finals.items():
+        env = key[0]
+        reference = dense.get(env)
+        normalized = values / reference * 100.0 if reference else np.full(len(values), np.nan)
+        cells[key] = Cell(env, key[1], key[2], key[3], steps, seeds, values, normalized)
+    return cells
+
+
+def format_key(key: tuple) -> str:
+    env, method, sparsity, variant = key
+    return f"{env} / {method}" + (f" @ {sparsity:g}" if sparsity is not None else "") + (f" [{variant}]" if variant else "")
+
+
+# --- The paper's values -------------------------------------------------------------------------------
+
+
+def paper_values() -> Dict[tuple, Tuple[str, float, float]]:
+    """(env, method, sparsity) -> (table, mean, std) from paper_results.csv (Tables 1-5, typed from the
+    paper; where Table 1 and Tables 2-5 both have a cell, Tables 2-5 win, as the larger study)."""
+    out = {}
+    with open(PAPER_RESULTS) as f:
+        for row in sorted(csv.DictReader(f), key=lambda row: row["table"] != "Table 1"):
+            out[(row["env"], row["method"], float(row["sparsity"]))] = (row["table"], float(row["mean"]), float(row["std"]))
+    return out
+
+
+def cell_text(cell: Optional[Cell], paper: Optional[tuple]) -> str:
+    ours = "-" if cell is None else (f"{cell.mean:.1f} ± {cell.std:.1f} (n={len(cell.seeds)})" if np.isfinite(cell.mean)
+                                     else f"no dense reference (n={len(cell.seeds)})")
+    return ours + (f" [paper {paper[1]:.1f} ± {paper[2]:.1f}]" if paper else "")
+
+
+# --- Tables -------------------------------------------------------------------------------------------
+
+
+def method_rank(method: str) -> tuple:
+    """Methods in the order of sweep.METHODS (dense first, the paper's table order), others after."""
+    import sweep
+
+    known = list(sweep.METHODS)
+    return (known.index(method) if method in known else len(known), method)
+
+
+def markdown_tables(cells: Dict[tuple, Cell], paper: dict) -> str:
+    """Tables 2-5's layout per env (rows = methods, columns = sparsities) and Table 1's (rows = method and
+    sparsity, columns = envs), plus dense SAC's raw final returns."""
+    out = []
+    envs = sorted({c.env for c in cells.values()})
+    sparse = [c for c in cells.values() if c.sparsity is not None]
+    dense = {c.env: c for c in cells.values() if c.method == DENSE}
+    steps = sorted({c.steps for c in cells.values()})
+    out.append(f"Final performance as % of dense SAC on the same env (mean ± std over seeds, n seeds); "
+               f"[paper] = the paper's value for that cell. Steps per run: {', '.join(map(str, steps))}.\n")
+    rows = sorted({(c.method, c.variant) for c in sparse}, key=lambda mv: (method_rank(mv[0]), mv[1]))
+    for env in envs:
+        sparsities = sorted({c.sparsity for c in sparse if c.env == env})
+        if not sparsities:
+            continue
+        out.append(f"### {env} (Tables 2-5 layout)\n")
+        out.append("| method | " + " | ".join(f"{s:g}" for s in sparsities) + " |")
+        out.append("|---|" + "---|" * len(sparsities))
+        for method, variant in rows:
+            line = [cell_text(cells.get((env, method, s, variant)), paper.get((env, PAPER_ROW.get(method, method), s)) if not variant else None)
+                    for s in sparsities]
+            if any(not t.startswith("-") for t in line):
+                out.append(f"| {method}{' [' + variant + ']' if variant else ''} | " + " | ".join(line) + " |")
+        out.append("")
+    if sparse:
+        out.append("### All envs (Table 1 layout)\n")
+        out.append("| method | sparsity | " + " | ".join(envs) + " |")
+        out.append("|---|---|" + "---|" * len(envs))
+        for method, variant in rows:
+            for s in sorted({c.sparsity for c in sparse if c.method == method and c.variant == variant}):
+                line = [cell_text(cells.get((env, method, s, variant)), paper.get((env, PAPER_ROW.get(method, method), s)) if not variant else None)
+                        for env in envs]
+                out.append(f"| {method}{' [' + variant + ']' if variant else ''} | {s:g} | " + " | ".join(line) + " |")
+        out.append("")
+    if dense:
+        out.append("### Dense SAC, raw final return (the 100% of each env)\n")
+        out.append("| env | mean ± std | seeds | steps |\n|---|---|---|---|")
+        for env, c in sorted(dense.items()):
+            std = float(np.std(c.finals, ddof=1)) if len(c.finals) > 1 else 0.0
+            out.append(f"| {env} | {np.mean(c.finals):.1f} ± {std:.1f} | {len(c.seeds)} | {c.steps} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def write_csv(path: str, cells: Dict[tuple, Cell], paper: dict):
+    rows = []
+    for key, c in sorted(cells.items(), key=lambda kv: format_key(kv[0])):
+        p = paper.get((c.env, PAPER_ROW.get(c.method, c.method), c.sparsity)) if not c.variant else None
+        rows.append({"env": c.env, "method": c.method, "sparsity": "" if c.sparsity is None else c.sparsity,
+                     "variant": c.variant, "steps": c.steps, "seeds": " ".join(map(str, c.seeds)), "n": len(c.seeds),
+                     "final_mean": float(np.mean(c.finals)), "normalized_mean": c.mean, "normalized_std": c.std,
+                     "paper_table": p[0] if p else "", "paper_mean": p[1] if p else "", "paper_std": p[2] if p else ""})
+    save_text(path, to_csv(rows))
+
+
+def to_csv(rows: List[dict]) -> str:
+    import io
+
+    buf = io.StringIO()
+    if rows:
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+    return buf.getvalue()
+
+
+def save_text(path: str, text: str):
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+# --- Aggregates across envs (rliable) --------------------------------------------------------------------
+
+
+def score_matrices(cells: Dict[tuple, Cell]) -> Dict[Tuple[str, float, str], np.ndarray]:
+    """(method, sparsity, variant) -> normalized scores (fractions of dense SAC) as rliable wants them,
+    runs x envs, over the envs where the method has runs, with as many seeds per env as the env with fewest."""
+    by_method = defaultdict(dict)
+    for c in cells.values():
+        if c.sparsity is not None and np.all(np.isfinite(c.normalized)):
+            by_method[(c.method, c.sparsity, c.variant)][c.env] = c.normalized / 100.0
+    out = {}
+    for key, per_env in by_method.items():
+        n = min(len(v) for v in per_env.values())
+        out[key] = np.stack([per_env[env][:n] for env in sorted(per_env)], axis=1)
+    return out
+
+
+def aggregates(cells: Dict[tuple, Cell], reps: int, seed: int) -> Tuple[str, List[dict]]:
+    """IQM with 95% stratified-bootstrap CIs per method and sparsity, and the probability of
+    improvement of every PlaD variant over every other method at the same sparsity."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    matrices = score_matrices(cells)
+    if not matrices:
+        return "", []
+    envs_of = {k: v.shape[1] for k, v in matrices.items()}
+    names = {k: f"{k[0]}{' [' + k[2] + ']' if k[2] else ''} @ {k[1]:g}" for k in matrices}
+    iqm, iqm_ci = rly.get_interval_estimates({names[k]: v for k, v in matrices.items()},
+                                             lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
+                                             random_state=np.random.RandomState(seed))
+    lines = ["### Aggregate over envs (rliable): IQM of normalized scores, 95% stratified-bootstrap CI\n",
+             "| method @ sparsity | envs | runs per env | IQM (% of dense) | 95% CI |", "|---|---|---|---|---|"]
+    rows = []
+    for k in sorted(matrices, key=lambda k: (k[1], method_rank(k[0]), k[2])):
+        n = names[k]
+        lines.append(f"| {n} | {envs_of[k]} | {matrices[k].shape[0]} | {100 * iqm[n][0]:.1f} | "
+                     f"[{100 * iqm_ci[n][0][0]:.1f}, {100 * iqm_ci[n][1][0]:.1f}] |")
+        rows.append({"kind": "iqm", "method": k[0], "sparsity": k[1], "variant": k[2], "value": iqm[n][0],
+                     "ci_low": iqm_ci[n][0][0], "ci_high": iqm_ci[n][1][0]})
+    pairs = {}
+    for a in matrices:
+        for b in matrices:
+            if a[0].startswith("plad") and a != b and a[1] == b[1] and matrices[a].shape[1] == matrices[b].shape[1]:
+                pairs[(a, b)] = (matrices[a], matrices[b])
+    if pairs:
+        labels = {p: f"{names[p[0]]} > {names[p[1]]}" for p in pairs}
+        prob, prob_ci = rly.get_interval_estimates({labels[p]: v for p, v in pairs.items()},
+                                                   lambda x, y: metrics.probability_of_improvement(x, y), reps=reps,
+                                                   random_state=np.random.RandomState(seed))
+        lines += ["", "### Probability of improvement, P(X > Y), 95% stratified-bootstrap CI\n",
+                  "| X > Y | P | 95% CI |", "|---|---|---|"]
+        for p in sorted(pairs, key=lambda p: labels[p]):
+            n = labels[p]
+            lines.append(f"| {n} | {float(prob[n]):.2f} | [{float(prob_ci[n][0]):.2f}, {float(prob_ci[n][1]):.2f}] |")
+            rows.append({"kind": "probability_of_improvement", "method": f"{p[0][0]} > {p[1][0]}", "sparsity": p[0][1],
+                         "variant": p[0][2], "value": float(prob[n]), "ci_low": float(prob_ci[n][0]),
+                         "ci_high": float(prob_ci[n][1])})
+    return "\n".join(lines) + "\n", rows
+
+
+# --- Plots -----------------------------------------------------------------------------------------------
+
+
+def plot_curves(records: List[RunRecord], path: str, at_step: Optional[int]):
+    """Fig. 6's layout: per env, eval return against steps, mean ± std band over seeds, one line per
+    method and sparsity, dense SAC dashed. Seeds are averaged at the evaluation steps they all have."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    envs = sorted({r.env for r in records})
+    fig, axes = plt.subplots(1, len(envs), figsize=(5.5 * len(envs), 4), squeeze=False)
+    for ax, env in zip(axes[0], envs):
+        groups = defaultdict(list)
+        for r in records:
+            if r.env == env:
+                groups[(r.method, r.sparsity, r.variant)].append(r)
+        for (method, sparsity, variant) in sorted(groups, key=lambda k: (method_rank(k[0]), str(k))):
+            group = groups[(method, sparsity, variant)]
+            common = set(group[0].steps.tolist())
+            for r in group[1:]:
+                common &= set(r.steps.tolist())
+            steps = np.array(sorted(s for s in common if at_step is None or s <= at_step))
+            if not len(steps):
+                continue
+            values = np.stack([r.returns[np.searchsorted(r.steps, steps)] for r in group])
+            mean, std = values.mean(0), values.std(0)
+            label = method + (f" {sparsity:g}" if sparsity is not None else "") + (f" [{variant}]" if variant else "") + f" (n={len(group)})"
+            line, = ax.plot(steps, mean, "--" if method == DENSE else "-", color="k" if method == DENSE else None, label=label)
+            ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.15)
+        ax.set_title(env)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("eval return (deterministic policy)")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_sparsity(cells: Dict[tuple, Cell], path: str):
+    """Fig. 5's layout: per env, normalized score (% of dense SAC) against target sparsity, one line per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sparse = [c for c in cells.values() if c.sparsity is not None and np.isfinite(c.mean)]
+    envs = sorted({c.env for c in sparse})
+    if not envs:
+        return
+    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 4), squeeze=False)
+    for ax, env in zip(axes[0], envs):
+        for method, variant in sorted({(c.method, c.variant) for c in sparse if c.env == env}):
+            line = sorted((c for c in sparse if c.env == env and c.method == method and c.variant == variant),
+                          key=lambda c: c.sparsity)
+            dotted = method in ("static", "set", "rigl", "rlx2", "rlx2-3m")  # sparse-to-sparse, dotted as in Fig. 5
+            ax.errorbar([c.sparsity for c in line], [c.mean for c in line], yerr=[c.std for c in line], capsize=3,
+                        linestyle=":" if dotted else "-", marker="o", label=method + (f" [{variant}]" if variant else ""))
+        ax.axhline(100, color="k", linestyle="--", linewidth=0.8)
+        ax.set_title(env)
+        ax.set_xlabel("target sparsity")
+        ax.set_ylabel("% of dense SAC")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# --- Missing runs -----------------------------------------------------------------------------------------
+
+
+def missing_from_sweeps(folders: Tuple[str, ...], records: List[RunRecord]) -> List[str]:
+    """Runs a sweep.json lists that have no run folder, or that it marks failed."""
+    have = {os.path.basename(r.path) for r in records}
+    out = []
+    for folder in folders:
+        path = os.path.join(folder, "sweep.json")
+        if os.path.isfile(path):
+            with open(path) as f:
+                for name, s in json.load(f)["runs"].items():
+                    if s["status"] == "failed":
+                        out.append(f"{name}: failed (exit {s.get('returncode')}; {s.get('log')})")
+                    elif name not in have:
+                        out.append(f"{name}: no run folder yet (sweep status {s['status']})")
+    return out
+
+
+def main(argv: Optional[List[str]] = None) -> str:
+    args = tyro.cli(Args, args=argv, description=__doc__)
+    if args.last_evals <= 0:
+        fail(f"--last-evals must be a positive integer, got {args.last_evals}")
+    if args.at_step is not None and args.at_step <= 0:
+        fail(f"--at-step must be a positive integer, got {args.at_step}")
+    records = load_runs(args.folders)
+    if not records:
+        fail(f"no run folders (with an args.json) under {', '.join(args.folders)}")
+    out_dir = args.out or os.path.join(args.folders[0], "report")
+    os.makedirs(out_dir, exist_ok=True)
+    mark_variants(records)
+    ok, left_out = usable(records, args.at_step)
+    cells = make_cells(ok, args.last_evals, args.at_step)
+    paper = paper_values()
+    final = (f"mean of the last {args.last_evals} evaluations" + (f" at or before step {args.at_step}" if args.at_step else ""))
+    text = [f"# Report: {', '.join(args.folders)}\n", f"Final performance = {final} (eval/episodic_return, "
+            f"deterministic policy). {len(ok)} runs counted.\n", markdown_tables(cells, paper)]
+    agg_text, agg_rows = aggregates(cells, args.bootstrap_reps, args.bootstrap_seed) if cells else ("", [])
+    text.append(agg_text)
+    not_counted = [f"{os.path.relpath(r.path)}: {why}" for r, why in left_out] + missing_from_sweeps(args.folders, records)
+    no_dense = sorted({c.env for c in cells.values() if not np.all(np.isfinite(c.normalized))})
+    if no_dense:
+        not_counted += [f"env {env}: no finished dense SAC run to normalize by" for env in no_dense]
+    text.append("### Not counted\n\n" + ("\n".join(f"- {line}" for line in not_counted) if not_counted else "none") + "\n")
+    report = "\n".join(text)
+    save_text(os.path.join(out_dir, "report.md"), report)
+    write_csv(os.path.join(out_dir, "report.csv"), cells, paper)
+    save_text(os.path.join(out_dir, "aggregates.csv"), to_csv(agg_rows))
+    if args.plots:
+        plot_curves(ok, os.path.join(out_dir, "curves.png"), args.at_step)
+        plot_sparsity(cells, os.path.join(out_dir, "sparsity.png"))
+    print(report)
+    print(f"written to {out_dir}/: report.md, report.csv, aggregates.csv" + (", curves.png, sparsity.png" if args.plots else ""))
+    return out_dir
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
