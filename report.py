@@ -34,6 +34,7 @@ PAPER_ROW = {"plad-reference": "plad"}  # both readings of PlaD sit beside the p
 NOT_A_SETTING = {"seed", "exp_name", "run_name", "runs_dir", "resume", "eval_freq", "eval_episodes", "log_freq",
                  "progress_freq", "track_wsr_freq", "checkpoint_freq", "keep_checkpoints", "save_model",
                  "total_timesteps", "env_id", "prune_method", "target_sparsity"}
+FRACTIONS_OF_RUN = ("prune_start", "prune_end", "mask_update_end")  # their defaults scale with --total-timesteps
 
 
 @dataclass
@@ -145,16 +146,28 @@ def load_runs(folders: Tuple[str, ...]) -> List[RunRecord]:
 
 
 def mark_variants(records: List[RunRecord]):
-    """Runs of one env, method and sparsity whose other settings differ get those settings as a
-    variant label (e.g. "dwr_gain=none"), so that they are never averaged together."""
+    """Runs of one method and sparsity (over all envs) whose other settings differ get those settings
+    as a variant label (e.g. "dwr_gain=none"), so that they are never averaged together."""
     groups = defaultdict(list)
     for r in records:
-        groups[(r.env, r.method, r.sparsity)].append(r)
+        groups[(r.method, r.sparsity)].append(r)
     for group in groups.values():
-        keys = sorted({k for r in group for k in r.args} - NOT_A_SETTING)
-        differing = [k for k in keys if len({json.dumps(r.args.get(k)) for r in group}) > 1]
-        for r in group:
-            r.variant = " ".join(f"{k}={r.args.get(k)}" for k in differing)
+        settings = [setting_values(r.args) for r in group]
+        keys = sorted({k for s in settings for k in s})
+        differing = [k for k in keys if len({json.dumps(s.get(k)) for s in settings}) > 1]
+        for r, s in zip(group, settings):
+            r.variant = " ".join(f"{k}={s.get(k)}" for k in differing)
+
+
+def setting_values(args: dict) -> dict:
+    """A run's settings that make it a different experiment; schedule points that default to
+    fractions of the run are compared as fractions, so runs of other lengths are the same setting
+    (and a cell that mixes lengths is refused, not split)."""
+    out = {k: v for k, v in args.items() if k not in NOT_A_SETTING}
+    for k in FRACTIONS_OF_RUN:
+        if out.get(k) is not None:
+            out[k] = f"{out[k] / args['total_timesteps']:g} of the run"
+    return out
 
 
 # --- Final performance and normalized scores --------------------------------------------------------
@@ -363,9 +376,12 @@ def score_matrices(cells: Dict[tuple, Cell]) -> Dict[Tuple[str, float, str], np.
 def aggregates(cells: Dict[tuple, Cell], reps: int, seed: int) -> Tuple[str, List[dict]]:
     """IQM with 95% stratified-bootstrap CIs per method and sparsity, and the probability of
     improvement of every PlaD variant over every other method at the same sparsity."""
+    import warnings
+
     from rliable import library as rly
     from rliable import metrics
 
+    warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)  # arch, via rliable
     matrices = score_matrices(cells)
     if not matrices:
         return "", []
@@ -397,10 +413,10 @@ def aggregates(cells: Dict[tuple, Cell], reps: int, seed: int) -> Tuple[str, Lis
                   "| X > Y | P | 95% CI |", "|---|---|---|"]
         for p in sorted(pairs, key=lambda p: labels[p]):
             n = labels[p]
-            lines.append(f"| {n} | {float(prob[n]):.2f} | [{float(prob_ci[n][0]):.2f}, {float(prob_ci[n][1]):.2f}] |")
+            value, (low, high) = float(np.ravel(prob[n])[0]), np.ravel(prob_ci[n])[:2].astype(float)
+            lines.append(f"| {n} | {value:.2f} | [{low:.2f}, {high:.2f}] |")
             rows.append({"kind": "probability_of_improvement", "method": f"{p[0][0]} > {p[1][0]}", "sparsity": p[0][1],
-                         "variant": p[0][2], "value": float(prob[n]), "ci_low": float(prob_ci[n][0]),
-                         "ci_high": float(prob_ci[n][1])})
+                         "variant": p[0][2], "value": value, "ci_low": low, "ci_high": high})
     return "\n".join(lines) + "\n", rows
 
 

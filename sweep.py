@@ -168,6 +168,8 @@ class Args:
     """slurm: memory per run in GB (a 1M SAC buffer is about 0.3 GB; DQN's 1M frame memory 7.1 GB)"""
     timeout_min: int = 720
     """slurm: time limit of one job; a run that needs longer checkpoints on submitit's signal and is requeued"""
+    signal_delay_s: int = 180
+    """slurm: seconds before the time limit at which submitit signals the job (time to write a checkpoint)"""
     max_parallel: int = 64
     """slurm: most array jobs running at once"""
     slurm_executor: Literal["slurm", "local", "debug"] = "slurm"
@@ -384,6 +386,7 @@ def run_once(run: Run, sweep_dir: str, args: Args, core: Optional[int], status: 
         pin = (lambda: os.sched_setaffinity(0, {core})) if core is not None else None
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, preexec_fn=pin, cwd=HERE)
         children[run.name] = proc
+        status.set(run.name, pid=proc.pid)
         try:
             return proc.wait()
         finally:
@@ -456,10 +459,14 @@ class TrainingJob:
         if action == "start":
             move_aside(os.path.join(self.sweep_dir, "runs", self.run.name))
         with open(os.path.join(self.sweep_dir, "logs", f"{self.run.name}.log"), "a") as log:
-            log.write(f"# {datetime.datetime.now().isoformat(timespec='seconds')} {action} (submitit): {shlex.join(cmd)}\n")
+            log.write(f"# {datetime.datetime.now().isoformat(timespec='seconds')} {action} (submitit job pid {os.getpid()}): "
+                      f"{shlex.join(cmd)}\n")
             log.flush()
             self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=HERE)
-            rc = self.proc.wait()
+            # poll, not wait(): a blocking wait holds the Popen's lock, and checkpoint(), which submitit's
+            # signal handler calls in this thread, could then never reap the stopped process
+            while (rc := self.proc.poll()) is None:
+                time.sleep(1.0)
         if rc == EXIT_STOPPED:  # SLURM signalled the training process itself: give submitit's handler time to requeue
             time.sleep(60)
         if rc != 0:
@@ -485,7 +492,8 @@ def run_slurm(runs: List[Run], sweep_dir: str, args: Args, status: Status) -> in
     cluster = None if args.slurm_executor == "slurm" else args.slurm_executor
     executor = submitit.AutoExecutor(folder=os.path.join(sweep_dir, "submitit", "%j"), cluster=cluster)
     params = dict(timeout_min=args.timeout_min, cpus_per_task=args.cpus_per_task, mem_gb=args.mem_gb,
-                  slurm_array_parallelism=args.max_parallel, name=f"sweep-{args.grid}")
+                  slurm_array_parallelism=args.max_parallel, name=f"sweep-{args.grid}",
+                  slurm_signal_delay_s=args.signal_delay_s)
     if args.gpus_per_task:
         params["gpus_per_node"] = args.gpus_per_task
     if args.partition:

@@ -1,0 +1,257 @@
+"""sweep.py and report.py. Bugs caught: a sweep that restarts a killed run instead of resuming it,
+or reruns a finished one; a requeued SLURM job (submitit) that does not resume; report numbers
+normalized by the wrong reference, averaged over the wrong evaluations or seeds, runs of different
+settings or step counts averaged together, an IQM or probability of improvement computed wrongly,
+and unfinished or missing runs dropped without a word."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict
+
+import pytest
+
+import plad_sac_jax as psac
+import report
+import sweep
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+# --- report.py on synthetic runs with known values -------------------------------------------------
+
+
+def write_run(root, name, env, method, seed, evals, total=3000, done=True, **flags):
+    """A run folder as the SAC script writes it: resolved args.json, eval/episodic_return events at
+    steps 750, 1500, ... and done.json if finished."""
+    args = psac.resolve_args(psac.Args(env_id=env, prune_method=method, seed=seed, total_timesteps=total, learning_starts=500,
+                                       target_sparsity=None if method == "dense" else 0.9, **flags))
+    run_dir = os.path.join(root, name)
+    os.makedirs(run_dir)
+    with open(os.path.join(run_dir, "args.json"), "w") as f:
+        json.dump(asdict(args), f)
+    writer = psac.SummaryWriter(run_dir)
+    for i, value in enumerate(evals):
+        writer.add_scalar("eval/episodic_return", value, 750 * (i + 1))
+    writer.close()
+    if done:
+        with open(os.path.join(run_dir, "done.json"), "w") as f:
+            json.dump({"total_timesteps": total}, f)
+    return run_dir
+
+
+H, P = "HalfCheetah-v4", "Hopper-v4"
+# Final performance with --last-evals 2 = the mean of the last two values.
+# HalfCheetah: dense 300 and 400 (reference 350); plad 350 -> 100%, 140 -> 40%; magnitude 175 -> 50%, 210 -> 60%
+# Hopper:      dense 1000 and 3000 (reference 2000); plad 2400 -> 120%, 1600 -> 80%; magnitude 1800 -> 90%, 1000 -> 50%
+RUNS = [(H, "dense", 1, [0, 100, 200, 400]), (H, "dense", 2, [0, 100, 300, 500]),
+        (H, "plad", 1, [0, 100, 350, 350]), (H, "plad", 2, [0, 100, 140, 140]),
+        (H, "magnitude", 1, [0, 100, 175, 175]), (H, "magnitude", 2, [0, 100, 210, 210]),
+        (P, "dense", 1, [0, 500, 1000, 1000]), (P, "dense", 2, [0, 500, 3000, 3000]),
+        (P, "plad", 1, [0, 500, 2400, 2400]), (P, "plad", 2, [0, 500, 1600, 1600]),
+        (P, "magnitude", 1, [0, 500, 1800, 1800]), (P, "magnitude", 2, [0, 500, 1000, 1000])]
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sweep")
+    runs = root / "runs"
+    for env, method, seed, evals in RUNS:
+        write_run(runs, f"{env}__{method}__s{seed}", env, method, seed, evals)
+    write_run(runs, f"{H}__rigl__s1", H, "rigl", 1, [0, 100], done=False)  # killed at step 1500
+    with open(root / "sweep.json", "w") as f:  # the sweep knows two more runs: one failed, one never started
+        json.dump({"runs": {f"{P}__rigl__s1": {"status": "pending", "method": "rigl"},
+                            f"{P}__rigl__s2": {"status": "failed", "returncode": 3, "log": "logs/x.log", "method": "rigl"}}}, f)
+    return root
+
+
+def read_csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_report_numbers_on_synthetic_runs(synthetic, tmp_path):
+    out = report.main([str(synthetic), "--last-evals", "2", "--out", str(tmp_path), "--bootstrap-reps", "200", "--no-plots"])
+    cells = {(r["env"], r["method"]): r for r in read_csv(os.path.join(out, "report.csv"))}
+    expected = {(H, "plad"): (70.0, 42.4264), (H, "magnitude"): (55.0, 7.0711), (P, "plad"): (100.0, 28.2843),
+                (P, "magnitude"): (70.0, 28.2843), (H, "dense"): (100.0, 20.2031), (P, "dense"): (100.0, 70.7107)}
+    for key, (mean, std) in expected.items():
+        assert float(cells[key]["normalized_mean"]) == pytest.approx(mean, abs=1e-3), key
+        assert float(cells[key]["normalized_std"]) == pytest.approx(std, abs=1e-3), key  # sample std over 2 seeds
+        assert cells[key]["n"] == "2"
+    assert float(cells[(H, "dense")]["final_mean"]) == pytest.approx(350.0)
+    assert cells[(H, "plad")]["paper_mean"] == "99.2"  # Table 2, 0.9, beside our value
+    assert (H, "rigl") not in cells  # unfinished: not counted ...
+    text = open(os.path.join(out, "report.md")).read()
+    assert f"{H}__rigl__s1: unfinished (last evaluation at step 1500 of 3000)" in text  # ... but listed
+    assert f"{P}__rigl__s1: no run folder yet" in text and f"{P}__rigl__s2: failed (exit 3" in text
+    assert "| plad | 70.0 ± 42.4 (n=2) [paper 99.2 ± 4.0] |" in text
+    # rliable: IQM over the 4 scores of each method (2 envs x 2 seeds) = the mean of the middle two;
+    # P(plad > magnitude) = the mean over envs of P(x > y) over all seed pairs: (2/4 + 3/4) / 2
+    agg = {(r["kind"], r["method"]): float(r["value"]) for r in read_csv(os.path.join(out, "aggregates.csv"))}
+    assert agg[("iqm", "plad")] == pytest.approx((0.8 + 1.0) / 2)
+    assert agg[("iqm", "magnitude")] == pytest.approx((0.5 + 0.6) / 2)
+    assert agg[("probability_of_improvement", "plad > magnitude")] == pytest.approx(0.625)
+
+
+def test_report_at_step_scores_runs_as_they_were(synthetic, tmp_path):
+    """--at-step 2250: the last two evaluations at or before 2250 (steps 1500 and 2250): HalfCheetah
+    dense (100+200)/2 and (100+300)/2, reference 175; plad seed 1 (100+350)/2 = 225 -> 128.57%."""
+    out = report.main([str(synthetic), "--last-evals", "2", "--at-step", "2250", "--out", str(tmp_path), "--no-plots",
+                       "--bootstrap-reps", "50"])
+    cells = {(r["env"], r["method"]): r for r in read_csv(os.path.join(out, "report.csv"))}
+    assert float(cells[(H, "plad")]["normalized_mean"]) == pytest.approx((225 / 175 + 120 / 175) / 2 * 100)
+    assert "has not reached step 2250 (last evaluation at step 1500)" in open(os.path.join(out, "report.md")).read()
+
+
+def test_report_keeps_other_settings_apart_and_refuses_mixed_steps(tmp_path):
+    runs = tmp_path / "runs"
+    for env, method, seed, evals in RUNS[:4]:
+        write_run(runs, f"{env}__{method}__s{seed}", env, method, seed, evals)
+    write_run(runs, "other_gain", H, "plad", 3, [0, 0, 0, 0], dwr_gain="none")  # another setting: its own row
+    out = report.main([str(tmp_path), "--last-evals", "2", "--out", str(tmp_path / "a"), "--no-plots", "--bootstrap-reps", "50"])
+    cells = {(r["method"], r["variant"]): r for r in read_csv(os.path.join(out, "report.csv"))}
+    assert float(cells[("plad", "dwr_gain=fan-in")]["normalized_mean"]) == pytest.approx(70.0)
+    assert cells[("plad", "dwr_gain=none")]["n"] == "1" and cells[("plad", "dwr_gain=fan-in")]["paper_mean"] == ""
+    write_run(runs, "longer", H, "plad", 4, [0, 0, 0, 0], total=6000, dwr_gain="none")
+    with pytest.raises(SystemExit, match="mixes runs of 3000 and 6000 steps"):
+        report.main([str(tmp_path), "--out", str(tmp_path / "b"), "--no-plots"])
+
+
+def test_paper_values_typed_from_the_tables():
+    """Spot checks against the paper (cells read off Tables 1-5), and the table's shape: 4 envs x
+    8 methods x 5 sparsities in Tables 2-5, 4 envs x 4 methods x 2 sparsities in Table 1."""
+    rows = read_csv(report.PAPER_RESULTS)
+    assert sum(r["table"] != "Table 1" for r in rows) == 160 and sum(r["table"] == "Table 1" for r in rows) == 32
+    values = report.paper_values()
+    assert values[(H, "plad", 0.9)][1:] == (99.2, 4.0)  # Table 2 (Table 1 prints 99.2 ± 3.9)
+    assert values[("Ant-v4", "rlx2", 0.93)][1:] == (20.2, 3.2)  # Table 5, RLx2 (1M)
+    assert values[("Walker2d-v4", "rlx2-3m", 0.5)][1:] == (147.7, 8.9)
+    assert values[(P, "plad-no-dwr", 0.93)][1:] == (78.8, 19.7)  # Table 1
+
+
+# --- sweep.py ----------------------------------------------------------------------------------------
+
+
+def test_sweep_grids_names_and_plans(tmp_path):
+    """Deterministic names from the settings, dense once per env and seed, RLx2 (3M) three times as
+    long, the reference reading's intervals scaled with the run, a finished run skipped, a run
+    with a checkpoint resumed, one without moved aside (not deleted) and started again."""
+    args = sweep.tyro.cli(sweep.Args, args=["fig5", "--total-timesteps", "100000", "--seeds", "1"])
+    runs = sweep.expand(args, [])
+    assert len(runs) == 4 * (1 + 8 * 5)
+    by_name = {r.name: r for r in runs}
+    assert by_name["Ant-v4__rlx2-3m__0.93__s1"].total_timesteps == 300000
+    assert "--target-sparsity" not in by_name["Ant-v4__dense__s1"].flags
+    ref = sweep.expand(sweep.tyro.cli(sweep.Args, args=["repro", "--total-timesteps", "150000"]), [])
+    ref = {r.name: r for r in ref}["Hopper-v4__plad-reference__0.9__s2"].flags
+    assert ref[ref.index("--memory-reset-interval") + 1] == "30000" and ref[ref.index("--prune-freq") + 1] == "1500"
+    tagged = sweep.expand(args, ["--eval-freq", "10000"])[0].name
+    assert tagged.startswith("HalfCheetah-v4__dense__s1__x") and tagged == sweep.expand(args, ["--eval-freq", "10000"])[0].name
+    run = by_name["Hopper-v4__plad__0.9__s1"]
+    run_dir = tmp_path / "runs" / run.name
+    assert sweep.plan(run, str(tmp_path), args)[0] == "start"
+    os.makedirs(run_dir / "checkpoints")
+    action, cmd = sweep.plan(run, str(tmp_path), args)
+    assert action == "start"  # a folder without a checkpoint ...
+    sweep.move_aside(str(run_dir))
+    assert os.path.isdir(f"{run_dir}.incomplete-1") and not run_dir.exists()  # ... is kept beside, not deleted
+    os.makedirs(run_dir / "checkpoints")
+    (run_dir / "checkpoints" / "step_00005000.msgpack").write_bytes(b"")
+    action, cmd = sweep.plan(run, str(tmp_path), args)
+    assert action == "resume" and cmd[-4:] == ["--resume", str(run_dir), "--total-timesteps", "100000"]
+    (run_dir / "done.json").write_text(json.dumps({"total_timesteps": 100000}))
+    assert sweep.plan(run, str(tmp_path), args)[0] == "skip"
+
+
+def test_sweep_refuses_bad_input():
+    for argv, message in ((["custom", "--envs", "Hopper-v4"], "grid custom needs --methods, --seeds"),
+                          (["repro", "--methods", "plad", "sac"], "--methods sac: unknown; allowed: dense, plad"),
+                          (["repro", "--sparsities", "1.0"], "--sparsities 1.0: a target sparsity must lie strictly"),
+                          (["repro", "--retries", "-1"], "--retries must be >= 0")):
+        with pytest.raises(SystemExit, match=message):
+            sweep.main(argv + ["--dry-run"])
+
+
+TINY = ["--envs", "Hopper-v4", "--seeds", "1", "2", "--total-timesteps", "1500", "--checkpoint-freq", "300",
+        "--", "--learning-starts", "200", "--batch-size", "32", "--hidden-dim", "32", "--eval-freq", "300",
+        "--eval-episodes", "1", "--log-freq", "100", "--progress-freq", "100", "--track-wsr-freq", "300"]
+
+
+def sweep_json(sweep_dir):
+    try:
+        with open(os.path.join(sweep_dir, "sweep.json")) as f:
+            return json.load(f)["runs"]
+    except (OSError, ValueError):
+        return {}
+
+
+def log_actions(sweep_dir, name):
+    with open(os.path.join(sweep_dir, "logs", f"{name}.log")) as f:
+        return [line.split()[2].rstrip(":") for line in f if line.startswith("# ")]
+
+
+@pytest.mark.slow
+def test_sweep_local_a_killed_run_resumes_and_finished_runs_are_skipped(tmp_path):
+    sweep_dir = str(tmp_path / "sw")
+    cmd = [sys.executable, "sweep.py", "custom", "--methods", "dense", "magnitude", "--sparsities", "0.9",
+           "--workers", "2", "--retries", "0", "--sweep-dir", sweep_dir, *TINY]
+    first = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    killed, deadline = None, time.time() + 600
+    while killed is None and time.time() < deadline and first.poll() is None:
+        for name, s in sweep_json(sweep_dir).items():
+            run_dir = os.path.join(sweep_dir, "runs", name)
+            if (s["status"] == "running" and s.get("pid") and not os.path.exists(os.path.join(run_dir, "done.json"))
+                    and os.path.exists(os.path.join(run_dir, "checkpoints", "step_00000300.msgpack"))):
+                os.kill(s["pid"], signal.SIGKILL)  # a worker's run dies mid-run
+                killed = name
+                break
+        time.sleep(0.2)
+    out = first.communicate(timeout=600)[0]
+    assert killed, out
+    assert first.returncode == 1, out  # one failed run: the sweep says so ...
+    status = sweep_json(sweep_dir)
+    assert status[killed]["status"] == "failed" and status[killed]["returncode"] == -signal.SIGKILL
+    assert sorted(s["status"] for s in status.values()) == ["done", "done", "done", "failed"]  # ... and the others went on
+    second = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0, second.stdout + second.stderr
+    for name in status:
+        assert log_actions(sweep_dir, name) == (["start", "resume"] if name == killed else ["start"]), name
+    log = open(os.path.join(sweep_dir, "logs", f"{killed}.log")).read()
+    assert "resumed from" in log
+    out = report.main([sweep_dir, "--no-plots", "--bootstrap-reps", "50"])
+    cells = read_csv(os.path.join(out, "report.csv"))
+    assert sorted((c["method"], c["n"]) for c in cells) == [("dense", "2"), ("magnitude", "2")]
+    assert "### Not counted\n\nnone" in open(os.path.join(out, "report.md")).read()
+
+
+@pytest.mark.slow
+def test_sweep_slurm_path_requeues_and_resumes(tmp_path):
+    """The SLURM launcher through submitit's local executor: the job gets submitit's preemption
+    signal (SIGUSR2) after the run's first checkpoint, stops the run (which checkpoints), is
+    requeued, and the requeued job resumes the run to its end."""
+    sweep_dir = str(tmp_path / "sw")
+    cmd = [sys.executable, "sweep.py", "custom", "--methods", "dense", "--launcher", "slurm", "--slurm-executor", "local",
+           "--timeout-min", "30", "--sweep-dir", sweep_dir, *TINY]
+    cmd.remove("2")  # one seed
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    name = "Hopper-v4__dense__s1__x" + sweep.hashlib.sha1(" ".join(TINY[TINY.index("--") + 1:]).encode()).hexdigest()[:6]
+    log_path = os.path.join(sweep_dir, "logs", f"{name}.log")
+    ckpt = os.path.join(sweep_dir, "runs", name, "checkpoints", "step_00000300.msgpack")
+    deadline = time.time() + 600
+    while not os.path.exists(ckpt) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    assert os.path.exists(ckpt)
+    job_pid = int(open(log_path).readline().split("pid ")[1].split(")")[0])
+    os.kill(job_pid, signal.SIGUSR2)  # what SLURM sends before a preemption or the time limit
+    out = proc.communicate(timeout=600)[0]
+    assert proc.returncode == 0, out
+    log = open(log_path).read()
+    assert log_actions(sweep_dir, name) == ["start", "resume"], log
+    assert "stopped by SIGTERM" in log and "resumed from" in log
+    assert json.load(open(os.path.join(sweep_dir, "runs", name, "done.json")))["total_timesteps"] == 1500
+    assert sweep_json(sweep_dir)[name]["status"] == "done"
