@@ -256,13 +256,15 @@ def format_key(key: tuple) -> str:
 # --- The paper's values -------------------------------------------------------------------------------
 
 
-def paper_values() -> Dict[tuple, Tuple[str, float, float]]:
+def paper_values(prefer_table1: bool = False) -> Dict[tuple, Tuple[str, float, float]]:
     """(env, method, sparsity) -> (table, mean, std) from paper_results.csv (Tables 1-5, typed from the
-    paper; where Table 1 and Tables 2-5 both have a cell, Tables 2-5 win, as the larger study)."""
+    paper). 13 of the 16 cells that Table 1 shares with Tables 2-5 differ between them (most in the
+    last digit; Ant PlaD 0.93: 78.4 vs 73.9): Table 1's layout shows Table 1's, the rest Tables 2-5's."""
     out = {}
     with open(PAPER_RESULTS) as f:
-        for row in sorted(csv.DictReader(f), key=lambda row: row["table"] != "Table 1"):
-            out[(row["env"], row["method"], float(row["sparsity"]))] = (row["table"], float(row["mean"]), float(row["std"]))
+        rows = sorted(csv.DictReader(f), key=lambda row: (row["table"] == "Table 1") == prefer_table1)
+    for row in rows:  # the preferred table last, so it wins
+        out[(row["env"], row["method"], float(row["sparsity"]))] = (row["table"], float(row["mean"]), float(row["std"]))
     return out
 
 
@@ -283,7 +285,7 @@ def method_rank(method: str) -> tuple:
     return (known.index(method) if method in known else len(known), method)
 
 
-def markdown_tables(cells: Dict[tuple, Cell], paper: dict) -> str:
+def markdown_tables(cells: Dict[tuple, Cell], paper: dict, paper_table1: dict) -> str:
     """Tables 2-5's layout per env (rows = methods, columns = sparsities) and Table 1's (rows = method and
     sparsity, columns = envs), plus dense SAC's raw final returns."""
     out = []
@@ -313,7 +315,8 @@ def markdown_tables(cells: Dict[tuple, Cell], paper: dict) -> str:
         out.append("|---|---|" + "---|" * len(envs))
         for method, variant in rows:
             for s in sorted({c.sparsity for c in sparse if c.method == method and c.variant == variant}):
-                line = [cell_text(cells.get((env, method, s, variant)), paper.get((env, PAPER_ROW.get(method, method), s)) if not variant else None)
+                line = [cell_text(cells.get((env, method, s, variant)),
+                                  paper_table1.get((env, PAPER_ROW.get(method, method), s)) if not variant else None)
                         for env in envs]
                 out.append(f"| {method}{' [' + variant + ']' if variant else ''} | {s:g} | " + " | ".join(line) + " |")
         out.append("")
@@ -525,7 +528,7 @@ def main(argv: Optional[List[str]] = None) -> str:
     paper = paper_values()
     final = (f"mean of the last {args.last_evals} evaluations" + (f" at or before step {args.at_step}" if args.at_step else ""))
     text = [f"# Report: {', '.join(args.folders)}\n", f"Final performance = {final} (eval/episodic_return, "
-            f"deterministic policy). {len(ok)} runs counted.\n", markdown_tables(cells, paper)]
+            f"deterministic policy). {len(ok)} runs counted.\n", markdown_tables(cells, paper, paper_values(prefer_table1=True))]
     agg_text, agg_rows = aggregates(cells, args.bootstrap_reps, args.bootstrap_seed) if cells else ("", [])
     text.append(agg_text)
     not_counted = [f"{os.path.relpath(r.path)}: {why}" for r, why in left_out] + missing_from_sweeps(args.folders, records)

@@ -34,7 +34,7 @@ SAC, DQN = "plad_sac_jax.py", "plad_dqn_jax.py"
 EXIT_STOPPED = 75  # the training scripts' exit status after a stop signal, with a checkpoint written
 
 MUJOCO = ("HalfCheetah-v4", "Hopper-v4", "Walker2d-v4", "Ant-v4")  # Section 6
-ATARI = ("BreakoutNoFrameskip-v4", "PongNoFrameskip-v4")  # Section 4's DQN study
+ATARI = ("BreakoutNoFrameskip-v4", "PongNoFrameskip-v4", "SeaquestNoFrameskip-v4")  # the paper names only Seaquest
 PAPER_SPARSITIES = (0.5, 0.8, 0.85, 0.9, 0.93)  # Fig. 5, Tables 2-5
 PAPER_SEEDS = (1, 2, 3, 4, 5)  # "5 independent seeds"
 PAPER_STEPS = 1_000_000  # App. B.1: every run 1M steps, except RLx2 (3M)
@@ -106,7 +106,7 @@ GRIDS: Dict[str, Grid] = {
                  doc="Fig. 6 and App. B.4 (Fig. 25): reset buffer (PlaD) vs small buffer (0.2M, no reset)"),
     "wsr-sac": Grid(MUJOCO, ("dense",), (), extra=("--checkpoint-freq", "5000", "--keep-checkpoints", "0"),
                     doc="Section 4, MuJoCo: dense SAC with a checkpoint every k=5000 steps for wsr_probe.py"),
-    "wsr-dqn": Grid(ATARI, ("dqn-dense",), (), seeds=(1, 2, 3), total_timesteps=10_000_000,
+    "wsr-dqn": Grid(ATARI, ("dqn-dense",), (), total_timesteps=1_000_000,  # Table 6: 1M steps
                     extra=("--checkpoint-freq", "200000", "--keep-checkpoints", "0"),
                     doc="Section 4, Atari: dense DQN with a checkpoint every k=200k steps for wsr_probe.py"),
     "repro": Grid(("HalfCheetah-v4", "Hopper-v4"), ("dense", "plad", "plad-reference", "magnitude", "rigl"), (0.9,),
@@ -533,7 +533,8 @@ def main(argv: List[str]) -> int:
     sweep_dir = os.path.abspath(args.sweep_dir or os.path.join("sweeps", args.grid))
     if args.launcher == "print":
         for run in runs:
-            print(shlex.join(plan(run, sweep_dir, args)[1] or ["#", "done:", run.name]))
+            action, cmd = plan(run, sweep_dir, args)
+            print(f"# done: {run.name}" if action == "skip" else shlex.join(cmd))
         return 0
     actions = {r.name: plan(r, sweep_dir, args)[0] for r in runs}
     steps_left = {r.name: 0 if actions[r.name] == "skip" else r.total_timesteps for r in runs}

@@ -128,7 +128,9 @@ def test_paper_values_typed_from_the_tables():
     rows = read_csv(report.PAPER_RESULTS)
     assert sum(r["table"] != "Table 1" for r in rows) == 160 and sum(r["table"] == "Table 1" for r in rows) == 32
     values = report.paper_values()
-    assert values[(H, "plad", 0.9)][1:] == (99.2, 4.0)  # Table 2 (Table 1 prints 99.2 ± 3.9)
+    assert values[(H, "plad", 0.9)][1:] == (99.2, 4.0)  # Table 2 ...
+    assert report.paper_values(prefer_table1=True)[(H, "plad", 0.9)][1:] == (99.2, 3.9)  # ... Table 1 prints 3.9
+    assert report.paper_values(prefer_table1=True)[("Ant-v4", "plad", 0.93)][1:] == (78.4, 7.5)  # Table 5: 73.9
     assert values[("Ant-v4", "rlx2", 0.93)][1:] == (20.2, 3.2)  # Table 5, RLx2 (1M)
     assert values[("Walker2d-v4", "rlx2-3m", 0.5)][1:] == (147.7, 8.9)
     assert values[(P, "plad-no-dwr", 0.93)][1:] == (78.8, 19.7)  # Table 1
