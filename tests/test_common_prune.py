@@ -302,6 +302,8 @@ def test_overlap_coefficient_on_known_sets():
 def test_cosine_drop_fraction():
     assert cp.cosine_drop_fraction(0, 0.5, 1000) == pytest.approx(0.5)
     assert cp.cosine_drop_fraction(500, 0.5, 1000) == pytest.approx(0.25)
+    # a quarter of the way: 0.25 * (1 + cos(pi/4)) = 0.4268; a linear decay would give 0.375
+    assert cp.cosine_drop_fraction(250, 0.5, 1000) == pytest.approx(0.25 * (1 + math.sqrt(0.5)))
     assert cp.cosine_drop_fraction(1000, 0.5, 1000) == 0.0
     assert cp.cosine_drop_fraction(5000, 0.5, 1000) == 0.0
 

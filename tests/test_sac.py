@@ -65,7 +65,7 @@ def test_bad_input_is_one_clear_line_and_writes_nothing(tmp_path, overrides, fla
         sac.main(args_for(**{"runs_dir": str(runs), **overrides}))
     message = str(exc.value)
     assert message.startswith("error: ") and flag in message and "\n" not in message
-    assert not runs.exists() and not os.path.exists("/proc/nope")
+    assert not runs.exists()
 
 
 def test_method_dependent_defaults():
