@@ -25,6 +25,8 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 import tyro
 
+from sweep import METHODS, save_atomic
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 PAPER_RESULTS = os.path.join(HERE, "paper_results.csv")
 EVAL_TAG = "eval/episodic_return"
@@ -279,9 +281,7 @@ def cell_text(cell: Optional[Cell], paper: Optional[tuple]) -> str:
 
 def method_rank(method: str) -> tuple:
     """Methods in the order of sweep.METHODS (dense first, the paper's table order), others after."""
-    import sweep
-
-    known = list(sweep.METHODS)
+    known = list(METHODS)
     return (known.index(method) if method in known else len(known), method)
 
 
@@ -338,7 +338,7 @@ def write_csv(path: str, cells: Dict[tuple, Cell], paper: dict):
                      "variant": c.variant, "steps": c.steps, "seeds": " ".join(map(str, c.seeds)), "n": len(c.seeds),
                      "final_mean": float(np.mean(c.finals)), "normalized_mean": c.mean, "normalized_std": c.std,
                      "paper_table": p[0] if p else "", "paper_mean": p[1] if p else "", "paper_std": p[2] if p else ""})
-    save_text(path, to_csv(rows))
+    save_atomic(path, to_csv(rows))
 
 
 def to_csv(rows: List[dict]) -> str:
@@ -350,13 +350,6 @@ def to_csv(rows: List[dict]) -> str:
         w.writeheader()
         w.writerows(rows)
     return buf.getvalue()
-
-
-def save_text(path: str, text: str):
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 # --- Aggregates across envs (rliable) --------------------------------------------------------------------
@@ -450,7 +443,7 @@ def plot_curves(records: List[RunRecord], path: str, at_step: Optional[int]):
             if not len(steps):
                 continue
             values = np.stack([r.returns[np.searchsorted(r.steps, steps)] for r in group])
-            mean, std = values.mean(0), values.std(0)
+            mean, std = values.mean(0), values.std(0, ddof=1) if len(group) > 1 else np.zeros(len(steps))
             label = method + (f" {sparsity:g}" if sparsity is not None else "") + (f" [{variant}]" if variant else "") + f" (n={len(group)})"
             line, = ax.plot(steps, mean, "--" if method == DENSE else "-", color="k" if method == DENSE else None, label=label)
             ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.15)
@@ -537,9 +530,9 @@ def main(argv: Optional[List[str]] = None) -> str:
         not_counted += [f"env {env}: no finished dense SAC run to normalize by" for env in no_dense]
     text.append("### Not counted\n\n" + ("\n".join(f"- {line}" for line in not_counted) if not_counted else "none") + "\n")
     report = "\n".join(text)
-    save_text(os.path.join(out_dir, "report.md"), report)
+    save_atomic(os.path.join(out_dir, "report.md"), report)
     write_csv(os.path.join(out_dir, "report.csv"), cells, paper)
-    save_text(os.path.join(out_dir, "aggregates.csv"), to_csv(agg_rows))
+    save_atomic(os.path.join(out_dir, "aggregates.csv"), to_csv(agg_rows))
     if args.plots:
         plot_curves(ok, os.path.join(out_dir, "curves.png"), args.at_step)
         plot_sparsity(cells, os.path.join(out_dir, "sparsity.png"))

@@ -485,10 +485,17 @@ class TrainingJob:
         return submitit.helpers.DelayedSubmission(TrainingJob(self.run, self.sweep_dir, self.args))
 
 
-def run_slurm(runs: List[Run], sweep_dir: str, args: Args, status: Status) -> int:
+def run_slurm(runs: List[Run], sweep_dir: str, args: Args, status: Status, previous: dict) -> int:
     import submitit
 
     todo = [r for r in runs if plan(r, sweep_dir, args)[0] != "skip"]
+    if args.slurm_executor == "slurm":  # a run whose job of an earlier submission is still queued or running waits for it
+        alive = {r.name for r in todo if previous.get(r.name, {}).get("job_id") and
+                 not submitit.SlurmJob(folder=os.path.join(sweep_dir, "submitit", "%j"), job_id=previous[r.name]["job_id"]).done()}
+        for name in alive:
+            status.set(name, status="running", job_id=previous[name]["job_id"])
+            print(f"still queued or running: {name} (job {previous[name]['job_id']}); not submitted again", flush=True)
+        todo = [r for r in todo if r.name not in alive]
     cluster = None if args.slurm_executor == "slurm" else args.slurm_executor
     executor = submitit.AutoExecutor(folder=os.path.join(sweep_dir, "submitit", "%j"), cluster=cluster)
     params = dict(timeout_min=args.timeout_min, cpus_per_task=args.cpus_per_task, mem_gb=args.mem_gb,
@@ -551,11 +558,38 @@ def main(argv: List[str]) -> int:
         return 0
     os.makedirs(os.path.join(sweep_dir, "logs"), exist_ok=True)
     os.makedirs(os.path.join(sweep_dir, "runs"), exist_ok=True)
+    lock = hold_lock(sweep_dir)  # noqa: F841 - held until this process ends
+    previous = read_status(sweep_dir)
     status = Status(sweep_dir, runs, args, [sys.executable] + sys.argv)
+    for run in runs:  # tries add up over invocations of the sweep
+        status.state[run.name]["attempts"] = previous.get(run.name, {}).get("attempts", 0)
     for run in runs:
         if actions[run.name] == "skip":
             status.set(run.name, status="done", returncode=0)
-    return (run_local if args.launcher == "local" else run_slurm)(runs, sweep_dir, args, status)
+    if args.launcher == "local":
+        return run_local(runs, sweep_dir, args, status)
+    return run_slurm(runs, sweep_dir, args, status, previous)
+
+
+def hold_lock(sweep_dir: str):
+    """One sweep process per folder at a time (two would start the same runs twice)."""
+    import fcntl
+
+    path = os.path.join(sweep_dir, "sweep.lock")
+    f = open(path, "w")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fail(f"another sweep.py is working on {sweep_dir} (it holds {path}); wait for it to end or stop it")
+    return f
+
+
+def read_status(sweep_dir: str) -> dict:
+    try:
+        with open(os.path.join(sweep_dir, "sweep.json")) as f:
+            return json.load(f)["runs"]
+    except (OSError, ValueError, KeyError):
+        return {}
 
 
 if __name__ == "__main__":

@@ -257,3 +257,12 @@ def test_sweep_slurm_path_requeues_and_resumes(tmp_path):
     assert "stopped by SIGTERM" in log and "resumed from" in log
     assert json.load(open(os.path.join(sweep_dir, "runs", name, "done.json")))["total_timesteps"] == 1500
     assert sweep_json(sweep_dir)[name]["status"] == "done"
+
+
+def test_one_sweep_process_per_folder(tmp_path):
+    """A second sweep.py on the same folder would start the same runs twice: it is refused."""
+    held = sweep.hold_lock(str(tmp_path))
+    with pytest.raises(SystemExit, match="another sweep.py is working on"):
+        sweep.hold_lock(str(tmp_path))
+    held.close()
+    sweep.hold_lock(str(tmp_path)).close()  # free again once the first has ended
