@@ -13,7 +13,6 @@ The state of every run is in {sweep_dir}/sweep.json, its console output in {swee
 Flags after `--` are passed on to every run. `python report.py {sweep_dir}` makes the tables.
 """
 
-import dataclasses
 import datetime
 import hashlib
 import json
@@ -155,6 +154,10 @@ class Args:
     pin: bool = True
     """local: pin each worker to its own core (XLA on a CPU otherwise splits kernels across cores, and two runs
     wait on each other's core; see the README's Benchmarks)"""
+    gpus: int = 0
+    """local: GPUs of this machine to share out, worker i on GPU i % gpus (CUDA_VISIBLE_DEVICES); with --gpus,
+    --workers is best a small multiple of it. Every worker's JAX allocates GPU memory as it needs it, so several
+    runs fit on one GPU"""
     status_freq: float = 300.0
     """local: seconds between progress tables on the console (a line is printed at every start and end too)"""
     # slurm
@@ -372,7 +375,8 @@ class Status:
 # --- Launchers -----------------------------------------------------------------------------------
 
 
-def run_once(run: Run, sweep_dir: str, args: Args, core: Optional[int], status: Status, children: dict) -> int:
+def run_once(run: Run, sweep_dir: str, args: Args, core: Optional[int], gpu: Optional[int], status: Status,
+             children: dict) -> int:
     """One attempt at a run, its output appended to logs/{name}.log; 0 once it is finished."""
     action, cmd = plan(run, sweep_dir, args)
     if action == "skip":
@@ -384,7 +388,11 @@ def run_once(run: Run, sweep_dir: str, args: Args, core: Optional[int], status: 
         log.write(f"# {datetime.datetime.now().isoformat(timespec='seconds')} {action}: {shlex.join(cmd)}\n")
         log.flush()
         pin = (lambda: os.sched_setaffinity(0, {core})) if core is not None else None
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, preexec_fn=pin, cwd=HERE)
+        env = dict(os.environ)
+        env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # JAX would otherwise take 75% of a GPU per run
+        if gpu is not None:
+            env["CUDA_VISIBLE_DEVICES"] = str(gpu)
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, preexec_fn=pin, cwd=HERE, env=env)
         children[run.name] = proc
         status.set(run.name, pid=proc.pid)
         try:
@@ -411,6 +419,7 @@ def run_local(runs: List[Run], sweep_dir: str, args: Args, status: Status) -> in
 
     def work(i: int):
         core = cores[i % len(cores)] if args.pin and cores else None
+        gpu = i % args.gpus if args.gpus else None
         while not stopping.is_set():
             with lock:
                 if not pending:
@@ -418,8 +427,9 @@ def run_local(runs: List[Run], sweep_dir: str, args: Args, status: Status) -> in
                 run = pending.pop(0)
             for attempt in range(args.retries + 1):
                 status.set(run.name, status="running", attempts=status.state[run.name]["attempts"] + 1)
-                print(f"start  {run.name}" + (f" (core {core})" if core is not None else "") + f"  {status.line()}", flush=True)
-                rc = run_once(run, sweep_dir, args, core, status, children)
+                where = ", ".join(([f"core {core}"] if core is not None else []) + ([f"GPU {gpu}"] if gpu is not None else []))
+                print(f"start  {run.name}" + (f" ({where})" if where else "") + f"  {status.line()}", flush=True)
+                rc = run_once(run, sweep_dir, args, core, gpu, status, children)
                 if rc == 0 or stopping.is_set():
                     break
                 print(f"failed {run.name} (exit {rc}; see logs/{run.name}.log)" +
@@ -536,6 +546,8 @@ def main(argv: List[str]) -> int:
         fail(f"--retries must be >= 0, got {args.retries}")
     if args.workers is not None and args.workers <= 0:
         fail(f"--workers must be a positive integer, got {args.workers}")
+    if args.gpus < 0:
+        fail(f"--gpus must be >= 0, got {args.gpus}")
     runs = expand(args, extra)
     sweep_dir = os.path.abspath(args.sweep_dir or os.path.join("sweeps", args.grid))
     if args.launcher == "print":
