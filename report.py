@@ -355,9 +355,10 @@ def to_csv(rows: List[dict]) -> str:
 # --- Aggregates across envs (rliable) --------------------------------------------------------------------
 
 
-def score_matrices(cells: Dict[tuple, Cell]) -> Dict[Tuple[str, float, str], np.ndarray]:
-    """(method, sparsity, variant) -> normalized scores (fractions of dense SAC) as rliable wants them,
-    runs x envs, over the envs where the method has runs, with as many seeds per env as the env with fewest."""
+def score_matrices(cells: Dict[tuple, Cell]) -> Dict[Tuple[str, float, str], Tuple[tuple, np.ndarray]]:
+    """(method, sparsity, variant) -> (envs, normalized scores as rliable wants them: fractions of dense
+    SAC, runs x envs), over the envs where the method has runs, with as many seeds per env as the env
+    with fewest (the lowest seeds)."""
     by_method = defaultdict(dict)
     for c in cells.values():
         if c.sparsity is not None and np.all(np.isfinite(c.normalized)):
@@ -365,7 +366,7 @@ def score_matrices(cells: Dict[tuple, Cell]) -> Dict[Tuple[str, float, str], np.
     out = {}
     for key, per_env in by_method.items():
         n = min(len(v) for v in per_env.values())
-        out[key] = np.stack([per_env[env][:n] for env in sorted(per_env)], axis=1)
+        out[key] = (tuple(sorted(per_env)), np.stack([per_env[env][:n] for env in sorted(per_env)], axis=1))
     return out
 
 
@@ -378,10 +379,11 @@ def aggregates(cells: Dict[tuple, Cell], reps: int, seed: int) -> Tuple[str, Lis
     from rliable import metrics
 
     warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)  # arch, via rliable
-    matrices = score_matrices(cells)
-    if not matrices:
+    with_envs = score_matrices(cells)
+    if not with_envs:
         return "", []
-    envs_of = {k: v.shape[1] for k, v in matrices.items()}
+    envs_of = {k: envs for k, (envs, _) in with_envs.items()}
+    matrices = {k: m for k, (_, m) in with_envs.items()}
     names = {k: f"{k[0]}{' [' + k[2] + ']' if k[2] else ''} @ {k[1]:g}" for k in matrices}
     iqm, iqm_ci = rly.get_interval_estimates({names[k]: v for k, v in matrices.items()},
                                              lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
@@ -391,14 +393,16 @@ def aggregates(cells: Dict[tuple, Cell], reps: int, seed: int) -> Tuple[str, Lis
     rows = []
     for k in sorted(matrices, key=lambda k: (k[1], method_rank(k[0]), k[2])):
         n = names[k]
-        lines.append(f"| {n} | {envs_of[k]} | {matrices[k].shape[0]} | {100 * iqm[n][0]:.1f} | "
+        lines.append(f"| {n} | {len(envs_of[k])} | {matrices[k].shape[0]} | {100 * iqm[n][0]:.1f} | "
                      f"[{100 * iqm_ci[n][0][0]:.1f}, {100 * iqm_ci[n][1][0]:.1f}] |")
         rows.append({"kind": "iqm", "method": k[0], "sparsity": k[1], "variant": k[2], "value": iqm[n][0],
                      "ci_low": iqm_ci[n][0][0], "ci_high": iqm_ci[n][1][0]})
     pairs = {}
     for a in matrices:
         for b in matrices:
-            if a[0].startswith("plad") and a != b and a[1] == b[1] and matrices[a].shape[1] == matrices[b].shape[1]:
+            # the same envs and seed counts: rliable pairs the columns and bootstraps both together
+            if a[0].startswith("plad") and a != b and a[1] == b[1] and envs_of[a] == envs_of[b] \
+                    and matrices[a].shape == matrices[b].shape:
                 pairs[(a, b)] = (matrices[a], matrices[b])
     if pairs:
         labels = {p: f"{names[p[0]]} > {names[p[1]]}" for p in pairs}
