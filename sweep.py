@@ -221,8 +221,8 @@ def expand(args: Args, extra: List[str]) -> List[Run]:
         fail(f"--sparsities: the sparse methods of grid {args.grid} need at least one")
     if steps <= 0:
         fail(f"--total-timesteps must be a positive integer, got {steps}")
+    tag = "" if not extra else "__x" + hashlib.sha1(" ".join(extra).encode()).hexdigest()[:6]  # the grid's own flags name no run
     extra = list(grid.extra) + extra
-    tag = "" if not extra else "__x" + hashlib.sha1(" ".join(extra).encode()).hexdigest()[:6]
     runs = []
     for seed in seeds:
         for env_id in envs:
