@@ -455,9 +455,7 @@ def plot_curves(records: List[RunRecord], path: str, at_step: Optional[int]):
         ax.set_xlabel("env steps")
         ax.set_ylabel("eval return (deterministic policy)")
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_sparsity(cells: Dict[tuple, Cell], path: str):
@@ -484,8 +482,14 @@ def plot_sparsity(cells: Dict[tuple, Cell], path: str):
         ax.set_xlabel("target sparsity")
         ax.set_ylabel("% of dense SAC")
         ax.legend(fontsize=7)
+    save_figure(fig, path)
+
+
+def save_figure(fig, path: str):
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_atomic(path, lambda f: fig.savefig(f, format="png", dpi=110))
     plt.close(fig)
 
 
@@ -517,11 +521,11 @@ def main(argv: Optional[List[str]] = None) -> str:
     records = load_runs(args.folders)
     if not records:
         fail(f"no run folders (with an args.json) under {', '.join(args.folders)}")
-    out_dir = args.out or os.path.join(args.folders[0], "report")
-    os.makedirs(out_dir, exist_ok=True)
     mark_variants(records)
     ok, left_out = usable(records, args.at_step)
-    cells = make_cells(ok, args.last_evals, args.at_step)
+    cells = make_cells(ok, args.last_evals, args.at_step)  # refuses a mixed cell before anything is written
+    out_dir = args.out or os.path.join(args.folders[0], "report")
+    os.makedirs(out_dir, exist_ok=True)
     paper = paper_values()
     final = (f"mean of the last {args.last_evals} evaluations" + (f" at or before step {args.at_step}" if args.at_step else ""))
     text = [f"# Report: {', '.join(args.folders)}\n", f"Final performance = {final} (eval/episodic_return, "

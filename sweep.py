@@ -281,10 +281,12 @@ def move_aside(run_dir: str):
                 return
 
 
-def save_atomic(path: str, text: str):
+def save_atomic(path: str, data):
+    """Write `data` (text, or a function that writes to a binary file) to a temporary file beside
+    `path`, fsync, then rename: a reader never sees a half-written file."""
     tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
+    with open(tmp, "wb") as f:
+        data(f) if callable(data) else f.write(data.encode())
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)

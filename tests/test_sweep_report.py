@@ -120,6 +120,7 @@ def test_report_keeps_other_settings_apart_and_refuses_mixed_steps(tmp_path):
     write_run(runs, "longer", H, "plad", 4, [0, 0, 0, 0], total=6000, dwr_gain="none")
     with pytest.raises(SystemExit, match="mixes runs of 3000 and 6000 steps"):
         report.main([str(tmp_path), "--out", str(tmp_path / "b"), "--no-plots"])
+    assert not (tmp_path / "b").exists()  # refused before anything is written
 
 
 def test_paper_values_typed_from_the_tables():
