@@ -112,13 +112,19 @@ def test_update_keeps_pruned_weights_exactly_zero(dwr, dwr_form):
         state, _, _ = agent.update(state, masks, batch())
     counts = sac.PerNetwork(*(cp.target_counts(d, m, 10, 0, 10) for d, m in zip(agent.target_density, masks)))
     state, masks = agent.prune(state, masks, counts, jax.random.PRNGKey(0))
-    for _ in range(3):
-        state, acting, _ = agent.update(state, masks, batch())
 
     def zeros_where_pruned(params, net_masks):
         for name, m in cp.named_kernels(net_masks).items():
             w = np.asarray(cp.named_kernels(params)[name])
             assert np.all(w[np.asarray(m) == 0] == 0.0), name
+
+    # right after pruning too: the next update's forward passes skip masking on this invariant, so a
+    # raw target weight left unpruned here would enter the first TD target after the mask update
+    for params, net_masks in ((state.actor_params, masks.actor), (state.critic_params, masks.critic),
+                              (state.target_params, masks.critic)):
+        zeros_where_pruned(params, net_masks)
+    for _ in range(3):
+        state, acting, _ = agent.update(state, masks, batch())
 
     zeros_where_pruned(state.actor_params, masks.actor)
     zeros_where_pruned(state.critic_params, masks.critic)
