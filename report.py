@@ -514,6 +514,8 @@ def missing_from_sweeps(folders: Tuple[str, ...], records: List[RunRecord]) -> L
 
 def main(argv: Optional[List[str]] = None) -> str:
     args = tyro.cli(Args, args=argv, description=__doc__)
+    if not args.folders:
+        fail("give at least one folder of runs (a sweep folder, a runs/ folder or run folders)")
     if args.last_evals <= 0:
         fail(f"--last-evals must be a positive integer, got {args.last_evals}")
     if args.at_step is not None and args.at_step <= 0:

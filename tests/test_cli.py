@@ -25,6 +25,9 @@ def run(*argv, timeout=600):
                          "--checkpoint-freq"]),
     ("plad_dqn_jax.py", ["--prune-method", "--memory-reset", "--no-memory-reset", "--dwr", "--no-dwr",
                          "--track-wsr-freq", "--activation"]),
+    ("sweep.py", ["table1,fig5,fig6", "--dry-run", "--launcher", "--retries", "--workers", "--partition",
+                  "--gpus-per-task", "--cpus-per-task", "--timeout-min", "--max-parallel"]),
+    ("report.py", ["--last-evals", "--at-step", "--bootstrap-reps", "--no-plots"]),
 ])
 def test_help_lists_the_flags(script, flags):
     out = run(script, "--help", timeout=120)
