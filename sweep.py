@@ -394,7 +394,10 @@ def run_once(run: Run, sweep_dir: str, args: Args, core: Optional[int], gpu: Opt
         env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # JAX would otherwise take 75% of a GPU per run
         if gpu is not None:
             env["CUDA_VISIBLE_DEVICES"] = str(gpu)
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, preexec_fn=pin, cwd=HERE, env=env)
+        # its own session: a Ctrl-C in the terminal reaches only the sweep, which forwards one SIGTERM
+        # (a second signal would make the run exit at once, without its checkpoint)
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, preexec_fn=pin, cwd=HERE, env=env,
+                                start_new_session=True)
         children[run.name] = proc
         status.set(run.name, pid=proc.pid)
         try:
