@@ -15,6 +15,7 @@ runs are listed, never dropped silently; a cell whose runs have different step c
 """
 
 import csv
+import functools
 import json
 import os
 import sys
@@ -25,7 +26,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 import tyro
 
-from sweep import METHODS, save_atomic
+from sweep import METHODS, read_status, save_atomic
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 PAPER_RESULTS = os.path.join(HERE, "paper_results.csv")
@@ -107,13 +108,14 @@ def method_label(args: dict) -> str:
     return method
 
 
+@functools.lru_cache(maxsize=None)
 def sweep_methods(folder: str) -> Dict[str, str]:
-    """run name -> method of a sweep.json in `folder` or its parents (rlx2-3m is only known there)."""
+    """run name -> method of a sweep.json in `folder` or its parents (rlx2-3m is only known there);
+    read once per folder, however many runs it holds."""
     for parent in (folder, os.path.dirname(folder), os.path.dirname(os.path.dirname(folder))):
-        path = os.path.join(parent, "sweep.json")
-        if os.path.isfile(path):
-            with open(path) as f:
-                return {name: s["method"] for name, s in json.load(f)["runs"].items()}
+        runs = read_status(parent)
+        if runs:
+            return {name: s["method"] for name, s in runs.items()}
     return {}
 
 
@@ -501,14 +503,11 @@ def missing_from_sweeps(folders: Tuple[str, ...], records: List[RunRecord]) -> L
     have = {os.path.basename(r.path) for r in records}
     out = []
     for folder in folders:
-        path = os.path.join(folder, "sweep.json")
-        if os.path.isfile(path):
-            with open(path) as f:
-                for name, s in json.load(f)["runs"].items():
-                    if s["status"] == "failed":
-                        out.append(f"{name}: failed (exit {s.get('returncode')}; {s.get('log')})")
-                    elif name not in have:
-                        out.append(f"{name}: no run folder yet (sweep status {s['status']})")
+        for name, s in read_status(folder).items():
+            if s["status"] == "failed":
+                out.append(f"{name}: failed (exit {s.get('returncode')}; {s.get('log')})")
+            elif name not in have:
+                out.append(f"{name}: no run folder yet (sweep status {s['status']})")
     return out
 
 
@@ -520,6 +519,7 @@ def main(argv: Optional[List[str]] = None) -> str:
         fail(f"--last-evals must be a positive integer, got {args.last_evals}")
     if args.at_step is not None and args.at_step <= 0:
         fail(f"--at-step must be a positive integer, got {args.at_step}")
+    sweep_methods.cache_clear()  # a sweep.json may have changed since an earlier call in this process
     records = load_runs(args.folders)
     if not records:
         fail(f"no run folders (with an args.json) under {', '.join(args.folders)}")

@@ -185,14 +185,6 @@ TINY = ["--envs", "Hopper-v4", "--seeds", "1", "2", "--total-timesteps", "1500",
         "--eval-episodes", "1", "--log-freq", "100", "--progress-freq", "100", "--track-wsr-freq", "300"]
 
 
-def sweep_json(sweep_dir):
-    try:
-        with open(os.path.join(sweep_dir, "sweep.json")) as f:
-            return json.load(f)["runs"]
-    except (OSError, ValueError):
-        return {}
-
-
 def log_actions(sweep_dir, name):
     with open(os.path.join(sweep_dir, "logs", f"{name}.log")) as f:
         return [line.split()[2].rstrip(":") for line in f if line.startswith("# ")]
@@ -206,7 +198,7 @@ def test_sweep_local_a_killed_run_resumes_and_finished_runs_are_skipped(tmp_path
     first = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     killed, deadline = None, time.time() + 600
     while killed is None and time.time() < deadline and first.poll() is None:
-        for name, s in sweep_json(sweep_dir).items():
+        for name, s in sweep.read_status(sweep_dir).items():
             run_dir = os.path.join(sweep_dir, "runs", name)
             if (s["status"] == "running" and s.get("pid") and not os.path.exists(os.path.join(run_dir, "done.json"))
                     and os.path.exists(os.path.join(run_dir, "checkpoints", "step_00000300.msgpack"))):
@@ -217,7 +209,7 @@ def test_sweep_local_a_killed_run_resumes_and_finished_runs_are_skipped(tmp_path
     out = first.communicate(timeout=600)[0]
     assert killed, out
     assert first.returncode == 1, out  # one failed run: the sweep says so ...
-    status = sweep_json(sweep_dir)
+    status = sweep.read_status(sweep_dir)
     assert status[killed]["status"] == "failed" and status[killed]["returncode"] == -signal.SIGKILL
     assert sorted(s["status"] for s in status.values()) == ["done", "done", "done", "failed"]  # ... and the others went on
     second = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
@@ -257,7 +249,7 @@ def test_sweep_slurm_path_requeues_and_resumes(tmp_path):
     assert log_actions(sweep_dir, name) == ["start", "resume"], log
     assert "stopped by SIGTERM" in log and "resumed from" in log
     assert json.load(open(os.path.join(sweep_dir, "runs", name, "done.json")))["total_timesteps"] == 1500
-    assert sweep_json(sweep_dir)[name]["status"] == "done"
+    assert sweep.read_status(sweep_dir)[name]["status"] == "done"
 
 
 def test_one_sweep_process_per_folder(tmp_path):
