@@ -45,6 +45,27 @@ PruneMethod = Literal[  # the choices of --prune-method (and of the SPS benchmar
 DENSE_TO_SPARSE = ("plad", "magnitude", "random")  # start dense, prune on the polynomial schedule
 SPARSE_TO_SPARSE = ("static", "set", "rigl", "rlx2")  # sparse at the target from the first step
 DYNAMIC_TOPOLOGY = ("set", "rigl", "rlx2")  # drop-and-grow topology updates
+PladReading = Literal["text", "reference"]  # the choices of --plad-reading
+DEFAULT_PLAD_READING: PladReading = "reference"  # decided by measurement: README, Implementation notes
+
+
+def plad_reading_defaults(reading: PladReading, total_timesteps: int) -> dict:
+    """The values a reading of PlaD gives the flags of its components left unset (None).
+    text: Section 5 and Table 7 as printed: DWR is Eq. 4's weight standardization; the buffer is
+    emptied every 20k env steps, then 5k transitions are collected as part of the run's steps with
+    gradient steps paused; pruning from 20% to 80% of the run, a mask update every 1000 env steps.
+    reference: the public reference code (louieworth/jaxrl, branch sparse): DWR is a LayerNorm on
+    each hidden pre-activation; reset every 20% of the run (its 200k of 1M) and 10k transitions
+    collected outside the step counter; pruning on the optimizer-step clock from 1% to 100% of the
+    run, every 1% (its 10k to 1M, every 10k). At 1M steps these are the reference code's values."""
+    t = total_timesteps
+    if reading == "text":
+        return dict(dwr_form="weights", memory_reset_interval=20_000, collection_after_reset=5000,
+                    collection_counts_steps=True, schedule_clock="env",
+                    prune_start=int(0.2 * t), prune_end=int(0.8 * t), prune_freq=1000)
+    return dict(dwr_form="layernorm", memory_reset_interval=max(1, t // 5), collection_after_reset=10_000,
+                collection_counts_steps=False, schedule_clock="grad",
+                prune_start=t // 100, prune_end=t, prune_freq=max(1, t // 100))
 
 
 @dataclass
@@ -93,15 +114,22 @@ class Args:
     """final fraction of kernel weights pruned, the same for actor and critics; None = 0.9 (0 for dense)"""
     sparsity_distribution: Literal["erk", "uniform"] = "erk"
     """how the target sparsity is spread over the layers of each network"""
+    plad_reading: Optional[PladReading] = None
+    """which reading of PlaD fills the flags left unset whose help says "the reading's": text (Section 5 and Table 7
+    as printed) or reference (the public reference code, its intervals as fractions of the run); None = reference
+    for plad, text for the other methods (README: PlaD as the paper's text reads, and as its reference code runs it)"""
     prune_start: Optional[int] = None
-    """env step at which pruning starts; None = 20% of --total-timesteps"""
+    """step at which pruning starts; None = the reading's (text: 20% of --total-timesteps, reference: 1%)"""
     prune_end: Optional[int] = None
-    """env step at which the target sparsity is reached; None = 80% of --total-timesteps"""
-    prune_freq: int = 1000
-    """env steps between mask updates of the polynomial schedule"""
-    schedule_clock: Literal["env", "grad"] = "env"
+    """step at which the target sparsity is reached; None = the reading's (text: 80% of --total-timesteps,
+    reference: 100%)"""
+    prune_freq: Optional[int] = None
+    """steps between mask updates of the polynomial schedule; None = the reading's (text: 1000, reference: 1% of
+    --total-timesteps)"""
+    schedule_clock: Optional[Literal["env", "grad"]] = None
     """what --prune-start, --prune-end and --prune-freq count (plad, magnitude, random): env steps, or gradient
-    steps (Jaxpruner's optimizer-update count, as the reference code runs it)"""
+    steps (Jaxpruner's optimizer-update count, as the reference code runs it); None = the reading's (text: env,
+    reference: grad)"""
     mask_update_freq: Optional[int] = None
     """set / rigl / rlx2: env steps between topology updates (drop and grow); None = 1000 (rlx2: 10000)"""
     drop_fraction: float = 0.5
@@ -129,19 +157,22 @@ class Args:
     # PlaD's two components (defaults: on for plad, off for every other method)
     memory_reset: tyro.conf.DisallowNone[Optional[bool]] = None
     """periodic memory reset: empty the replay buffer every --memory-reset-interval steps; unset = on for plad only"""
-    memory_reset_interval: int = 20000
-    """env steps between memory resets"""
-    collection_after_reset: int = 5000
-    """new transitions collected (with the current policy) after a reset before gradient steps resume"""
-    collection_counts_steps: bool = True
+    memory_reset_interval: Optional[int] = None
+    """env steps between memory resets; None = the reading's (text: 20000, reference: 20% of --total-timesteps)"""
+    collection_after_reset: Optional[int] = None
+    """new transitions collected (with the current policy) after a reset before gradient steps resume; None = the
+    reading's (text: 5000, reference: 10000)"""
+    collection_counts_steps: tyro.conf.DisallowNone[Optional[bool]] = None
     """the post-reset collection is part of the run's env steps, with gradient steps paused (Table 7);
     --no-collection-counts-steps: it is extra env steps taken at the reset, outside the step counter, and
-    training goes on at the next step as if nothing paused (the reference code)"""
+    training goes on at the next step as if nothing paused (the reference code); unset = the reading's (text: on,
+    reference: off)"""
     dwr: tyro.conf.DisallowNone[Optional[bool]] = None
     """dynamic weight rescaling of the hidden layers in every forward pass; unset = on for plad only"""
-    dwr_form: Literal["weights", "layernorm"] = "weights"
+    dwr_form: Optional[Literal["weights", "layernorm"]] = None
     """weights: DWR as Eq. 4 prints it, standardizing each hidden kernel's unpruned weights; layernorm: a LayerNorm
-    (learned scale and bias) on each hidden layer's pre-activation, before the activation (the reference code)"""
+    (learned scale and bias) on each hidden layer's pre-activation, before the activation (the reference code);
+    None = the reading's (text: weights, reference: layernorm)"""
     dwr_gain: Literal["fan-in", "none"] = "fan-in"
     """--dwr-form weights: fan-in scales DWR's unit-variance weights by 1/sqrt(density*fan_in); none: Eq. 4 as printed"""
     dwr_eps: float = 1e-5
@@ -184,6 +215,17 @@ def resolve_args(args: Args) -> Args:
         raise SystemExit(f"error: {msg}")
 
     args = dataclasses.replace(args)  # the caller's object is left as it was
+    if args.plad_reading is not None and args.plad_reading not in ("text", "reference"):
+        fail(f"--plad-reading must be text or reference, got {args.plad_reading!r}")
+    if args.plad_reading is None:
+        args.plad_reading = DEFAULT_PLAD_READING if args.prune_method == "plad" else "text"
+    elif args.plad_reading == "reference" and args.prune_method not in DENSE_TO_SPARSE + ("dense",):
+        fail(f"--plad-reading reference sets a pruning schedule and PlaD's components, for --prune-method "
+             f"{', '.join(DENSE_TO_SPARSE)} or dense, not {args.prune_method}")
+    if args.total_timesteps > 0:  # (a bad value is refused below)
+        for name, value in plad_reading_defaults(args.plad_reading, args.total_timesteps).items():
+            if getattr(args, name) is None:
+                setattr(args, name, value)
 
     try:
         spec = gym.spec(args.env_id)
@@ -244,8 +286,8 @@ def resolve_args(args: Args) -> Args:
              f"not to --prune-method {args.prune_method}")
     if args.schedule_clock == "grad" and args.prune_method in DENSE_TO_SPARSE:
         most = args.total_timesteps - args.learning_starts
-        if args.prune_end > most:
-            reached = cp.polynomial_sparsity(most, args.target_sparsity, args.prune_start, args.prune_end)
+        reached = cp.polynomial_sparsity(min(most, args.prune_end), args.target_sparsity, args.prune_start, args.prune_end)
+        if reached < args.target_sparsity - 5e-4:  # (the reference reading at 1M: 0.9 to four decimals, no warning)
             print(f"warning: --schedule-clock grad: at most {most} gradient steps happen, before --prune-end "
                   f"({args.prune_end}); the schedule reaches sparsity {reached:.4f} of the target {args.target_sparsity}")
     if args.batch_size > args.buffer_size:
@@ -894,7 +936,7 @@ def resume_args(given: Args, stored: dict) -> Args:
     unknown = set(stored) - known
     if unknown:
         raise SystemExit(f"error: --resume: the checkpoint was written by a version with other flags ({', '.join(sorted(unknown))})")
-    merged = dict(stored)
+    merged = {"plad_reading": "text", **stored}  # (older checkpoints: their unset flags had the text's values)
     for name, value in asdict(given).items():
         if value == defaults[name] or value == stored.get(name, defaults[name]):
             continue
@@ -1004,7 +1046,7 @@ def train(args: Args, stop: StopRequest) -> str:
     state, masks, update, prune, used_weights_of = agent.state, agent.masks, agent.update, agent.prune, agent.used_weights_of
     topology_update, dynamic = agent.topology_update, args.prune_method in DYNAMIC_TOPOLOGY
     use_masks = bool(cp.named_kernels(masks.actor))
-    print(f"run: {run_dir}  method={args.prune_method} target_sparsity={args.target_sparsity} "
+    print(f"run: {run_dir}  method={args.prune_method} target_sparsity={args.target_sparsity} reading={args.plad_reading} "
           f"memory_reset={args.memory_reset} dwr={args.dwr} ({args.dwr_form}{', ' + args.dwr_gain if args.dwr_form == 'weights' else ''})  "
           f"devices={jax.devices()}")
 

@@ -32,12 +32,13 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 PAPER_RESULTS = os.path.join(HERE, "paper_results.csv")
 EVAL_TAG = "eval/episodic_return"
 DENSE = "dense"
-PAPER_ROW = {"plad-reference": "plad"}  # both readings of PlaD sit beside the paper's one PlaD row
+PAPER_ROW = {"plad-text": "plad", "plad-reference": "plad"}  # every reading of PlaD sits beside the paper's one PlaD row
 # Flags that never make two runs different experiments (seeds, bookkeeping, logging, output).
 NOT_A_SETTING = {"seed", "exp_name", "run_name", "runs_dir", "resume", "eval_freq", "eval_episodes", "log_freq",
                  "progress_freq", "track_wsr_freq", "checkpoint_freq", "keep_checkpoints", "save_model",
                  "total_timesteps", "env_id", "prune_method", "target_sparsity"}
 FRACTIONS_OF_RUN = ("prune_start", "prune_end", "mask_update_end")  # their defaults scale with --total-timesteps
+FRACTIONS_OF_REFERENCE_RUN = ("memory_reset_interval", "prune_freq")  # ... and these, in --plad-reading reference
 
 
 @dataclass
@@ -99,8 +100,10 @@ def method_label(args: dict) -> str:
     """The sweep's method name of a run, read from its arguments (see sweep.METHODS)."""
     method = args["prune_method"]
     if method == "plad":
-        if args.get("dwr_form") == "layernorm" and not args.get("collection_counts_steps", True):
-            return "plad-reference"
+        if args.get("plad_reading", "text") == "text":  # (runs from before --plad-reading: the text's defaults)
+            return "plad-text"
+        if args["learning_starts"] == 10_000 and args["target_entropy_scale"] == 0.5:
+            return "plad-reference"  # with jaxrl's SAC settings (sweep.JAXRL_SAC)
         if not args["memory_reset"]:
             return "plad-small-buffer" if args["buffer_size"] <= 200_000 else "plad-no-reset"
         if not args["dwr"]:
@@ -142,6 +145,8 @@ def load_runs(folders: Tuple[str, ...]) -> List[RunRecord]:
             with open(os.path.join(run_dir, "done.json")) as f:
                 done = json.load(f)
         method = sweep_methods(os.path.dirname(run_dir)).get(os.path.basename(run_dir)) or method_label(args)
+        if method == "plad" and "plad_reading" not in args:  # a sweep from before --plad-reading: "plad" was the text's
+            method = "plad-text"
         sparsity = None if method in (DENSE, "dqn-dense") else float(args["target_sparsity"])
         steps, returns = read_scalar(run_dir, EVAL_TAG)
         records.append(RunRecord(run_dir, args["env_id"], method, sparsity, int(args["seed"]), int(args["total_timesteps"]),
@@ -167,8 +172,8 @@ def setting_values(args: dict) -> dict:
     """A run's settings that make it a different experiment; schedule points that default to
     fractions of the run are compared as fractions, so runs of other lengths are the same setting
     (and a cell that mixes lengths is refused, not split)."""
-    out = {k: v for k, v in args.items() if k not in NOT_A_SETTING}
-    for k in FRACTIONS_OF_RUN:
+    out = {"plad_reading": "text", **{k: v for k, v in args.items() if k not in NOT_A_SETTING}}
+    for k in FRACTIONS_OF_RUN + (FRACTIONS_OF_REFERENCE_RUN if out["plad_reading"] == "reference" else ()):
         if out.get(k) is not None:
             out[k] = f"{out[k] / args['total_timesteps']:g} of the run"
     return out

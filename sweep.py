@@ -39,15 +39,10 @@ PAPER_SEEDS = (1, 2, 3, 4, 5)  # "5 independent seeds"
 PAPER_STEPS = 1_000_000  # App. B.1: every run 1M steps, except RLx2 (3M)
 
 
-def reference_reading(total: int) -> List[str]:
-    """PlaD as the public reference code (louieworth/jaxrl, branch sparse) runs it, with its
-    intervals as the same fractions of a run of `total` steps (its 1M-step values: reset every 200k,
-    pruning every 10k from 10k to 1M on the optimizer-step clock); the 10k-transition refill,
-    the 10k random steps and the entropy target are not rescaled (see the README)."""
-    return ["--prune-method", "plad", "--dwr-form", "layernorm", "--memory-reset-interval", str(total // 5),
-            "--collection-after-reset", "10000", "--no-collection-counts-steps", "--schedule-clock", "grad",
-            "--prune-start", str(total // 100), "--prune-end", str(total), "--prune-freq", str(total // 100),
-            "--learning-starts", "10000", "--target-entropy-scale", "0.5"]
+# jaxrl's SAC settings (Kostrikov's defaults, which the reference code runs): 10k uniform random steps
+# before the first update and target entropy -dim(A)/2. They are SAC's, not PlaD's, so they are not
+# part of --plad-reading; plad-reference adds them to run the reference code's whole configuration.
+JAXRL_SAC = ("--learning-starts", "10000", "--target-entropy-scale", "0.5")
 
 
 @dataclass(frozen=True)
@@ -59,13 +54,13 @@ class Method:
     flags: Tuple[str, ...]
     sparse: bool = True
     steps_factor: int = 1
-    scaled: bool = False  # flags come from reference_reading(steps)
 
 
 METHODS: Dict[str, Method] = {
     "dense": Method(SAC, ("--prune-method", "dense"), sparse=False),
-    "plad": Method(SAC, ("--prune-method", "plad")),
-    "plad-reference": Method(SAC, (), scaled=True),
+    "plad": Method(SAC, ("--prune-method", "plad")),  # the script's default reading (README, Implementation notes)
+    "plad-text": Method(SAC, ("--prune-method", "plad", "--plad-reading", "text")),
+    "plad-reference": Method(SAC, ("--prune-method", "plad", "--plad-reading", "reference") + JAXRL_SAC),
     "plad-no-dwr": Method(SAC, ("--prune-method", "plad", "--no-dwr")),  # Table 1
     "plad-no-reset": Method(SAC, ("--prune-method", "plad", "--no-memory-reset")),  # Table 1
     "plad-small-buffer": Method(SAC, ("--prune-method", "plad", "--no-memory-reset", "--buffer-size", "200000")),  # Fig. 6
@@ -108,14 +103,15 @@ GRIDS: Dict[str, Grid] = {
     "wsr-dqn": Grid(ATARI, ("dqn-dense",), (), total_timesteps=1_000_000,  # Table 6: 1M steps
                     extra=("--checkpoint-freq", "200000", "--keep-checkpoints", "0"),
                     doc="Section 4, Atari: dense DQN with a checkpoint every k=200k steps for wsr_probe.py"),
-    "repro": Grid(("HalfCheetah-v4", "Hopper-v4"), ("dense", "plad", "plad-reference", "magnitude", "rigl"), (0.9,),
-                  seeds=(1, 2), total_timesteps=150_000,
-                  doc="the README's small reproduction: both readings of PlaD, Magnitude and RigL at 0.9, 2 seeds"),
+    "repro": Grid(("HalfCheetah-v4", "Hopper-v4"), ("dense", "plad-text", "plad", "plad-reference", "magnitude", "rigl"),
+                  (0.9,), seeds=(1, 2), total_timesteps=150_000,
+                  doc="the README's small reproduction: both readings of PlaD (and the reference code's whole "
+                      "configuration), Magnitude and RigL at 0.9, 2 seeds"),
 }
 
 # Steps per second of one training process, measured on one core of the 2-core Intel Xeon that
 # built this project (charts/SPS medians of the README's learning checks); --sps overrides.
-MEASURED_SPS = {"dense": 101, "plad": 87, "plad-reference": 85, "plad-no-dwr": 95, "plad-no-reset": 87,
+MEASURED_SPS = {"dense": 101, "plad": 85, "plad-text": 87, "plad-reference": 85, "plad-no-dwr": 95, "plad-no-reset": 87,
                 "plad-small-buffer": 87, "random": 95, "magnitude": 95, "static": 90, "set": 88, "rigl": 82,
                 "rlx2": 66, "rlx2-3m": 66, "dqn-dense": 42}
 
@@ -128,7 +124,7 @@ class Args:
     envs: Optional[Tuple[str, ...]] = None
     """envs of the grid (None: the grid's own)"""
     methods: Optional[Tuple[str, ...]] = None
-    """methods of the grid (None: the grid's own): dense, plad, plad-reference, plad-no-dwr, plad-no-reset,
+    """methods of the grid (None: the grid's own): dense, plad, plad-text, plad-reference, plad-no-dwr, plad-no-reset,
     plad-small-buffer, random, magnitude, static, set, rigl, rlx2, rlx2-3m, dqn-dense"""
     sparsities: Optional[Tuple[float, ...]] = None
     """target sparsities of the sparse methods (None: the grid's own)"""
@@ -230,7 +226,7 @@ def expand(args: Args, extra: List[str]) -> List[Run]:
                 spec = METHODS[method]
                 for sparsity in (sparsities if spec.sparse else (None,)):
                     total = steps * spec.steps_factor
-                    flags = list(reference_reading(total) if spec.scaled else spec.flags)
+                    flags = list(spec.flags)
                     if sparsity is not None:
                         flags += ["--target-sparsity", f"{sparsity:g}"]
                     flags += ["--env-id", env_id, "--seed", str(seed), "--total-timesteps", str(total)] + extra

@@ -21,7 +21,7 @@ def run(*argv, timeout=600):
 @pytest.mark.parametrize("script, flags", [
     ("plad_sac_jax.py", ["--prune-method", "--target-sparsity", "--memory-reset", "--no-memory-reset", "--dwr",
                          "--no-dwr", "--dwr-form", "--dwr-gain", "--collection-counts-steps",
-                         "--no-collection-counts-steps", "--schedule-clock", "--target-entropy-scale",
+                         "--no-collection-counts-steps", "--schedule-clock", "--target-entropy-scale", "--plad-reading",
                          "--checkpoint-freq"]),
     ("plad_dqn_jax.py", ["--prune-method", "--memory-reset", "--no-memory-reset", "--dwr", "--no-dwr",
                          "--track-wsr-freq", "--activation"]),

@@ -39,7 +39,7 @@ def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> sac.Batch:
         (dict(prune_method="dense", target_sparsity=0.5), "--prune-method dense"),
         (dict(prune_start=500, prune_end=400), "--prune-start"),
         (dict(total_timesteps=1000, prune_start=100, prune_end=2000), "--prune-end"),
-        (dict(memory_reset_interval=5000, collection_after_reset=5000), "--memory-reset-interval"),
+        (dict(plad_reading="text", memory_reset_interval=5000, collection_after_reset=5000), "--memory-reset-interval"),
         (dict(prune_freq=0), "--prune-freq"),
         (dict(batch_size=512, buffer_size=256), "--batch-size"),
         (dict(prune_method="set", drop_fraction=1.0), "--drop-fraction"),
@@ -56,6 +56,7 @@ def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> sac.Batch:
         (dict(target_entropy_scale=float("inf")), "--target-entropy-scale"),
         (dict(dwr_form="layernorm", dwr_heads=True), "--dwr-heads"),
         (dict(prune_method="rigl", schedule_clock="grad"), "--schedule-clock"),
+        (dict(prune_method="rigl", plad_reading="reference"), "--plad-reading"),
         (dict(runs_dir="/proc/nope"), "--runs-dir"),
     ],
 )
@@ -70,14 +71,46 @@ def test_bad_input_is_one_clear_line_and_writes_nothing(tmp_path, overrides, fla
 
 def test_method_dependent_defaults():
     plad = sac.resolve_args(args_for(total_timesteps=1_000_000))
-    assert (plad.target_sparsity, plad.memory_reset, plad.dwr) == (0.9, True, True)
-    assert (plad.prune_start, plad.prune_end) == (200_000, 800_000)
+    assert (plad.target_sparsity, plad.memory_reset, plad.dwr, plad.plad_reading) == (0.9, True, True, "reference")
     magnitude = sac.resolve_args(args_for(prune_method="magnitude"))
-    assert (magnitude.memory_reset, magnitude.dwr) == (False, False)
+    assert (magnitude.memory_reset, magnitude.dwr, magnitude.plad_reading) == (False, False, "text")
+    assert (magnitude.prune_start, magnitude.prune_end, magnitude.schedule_clock) == (200_000, 800_000, "env")
     dense = sac.resolve_args(args_for(prune_method="dense"))
     assert dense.target_sparsity == 0.0
     ablation = sac.resolve_args(args_for(dwr=False))
     assert (ablation.prune_method, ablation.memory_reset, ablation.dwr) == ("plad", True, False)
+
+
+READING_FLAGS = ("dwr_form", "memory_reset_interval", "collection_after_reset", "collection_counts_steps",
+                 "schedule_clock", "prune_start", "prune_end", "prune_freq")
+
+
+def test_plad_readings_fill_the_flags_left_unset():
+    """--plad-reading: the text's values (Table 7: absolute; the schedule 20%-80%), the reference
+    code's as fractions of the run (at 1M its own 200k reset, pruning 10k..1M every 10k), and a
+    flag given explicitly is never overwritten by the reading."""
+    reading = lambda a: tuple(getattr(a, k) for k in READING_FLAGS)
+    text = sac.resolve_args(args_for(plad_reading="text", total_timesteps=150_000))
+    assert reading(text) == ("weights", 20_000, 5000, True, "env", 30_000, 120_000, 1000)
+    ref = sac.resolve_args(args_for(plad_reading="reference", total_timesteps=150_000))
+    assert reading(ref) == ("layernorm", 30_000, 10_000, False, "grad", 1500, 150_000, 1500)
+    ref_1m = sac.resolve_args(args_for(plad_reading="reference", total_timesteps=1_000_000))
+    assert reading(ref_1m) == ("layernorm", 200_000, 10_000, False, "grad", 10_000, 1_000_000, 10_000)
+    mixed = sac.resolve_args(args_for(plad_reading="reference", total_timesteps=150_000, dwr_form="weights",
+                                      memory_reset_interval=20_000, collection_counts_steps=True, prune_freq=700))
+    assert reading(mixed) == ("weights", 20_000, 10_000, True, "grad", 1500, 150_000, 700)
+    assert sac.resolve_args(args_for(prune_method="dense", dwr=True, memory_reset=True,
+                                     plad_reading="reference", total_timesteps=100_000)).dwr_form == "layernorm"
+
+
+def test_resuming_a_checkpoint_from_before_plad_reading_keeps_its_settings():
+    """A checkpoint written before --plad-reading existed stored every component flag resolved with
+    the text's values; it resumes as the text reading, its stored values untouched."""
+    stored = dataclasses.asdict(sac.resolve_args(args_for(plad_reading="text", total_timesteps=100_000)))
+    del stored["plad_reading"]
+    merged = sac.resolve_args(sac.resume_args(args_for(resume="somewhere"), stored))
+    assert merged.plad_reading == "text"
+    assert tuple(getattr(merged, k) for k in READING_FLAGS) == ("weights", 20_000, 5000, True, "env", 20_000, 80_000, 1000)
 
 
 def fill(rb, n, first=0, ends=()):
@@ -225,8 +258,8 @@ def scalars(run_dir: str) -> dict:
 @pytest.mark.slow
 def test_end_to_end_plad_on_hopper(tmp_path):
     """A few thousand steps with a compressed schedule and a small reset interval."""
-    args = args_for(env_id="Hopper-v4", total_timesteps=2500, learning_starts=300, batch_size=64, hidden_dim=64,
-                    prune_start=300, prune_end=1500, prune_freq=200, memory_reset_interval=800,
+    args = args_for(env_id="Hopper-v4", plad_reading="text", total_timesteps=2500, learning_starts=300, batch_size=64,
+                    hidden_dim=64, prune_start=300, prune_end=1500, prune_freq=200, memory_reset_interval=800,
                     collection_after_reset=200, eval_freq=1250, eval_episodes=2, log_freq=100,
                     progress_freq=1250, track_wsr_freq=500, checkpoint_freq=1250, save_model=True,
                     runs_dir=str(tmp_path))
@@ -323,7 +356,7 @@ def test_layernorm_dwr_normalizes_every_hidden_preactivation_and_keeps_the_masks
 def test_weights_dwr_and_no_dwr_keep_the_plain_parameter_tree():
     """The LayerNorm exists only with --dwr-form layernorm: Eq. 4's DWR and dense SAC have the
     plain MLP's parameters (and so the same initial weights and layer names as before)."""
-    for kw in (dict(), dict(prune_method="dense")):
+    for kw in (dict(plad_reading="text"), dict(prune_method="plad", dwr_form="weights"), dict(prune_method="dense")):
         agent = sac.make_sac(sac.resolve_args(args_for(hidden_dim=8, **kw)), 5, 2, np.ones(2), np.zeros(2))
         assert set(agent.state.actor_params["params"]) == {"fc1", "fc2", "fc_mean", "fc_logstd"}
         assert set(agent.state.critic_params["qf1"]["params"]) == {"fc1", "fc2", "fc3"}

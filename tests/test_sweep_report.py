@@ -28,8 +28,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def write_run(root, name, env, method, seed, evals, total=3000, done=True, **flags):
     """A run folder as the SAC script writes it: resolved args.json, eval/episodic_return events at
     steps 750, 1500, ... and done.json if finished."""
-    args = psac.resolve_args(psac.Args(env_id=env, prune_method=method, seed=seed, total_timesteps=total, learning_starts=500,
-                                       target_sparsity=None if method == "dense" else 0.9, **flags))
+    args = psac.resolve_args(psac.Args(env_id=env, prune_method=method, seed=seed, total_timesteps=total,
+                                       target_sparsity=None if method == "dense" else 0.9, **{"learning_starts": 500, **flags}))
     run_dir = os.path.join(root, name)
     os.makedirs(run_dir)
     with open(os.path.join(run_dir, "args.json"), "w") as f:
@@ -123,6 +123,29 @@ def test_report_keeps_other_settings_apart_and_refuses_mixed_steps(tmp_path):
     assert not (tmp_path / "b").exists()  # refused before anything is written
 
 
+def test_report_names_each_reading_of_plad(tmp_path):
+    """Plain runs (no sweep.json) get the sweep's method name from their arguments: the default
+    reading is plad, the text's is plad-text, the reference reading with jaxrl's SAC settings is
+    plad-reference; a run from before --plad-reading (no such key) ran the text's defaults, also where
+    its old sweep.json calls it plad."""
+    runs = tmp_path / "runs"
+    write_run(runs, "default", H, "plad", 1, [0, 1])
+    write_run(runs, "text", H, "plad", 1, [0, 1], plad_reading="text")
+    write_run(runs, "reference", H, "plad", 1, [0, 1], total=20000, learning_starts=10000, target_entropy_scale=0.5)
+    for name in ("old", "old_plain"):
+        old = write_run(runs, name, H, "plad", 1, [0, 1])
+        with open(os.path.join(old, "args.json")) as f:
+            args = json.load(f)
+        del args["plad_reading"]
+        with open(os.path.join(old, "args.json"), "w") as f:
+            json.dump(args, f)
+    with open(tmp_path / "sweep.json", "w") as f:  # the sweep's name wins, except "plad" of an old sweep
+        json.dump({"runs": {n: {"status": "done", "method": "plad"} for n in ("default", "old")}}, f)
+    labels = {os.path.basename(r.path): r.method for r in report.load_runs((str(tmp_path),))}
+    assert labels == {"default": "plad", "text": "plad-text", "reference": "plad-reference", "old": "plad-text",
+                      "old_plain": "plad-text"}
+
+
 def test_paper_values_typed_from_the_tables():
     """Spot checks against the paper (cells read off Tables 1-5), and the table's shape: 4 envs x
     8 methods x 5 sparsities in Tables 2-5, 4 envs x 4 methods x 2 sparsities in Table 1."""
@@ -142,7 +165,7 @@ def test_paper_values_typed_from_the_tables():
 
 def test_sweep_grids_names_and_plans(tmp_path):
     """Deterministic names from the settings, dense once per env and seed, RLx2 (3M) three times as
-    long, the reference reading's intervals scaled with the run, a finished run skipped, a run
+    long, each reading of PlaD with its flag, a finished run skipped, a run
     with a checkpoint resumed, one without moved aside (not deleted) and started again."""
     args = sweep.tyro.cli(sweep.Args, args=["fig5", "--total-timesteps", "100000", "--seeds", "1"])
     runs = sweep.expand(args, [])
@@ -151,8 +174,10 @@ def test_sweep_grids_names_and_plans(tmp_path):
     assert by_name["Ant-v4__rlx2-3m__0.93__s1"].total_timesteps == 300000
     assert "--target-sparsity" not in by_name["Ant-v4__dense__s1"].flags
     ref = sweep.expand(sweep.tyro.cli(sweep.Args, args=["repro", "--total-timesteps", "150000"]), [])
-    ref = {r.name: r for r in ref}["Hopper-v4__plad-reference__0.9__s2"].flags
-    assert ref[ref.index("--memory-reset-interval") + 1] == "30000" and ref[ref.index("--prune-freq") + 1] == "1500"
+    ref = {r.name: r for r in ref}
+    flags = ref["Hopper-v4__plad-reference__0.9__s2"].flags  # the reading (scaled by the script) + jaxrl's SAC
+    assert flags[flags.index("--plad-reading") + 1] == "reference" and flags[flags.index("--learning-starts") + 1] == "10000"
+    assert ref["Hopper-v4__plad-text__0.9__s2"].flags[:4] == ("--prune-method", "plad", "--plad-reading", "text")
     tagged = sweep.expand(args, ["--eval-freq", "10000"])[0].name
     assert tagged.startswith("HalfCheetah-v4__dense__s1__x") and tagged == sweep.expand(args, ["--eval-freq", "10000"])[0].name
     run = by_name["Hopper-v4__plad__0.9__s1"]
