@@ -3,9 +3,10 @@
 
 PlaD (Sections 5-6 of the paper) = iterative magnitude pruning from a dense network to the
 target sparsity (ERK layer distribution, polynomial schedule) + periodic memory reset (empty
-the replay buffer every 20k steps, collect 5k transitions before updating again) + dynamic
-weight rescaling (DWR, Eq. 4). `--prune-method` and the toggles give the baselines and the
-ablations of Table 1 (see the README).
+the replay buffer, collect fresh transitions before updating again) + dynamic weight rescaling
+(DWR). `--plad-reading` picks the paper's text (Eq. 4 DWR, a reset every 20k steps, Table 7) or
+its public reference code (LayerNorm DWR, a reset every 20% of the run; the default, see the
+README). `--prune-method` and the toggles give the baselines and the ablations of Table 1.
 
     python plad_sac_jax.py --env-id Ant-v4 --target-sparsity 0.9
 """

@@ -18,8 +18,9 @@ from flax import serialization
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-# PlaD with a pruning step, a memory reset (at 1000) and an evaluation between the checkpoint at
-# 600 and the end at 1200
+# PlaD in its default (reference) reading: LayerNorm DWR, pruning on the gradient-step clock,
+# memory resets at 500 and 1000 with uncounted refills; a reset, mask updates and an evaluation
+# fall between the checkpoint at 600 and the end at 1200
 FLAGS = ["--env-id", "Hopper-v4", "--total-timesteps", "1200", "--learning-starts", "200", "--batch-size", "32",
          "--hidden-dim", "32", "--prune-start", "300", "--prune-end", "1100", "--prune-freq", "100",
          "--memory-reset-interval", "500", "--collection-after-reset", "100", "--eval-freq", "300",
@@ -67,10 +68,8 @@ def assert_same_run(a, b):
     assert ca["counters"] == cb["counters"]
     la, lb = logged(a), logged(b)
     assert la.keys() == lb.keys()
-    for tag in la:
-        steps = [s for s, _ in lb[tag]]
-        assert len(steps) == len(set(steps)), f"{tag}: a step logged twice"
-        assert la[tag] == lb[tag], tag
+    for tag in la:  # (the same events in the same order: a step logged again after the resume would differ;
+        assert la[tag] == lb[tag], tag  # episodes that end in an uncounted refill share the reset's step in both)
 
 
 def jax_leaves(tree):
