@@ -89,8 +89,9 @@ class Args:
     """Polyak coefficient of the target critics, updated every gradient step"""
     batch_size: int = 256
     """minibatch size of each gradient step"""
-    learning_starts: int = 5000
-    """environment steps of uniform random actions before the first gradient step"""
+    learning_starts: int = 10_000
+    """environment steps of uniform random actions before the first gradient step (10000: jaxrl's, the SAC that
+    App. B.1 names; CleanRL and SB3 use 5000)"""
     policy_lr: float = 3e-4
     """Adam learning rate of the actor"""
     q_lr: float = 3e-4
@@ -103,8 +104,9 @@ class Args:
     """entropy temperature when --no-autotune (with --autotune it starts at 1.0)"""
     autotune: bool = True
     """tune the entropy temperature automatically towards --target-entropy-scale * -dim(A), starting from 1.0"""
-    target_entropy_scale: float = 1.0
-    """the autotuned temperature's target entropy is -scale * dim(A): 1.0 as in CleanRL and SB3, 0.5 as in jaxrl"""
+    target_entropy_scale: float = 0.5
+    """the autotuned temperature's target entropy is -scale * dim(A): 0.5 as in jaxrl (the SAC that App. B.1 names),
+    1.0 as in CleanRL and SB3"""
 
     # Pruning
     prune_method: PruneMethod = "plad"

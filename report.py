@@ -100,10 +100,10 @@ def method_label(args: dict) -> str:
     """The sweep's method name of a run, read from its arguments (see sweep.METHODS)."""
     method = args["prune_method"]
     if method == "plad":
+        if "plad_reading" not in args and args.get("dwr_form") == "layernorm" and not args.get("collection_counts_steps", True):
+            return "plad-reference"  # an older sweep's name for the reference reading
         if args.get("plad_reading", "text") == "text":  # (runs from before --plad-reading: the text's defaults)
             return "plad-text"
-        if args["learning_starts"] == 10_000 and args["target_entropy_scale"] == 0.5:
-            return "plad-reference"  # with jaxrl's SAC settings (sweep.JAXRL_SAC)
         if not args["memory_reset"]:
             return "plad-small-buffer" if args["buffer_size"] <= 200_000 else "plad-no-reset"
         if not args["dwr"]:

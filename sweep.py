@@ -39,12 +39,6 @@ PAPER_SEEDS = (1, 2, 3, 4, 5)  # "5 independent seeds"
 PAPER_STEPS = 1_000_000  # App. B.1: every run 1M steps, except RLx2 (3M)
 
 
-# jaxrl's SAC settings (Kostrikov's defaults, which the reference code runs): 10k uniform random steps
-# before the first update and target entropy -dim(A)/2. They are SAC's, not PlaD's, so they are not
-# part of --plad-reading; plad-reference adds them to run the reference code's whole configuration.
-JAXRL_SAC = ("--learning-starts", "10000", "--target-entropy-scale", "0.5")
-
-
 @dataclass(frozen=True)
 class Method:
     """One line of the paper's tables: the script, its flags, and the step count as a multiple of
@@ -58,9 +52,8 @@ class Method:
 
 METHODS: Dict[str, Method] = {
     "dense": Method(SAC, ("--prune-method", "dense"), sparse=False),
-    "plad": Method(SAC, ("--prune-method", "plad")),  # the script's default reading (README, Implementation notes)
-    "plad-text": Method(SAC, ("--prune-method", "plad", "--plad-reading", "text")),
-    "plad-reference": Method(SAC, ("--prune-method", "plad", "--plad-reading", "reference") + JAXRL_SAC),
+    "plad": Method(SAC, ("--prune-method", "plad")),  # the reference code's reading, the default (README)
+    "plad-text": Method(SAC, ("--prune-method", "plad", "--plad-reading", "text")),  # the paper's text
     "plad-no-dwr": Method(SAC, ("--prune-method", "plad", "--no-dwr")),  # Table 1
     "plad-no-reset": Method(SAC, ("--prune-method", "plad", "--no-memory-reset")),  # Table 1
     "plad-small-buffer": Method(SAC, ("--prune-method", "plad", "--no-memory-reset", "--buffer-size", "200000")),  # Fig. 6
@@ -103,15 +96,14 @@ GRIDS: Dict[str, Grid] = {
     "wsr-dqn": Grid(ATARI, ("dqn-dense",), (), total_timesteps=1_000_000,  # Table 6: 1M steps
                     extra=("--checkpoint-freq", "200000", "--keep-checkpoints", "0"),
                     doc="Section 4, Atari: dense DQN with a checkpoint every k=200k steps for wsr_probe.py"),
-    "repro": Grid(("HalfCheetah-v4", "Hopper-v4"), ("dense", "plad-text", "plad", "plad-reference", "magnitude", "rigl"),
-                  (0.9,), seeds=(1, 2), total_timesteps=150_000,
-                  doc="the README's small reproduction: both readings of PlaD (and the reference code's whole "
-                      "configuration), Magnitude and RigL at 0.9, 2 seeds"),
+    "repro": Grid(("HalfCheetah-v4", "Hopper-v4"), ("dense", "plad-text", "plad", "magnitude", "rigl"), (0.9,),
+                  seeds=(1, 2), total_timesteps=150_000,
+                  doc="the README's small reproduction: both readings of PlaD, Magnitude and RigL at 0.9, 2 seeds"),
 }
 
 # Steps per second of one training process, measured on one core of the 2-core Intel Xeon that
 # built this project (charts/SPS medians of the README's learning checks); --sps overrides.
-MEASURED_SPS = {"dense": 101, "plad": 85, "plad-text": 87, "plad-reference": 85, "plad-no-dwr": 95, "plad-no-reset": 87,
+MEASURED_SPS = {"dense": 101, "plad": 61, "plad-text": 87, "plad-no-dwr": 95, "plad-no-reset": 87,
                 "plad-small-buffer": 87, "random": 95, "magnitude": 95, "static": 90, "set": 88, "rigl": 82,
                 "rlx2": 66, "rlx2-3m": 66, "dqn-dense": 42}
 
@@ -124,7 +116,7 @@ class Args:
     envs: Optional[Tuple[str, ...]] = None
     """envs of the grid (None: the grid's own)"""
     methods: Optional[Tuple[str, ...]] = None
-    """methods of the grid (None: the grid's own): dense, plad, plad-text, plad-reference, plad-no-dwr, plad-no-reset,
+    """methods of the grid (None: the grid's own): dense, plad, plad-text, plad-no-dwr, plad-no-reset,
     plad-small-buffer, random, magnitude, static, set, rigl, rlx2, rlx2-3m, dqn-dense"""
     sparsities: Optional[Tuple[float, ...]] = None
     """target sparsities of the sparse methods (None: the grid's own)"""

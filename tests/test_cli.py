@@ -59,14 +59,14 @@ def resolved_args(runs_dir) -> dict:
 def test_sac_command_line_spelled_as_the_readme_spells_it(tmp_path):
     out = run("plad_sac_jax.py", "--env-id", "Hopper-v4", "--total-timesteps", "600", "--learning-starts", "200",
               "--batch-size", "32", "--hidden-dim", "16", "--no-memory-reset", "--dwr", "--dwr-form", "layernorm",
-              "--no-collection-counts-steps", "--schedule-clock", "grad", "--target-entropy-scale", "0.5",
+              "--no-collection-counts-steps", "--schedule-clock", "grad", "--target-entropy-scale", "1.0",
               "--prune-start", "0", "--prune-end", "300", "--prune-freq", "100", "--eval-freq", "0",
               "--progress-freq", "300", "--runs-dir", str(tmp_path))
     assert out.returncode == 0, out.stderr[-2000:]
     args = resolved_args(tmp_path)
     assert (args["memory_reset"], args["dwr"], args["dwr_form"], args["collection_counts_steps"]) == \
         (False, True, "layernorm", False)
-    assert (args["schedule_clock"], args["target_entropy_scale"], args["target_sparsity"]) == ("grad", 0.5, 0.9)
+    assert (args["schedule_clock"], args["target_entropy_scale"], args["target_sparsity"]) == ("grad", 1.0, 0.9)
     assert "step      600/600" in out.stdout and "ETA 0m00s" in out.stdout
 
 

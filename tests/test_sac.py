@@ -48,7 +48,7 @@ def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> sac.Batch:
         (dict(prune_method="rigl", total_timesteps=1000, mask_update_end=2000), "--mask-update-end"),
         (dict(buffer_size=1000, learning_starts=1500), "--learning-starts"),  # the buffer never holds 1500
         (dict(learning_starts=2_000_000), "--learning-starts"),  # beyond the run: random actions only
-        (dict(total_timesteps=100), "--learning-starts"),  # the default 5000 is beyond it
+        (dict(total_timesteps=100), "--learning-starts"),  # the default 10000 is beyond it
         (dict(buffer_size=4000, learning_starts=1000, collection_after_reset=5000), "--collection-after-reset"),
         (dict(policy_lr=-1.0), "--policy-lr"),
         (dict(q_lr=float("nan")), "--q-lr"),
@@ -77,6 +77,7 @@ def test_method_dependent_defaults():
     assert (magnitude.prune_start, magnitude.prune_end, magnitude.schedule_clock) == (200_000, 800_000, "env")
     dense = sac.resolve_args(args_for(prune_method="dense"))
     assert dense.target_sparsity == 0.0
+    assert (dense.learning_starts, dense.target_entropy_scale) == (10_000, 0.5)  # jaxrl's SAC (App. B.1), every method
     ablation = sac.resolve_args(args_for(dwr=False))
     assert (ablation.prune_method, ablation.memory_reset, ablation.dwr) == ("plad", True, False)
 

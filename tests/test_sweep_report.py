@@ -125,15 +125,14 @@ def test_report_keeps_other_settings_apart_and_refuses_mixed_steps(tmp_path):
 
 def test_report_names_each_reading_of_plad(tmp_path):
     """Plain runs (no sweep.json) get the sweep's method name from their arguments: the default
-    reading is plad, the text's is plad-text, the reference reading with jaxrl's SAC settings is
-    plad-reference; a run from before --plad-reading (no such key) ran the text's defaults, also where
-    its old sweep.json calls it plad."""
+    (reference) reading is plad, the text's is plad-text; a run from before --plad-reading (no such
+    key) ran the text's defaults, also where its old sweep.json calls it plad, unless it gave the
+    reference reading's flags (an older sweep's plad-reference)."""
     runs = tmp_path / "runs"
     write_run(runs, "default", H, "plad", 1, [0, 1])
     write_run(runs, "text", H, "plad", 1, [0, 1], plad_reading="text")
-    write_run(runs, "reference", H, "plad", 1, [0, 1], total=20000, learning_starts=10000, target_entropy_scale=0.5)
-    for name in ("old", "old_plain"):
-        old = write_run(runs, name, H, "plad", 1, [0, 1])
+    for name, reading in (("old", "text"), ("old_plain", "text"), ("old_reference", "reference")):
+        old = write_run(runs, name, H, "plad", 1, [0, 1], plad_reading=reading)
         with open(os.path.join(old, "args.json")) as f:
             args = json.load(f)
         del args["plad_reading"]
@@ -142,8 +141,8 @@ def test_report_names_each_reading_of_plad(tmp_path):
     with open(tmp_path / "sweep.json", "w") as f:  # the sweep's name wins, except "plad" of an old sweep
         json.dump({"runs": {n: {"status": "done", "method": "plad"} for n in ("default", "old")}}, f)
     labels = {os.path.basename(r.path): r.method for r in report.load_runs((str(tmp_path),))}
-    assert labels == {"default": "plad", "text": "plad-text", "reference": "plad-reference", "old": "plad-text",
-                      "old_plain": "plad-text"}
+    assert labels == {"default": "plad", "text": "plad-text", "old": "plad-text", "old_plain": "plad-text",
+                      "old_reference": "plad-reference"}
 
 
 def test_paper_values_typed_from_the_tables():
@@ -175,9 +174,8 @@ def test_sweep_grids_names_and_plans(tmp_path):
     assert "--target-sparsity" not in by_name["Ant-v4__dense__s1"].flags
     ref = sweep.expand(sweep.tyro.cli(sweep.Args, args=["repro", "--total-timesteps", "150000"]), [])
     ref = {r.name: r for r in ref}
-    flags = ref["Hopper-v4__plad-reference__0.9__s2"].flags  # the reading (scaled by the script) + jaxrl's SAC
-    assert flags[flags.index("--plad-reading") + 1] == "reference" and flags[flags.index("--learning-starts") + 1] == "10000"
     assert ref["Hopper-v4__plad-text__0.9__s2"].flags[:4] == ("--prune-method", "plad", "--plad-reading", "text")
+    assert "--plad-reading" not in ref["Hopper-v4__plad__0.9__s2"].flags  # the script's default reading
     tagged = sweep.expand(args, ["--eval-freq", "10000"])[0].name
     assert tagged.startswith("HalfCheetah-v4__dense__s1__x") and tagged == sweep.expand(args, ["--eval-freq", "10000"])[0].name
     run = by_name["Hopper-v4__plad__0.9__s1"]
