@@ -278,6 +278,11 @@ def resolve_args(args: Args) -> Args:
         args.memory_reset = args.prune_method == "plad"
     if args.dwr is None:
         args.dwr = args.prune_method == "plad"
+    if args.memory_reset and not args.collection_counts_steps and args.memory_reset_interval <= args.collection_after_reset:
+        print(f"warning: --collection-after-reset ({args.collection_after_reset}) is not below --memory-reset-interval "
+              f"({args.memory_reset_interval}): every reset refills more transitions than the run takes between resets "
+              f"(the reference reading's interval is 20% of --total-timesteps; give a smaller --collection-after-reset "
+              f"or a longer run)")
     if args.memory_reset and args.collection_counts_steps and args.memory_reset_interval <= args.collection_after_reset:
         fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset ({args.collection_after_reset})")
     if not (np.isfinite(args.target_entropy_scale) and args.target_entropy_scale >= 0.0):

@@ -104,6 +104,16 @@ def test_plad_readings_fill_the_flags_left_unset():
                                      plad_reading="reference", total_timesteps=100_000)).dwr_form == "layernorm"
 
 
+def test_a_short_run_in_the_reference_reading_is_warned_of_its_refills(capsys):
+    """At 20k steps the reference reading resets every 4000 steps and refills 10000 uncounted
+    transitions each time: a run of 20k env steps would take 60k. Said at the start; a run long
+    enough (the interval above the refill) is not warned."""
+    sac.resolve_args(args_for(total_timesteps=20_000))
+    assert "--collection-after-reset (10000) is not below --memory-reset-interval (4000)" in capsys.readouterr().out
+    sac.resolve_args(args_for(total_timesteps=60_000))
+    assert "--collection-after-reset" not in capsys.readouterr().out
+
+
 def test_resuming_a_checkpoint_from_before_plad_reading_keeps_its_settings():
     """A checkpoint written before --plad-reading existed stored every component flag resolved with
     the text's values; it resumes as the text reading, its stored values untouched."""
