@@ -100,14 +100,14 @@ def method_label(args: dict) -> str:
     """The sweep's method name of a run, read from its arguments (see sweep.METHODS)."""
     method = args["prune_method"]
     if method == "plad":
+        if not args["memory_reset"]:  # Table 1's and Fig. 6's ablations, in either reading (a variant tells them apart)
+            return "plad-small-buffer" if args["buffer_size"] <= 200_000 else "plad-no-reset"
+        if not args["dwr"]:
+            return "plad-no-dwr"
         if "plad_reading" not in args and args.get("dwr_form") == "layernorm" and not args.get("collection_counts_steps", True):
             return "plad-reference"  # an older sweep's name for the reference reading
         if args.get("plad_reading", "text") == "text":  # (runs from before --plad-reading: the text's defaults)
             return "plad-text"
-        if not args["memory_reset"]:
-            return "plad-small-buffer" if args["buffer_size"] <= 200_000 else "plad-no-reset"
-        if not args["dwr"]:
-            return "plad-no-dwr"
     return method
 
 
@@ -146,7 +146,7 @@ def load_runs(folders: Tuple[str, ...]) -> List[RunRecord]:
                 done = json.load(f)
         method = sweep_methods(os.path.dirname(run_dir)).get(os.path.basename(run_dir)) or method_label(args)
         if method == "plad" and "plad_reading" not in args:  # a sweep from before --plad-reading: "plad" was the text's
-            method = "plad-text"
+            method = method_label(args)
         sparsity = None if method in (DENSE, "dqn-dense") else float(args["target_sparsity"])
         steps, returns = read_scalar(run_dir, EVAL_TAG)
         records.append(RunRecord(run_dir, args["env_id"], method, sparsity, int(args["seed"]), int(args["total_timesteps"]),

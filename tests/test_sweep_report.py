@@ -131,6 +131,7 @@ def test_report_names_each_reading_of_plad(tmp_path):
     runs = tmp_path / "runs"
     write_run(runs, "default", H, "plad", 1, [0, 1])
     write_run(runs, "text", H, "plad", 1, [0, 1], plad_reading="text")
+    write_run(runs, "text_no_reset", H, "plad", 1, [0, 1], plad_reading="text", memory_reset=False)  # Table 1's ablation
     for name, reading in (("old", "text"), ("old_plain", "text"), ("old_reference", "reference")):
         old = write_run(runs, name, H, "plad", 1, [0, 1], plad_reading=reading)
         with open(os.path.join(old, "args.json")) as f:
@@ -141,7 +142,7 @@ def test_report_names_each_reading_of_plad(tmp_path):
     with open(tmp_path / "sweep.json", "w") as f:  # the sweep's name wins, except "plad" of an old sweep
         json.dump({"runs": {n: {"status": "done", "method": "plad"} for n in ("default", "old")}}, f)
     labels = {os.path.basename(r.path): r.method for r in report.load_runs((str(tmp_path),))}
-    assert labels == {"default": "plad", "text": "plad-text", "old": "plad-text", "old_plain": "plad-text",
+    assert labels == {"default": "plad", "text": "plad-text", "text_no_reset": "plad-no-reset", "old": "plad-text", "old_plain": "plad-text",
                       "old_reference": "plad-reference"}
 
 
