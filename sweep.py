@@ -297,6 +297,17 @@ def last_step(log_path: str) -> int:
     return 0
 
 
+_SAY_LOCK = threading.Lock()
+
+
+def say(text: str):
+    """Print one whole message from any thread: print() writes the text and its newline separately, so two
+    workers printing at once could join their lines (the sweep's log once read "ETA ?start  ...")."""
+    with _SAY_LOCK:
+        sys.stdout.write(text + "\n")
+        sys.stdout.flush()
+
+
 def format_duration(seconds: float) -> str:
     seconds = int(seconds)
     return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
@@ -421,15 +432,15 @@ def run_local(runs: List[Run], sweep_dir: str, args: Args, status: Status) -> in
             for attempt in range(args.retries + 1):
                 status.set(run.name, status="running", attempts=status.state[run.name]["attempts"] + 1)
                 where = ", ".join(([f"core {core}"] if core is not None else []) + ([f"GPU {gpu}"] if gpu is not None else []))
-                print(f"start  {run.name}" + (f" ({where})" if where else "") + f"  {status.line()}", flush=True)
+                say(f"start  {run.name}" + (f" ({where})" if where else "") + f"  {status.line()}")
                 rc = run_once(run, sweep_dir, args, core, gpu, status, children)
                 if rc == 0 or stopping.is_set():
                     break
-                print(f"failed {run.name} (exit {rc}; see logs/{run.name}.log)" +
-                      ("; trying again" if attempt < args.retries else ""), flush=True)
+                say(f"failed {run.name} (exit {rc}; see logs/{run.name}.log)" +
+                    ("; trying again" if attempt < args.retries else ""))
             final = "done" if rc == 0 else ("pending" if stopping.is_set() else "failed")
             status.set(run.name, status=final, returncode=rc)
-            print(f"{final:<6} {run.name}  {status.line()}", flush=True)
+            say(f"{final:<6} {run.name}  {status.line()}")
 
     threads = [threading.Thread(target=work, args=(i,), daemon=True) for i in range(workers)]
     for t in threads:
@@ -438,7 +449,7 @@ def run_local(runs: List[Run], sweep_dir: str, args: Args, status: Status) -> in
     while any(t.is_alive() for t in threads):
         time.sleep(1.0)
         if time.time() - last >= args.status_freq:
-            print(status.table(), flush=True)
+            say(status.table())
             last = time.time()
     for sig, handler in previous.items():
         signal.signal(sig, handler)

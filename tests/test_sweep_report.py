@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import asdict
 
@@ -283,3 +284,27 @@ def test_one_sweep_process_per_folder(tmp_path):
         sweep.hold_lock(str(tmp_path))
     held.close()
     sweep.hold_lock(str(tmp_path)).close()  # free again once the first has ended
+
+
+def test_worker_messages_stay_whole_lines(monkeypatch):
+    """The local pool's workers report from their own threads; print() writes a message and its newline
+    in two writes, so two workers starting at once once gave the log the line "... ETA ?start  ...".
+    A stdout that yields between writes makes that interleaving happen whenever it can."""
+    writes = []
+
+    class SlowStdout:
+        def write(self, text):
+            time.sleep(0.002)
+            writes.append(text)
+
+        def flush(self):
+            pass
+
+    monkeypatch.setattr(sys, "stdout", SlowStdout())
+    messages = [f"start  run{i}  [sweep 0m00s] done 0" for i in range(8)]
+    threads = [threading.Thread(target=sweep.say, args=(m,)) for m in messages]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted("".join(writes).splitlines()) == sorted(messages)
