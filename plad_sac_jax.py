@@ -210,6 +210,23 @@ class Args:
     arguments come from the checkpoint: only --total-timesteps and logging/output flags may be given"""
 
 
+def gradient_steps_in_run(args: Args) -> int:
+    """How many gradient steps a run takes (for the methods without topology updates): one per env step after
+    --learning-starts, except the steps after a memory reset while the buffer holds fewer than
+    --collection-after-reset transitions (Table 7's counted collection pauses --collection-after-reset steps
+    per reset; the reference code's extra steps refill the buffer at once)."""
+    steps = max(0, args.total_timesteps - args.learning_starts)
+    if not args.memory_reset:
+        return steps
+    need = max(args.collection_after_reset, 1)  # the loop's rule: rb.size >= max(--collection-after-reset, 1)
+    fresh = 0 if args.collection_counts_steps else args.collection_after_reset  # in the buffer at the reset's step
+    paused = max(0, need - fresh)
+    for reset in range(args.memory_reset_interval, args.total_timesteps, args.memory_reset_interval):
+        first, last = max(reset, args.learning_starts + 1), min(reset + paused - 1, args.total_timesteps)
+        steps -= max(0, last - first + 1)
+    return steps
+
+
 def resolve_args(args: Args) -> Args:
     """Fill method-dependent defaults and reject bad input with one line naming the flag.
     Nothing is written before this returns."""
@@ -293,11 +310,14 @@ def resolve_args(args: Args) -> Args:
         fail(f"--schedule-clock grad applies to the pruning schedule of {', '.join(DENSE_TO_SPARSE)}, "
              f"not to --prune-method {args.prune_method}")
     if args.schedule_clock == "grad" and args.prune_method in DENSE_TO_SPARSE:
-        most = args.total_timesteps - args.learning_starts
+        most = gradient_steps_in_run(args)
         reached = cp.polynomial_sparsity(min(most, args.prune_end), args.target_sparsity, args.prune_start, args.prune_end)
         if reached < args.target_sparsity - 5e-4:  # (the reference reading at 1M: 0.9 to four decimals, no warning)
-            print(f"warning: --schedule-clock grad: at most {most} gradient steps happen, before --prune-end "
-                  f"({args.prune_end}); the schedule reaches sparsity {reached:.4f} of the target {args.target_sparsity}")
+            print(f"warning: --schedule-clock grad: {most} gradient steps happen"
+                  + (" (updates pause after each memory reset while the buffer refills)" if most < args.total_timesteps
+                     - args.learning_starts else "")
+                  + f", before --prune-end ({args.prune_end}); the schedule reaches sparsity {reached:.4f} of the "
+                  f"target {args.target_sparsity}")
     if args.batch_size > args.buffer_size:
         fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
     positive = {"policy-lr": args.policy_lr, "q-lr": args.q_lr, "dwr-eps": args.dwr_eps, "alpha": args.alpha}

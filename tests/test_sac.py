@@ -114,6 +114,19 @@ def test_a_short_run_in_the_reference_reading_is_warned_of_its_refills(capsys):
     assert "--collection-after-reset" not in capsys.readouterr().out
 
 
+def test_grad_clock_warns_when_paused_updates_leave_the_schedule_short(capsys):
+    """The grad clock counts gradient steps, and the text's counted refill pauses them for 5000 steps at each
+    reset: the reference reading at 150k with the text's reset (20k, 5k counted) takes 105000 gradient steps and
+    its schedule (to 150000) ends at 0.875, not 0.9 (a run made here did). Said at the start, with the count;
+    the reference reading as it is (uncounted refill) takes 140000 steps, reaches 0.9 and is not warned."""
+    sac.resolve_args(args_for(total_timesteps=150_000, memory_reset_interval=20_000, collection_after_reset=5000,
+                              collection_counts_steps=True))
+    out = capsys.readouterr().out
+    assert "105000 gradient steps happen (updates pause" in out and "reaches sparsity 0.8750" in out
+    sac.resolve_args(args_for(total_timesteps=150_000))
+    assert "--schedule-clock grad" not in capsys.readouterr().out
+
+
 def test_resuming_a_checkpoint_from_before_plad_reading_keeps_its_settings():
     """A checkpoint written before --plad-reading existed stored every component flag resolved with
     the text's values; it resumes as the text reading, its stored values untouched."""
@@ -416,6 +429,7 @@ def test_post_reset_collection_counted_or_extra_env_steps(tmp_path, monkeypatch,
     s = scalars(run_dir)
     buffer = dict(s["charts/buffer_size"])
     assert counters["memory_resets"] == 2  # at 400 and 800
+    assert counters["grad_steps"] == sac.gradient_steps_in_run(sac.resolve_args(args))  # what the start-up warning counts
     if counted:
         assert len(calls) == 1000
         assert counters["grad_steps"] == 800 - 2 * 150  # paused from the reset until 150 fresh: 400-549, 800-949
