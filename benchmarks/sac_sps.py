@@ -11,6 +11,7 @@ Two figures per method, measured interleaved in one process (this machine's spee
 
     python benchmarks/sac_sps.py [--rounds 2] [--learning-steps 3000]
     python benchmarks/sac_sps.py --methods dense plad magnitude static set rigl rlx2 --rounds 1
+    python benchmarks/sac_sps.py --methods dense plad plad-text   # the two readings of PlaD
 """
 
 import dataclasses
@@ -19,6 +20,7 @@ import statistics
 import sys
 import tempfile
 import time
+import typing
 
 import gymnasium as gym
 import jax
@@ -35,8 +37,9 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 class Bench:
     env_id: str = "Hopper-v4"
     """MuJoCo env of the measured runs"""
-    methods: tuple[sac.PruneMethod, ...] = ("dense", "plad")
-    """methods to compare (ratios are to the first); sparse ones at 0.9 with their defaults"""
+    methods: tuple[str, ...] = ("dense", "plad")
+    """methods to compare (ratios are to the first): a --prune-method of plad_sac_jax.py (plad in its default, the
+    reference reading), or plad-text (PlaD in the text's reading); sparse ones at 0.9 with their defaults"""
     rounds: int = 2
     """rounds of the loop measurement (each measures every method once, in turn)"""
     learning_steps: int = 3000
@@ -45,7 +48,12 @@ class Bench:
     """timed jitted updates per method and round, in 5 alternating blocks"""
 
 
+BENCH_METHODS = typing.get_args(sac.PruneMethod) + ("plad-text",)
+
+
 def method_args(method: str, env_id: str, total: int, learning_starts: int) -> sac.Args:
+    reading = dict(plad_reading="text") if method == "plad-text" else {}
+    method = "plad" if method == "plad-text" else method
     common = dict(env_id=env_id, total_timesteps=total, learning_starts=learning_starts, eval_freq=0,
                   track_wsr_freq=0, log_freq=500, progress_freq=total)
     if method == "dense":
@@ -53,9 +61,11 @@ def method_args(method: str, env_id: str, total: int, learning_starts: int) -> s
     if method in sac.SPARSE_TO_SPARSE:  # sparse from the start; RLx2 with its 3-step target from the first update
         return sac.Args(prune_method=method, target_sparsity=0.9, **common,
                         **(dict(nstep_delay=0) if method == "rlx2" else {}))
-    # dense-to-sparse: at 0.9 before the first update; PlaD's memory reset interval past the run's end
+    # dense-to-sparse: at 0.9 before the first update (so on the env-step clock, in either reading);
+    # PlaD's memory reset interval past the run's end
     return sac.Args(prune_method=method, target_sparsity=0.9, prune_start=1, prune_end=learning_starts,
-                    prune_freq=max(1, learning_starts // 4), memory_reset_interval=10 * total, **common)
+                    prune_freq=max(1, learning_starts // 4), schedule_clock="env", memory_reset_interval=10 * total,
+                    **reading, **common)
 
 
 def update_timer(args: sac.Args):
@@ -105,6 +115,9 @@ def loop_sps(args: sac.Args) -> float:
 def main(bench: Bench):
     if bench.learning_steps < 1500:  # the first 1000 learning steps (compilation) are not measured
         raise SystemExit(f"error: --learning-steps must be >= 1500, got {bench.learning_steps}")
+    unknown = [m for m in bench.methods if m not in BENCH_METHODS]
+    if unknown:
+        raise SystemExit(f"error: --methods: unknown {', '.join(unknown)}; allowed: {', '.join(BENCH_METHODS)}")
     learning_starts = 1000
     total = learning_starts + bench.learning_steps
     methods = tuple(dict.fromkeys(bench.methods))
