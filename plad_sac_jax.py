@@ -313,11 +313,11 @@ def resolve_args(args: Args) -> Args:
         most = gradient_steps_in_run(args)
         reached = cp.polynomial_sparsity(min(most, args.prune_end), args.target_sparsity, args.prune_start, args.prune_end)
         if reached < args.target_sparsity - 5e-4:  # (the reference reading at 1M: 0.9 to four decimals, no warning)
+            paused = most < args.total_timesteps - args.learning_starts
             print(f"warning: --schedule-clock grad: {most} gradient steps happen"
-                  + (" (updates pause after each memory reset while the buffer refills)" if most < args.total_timesteps
-                     - args.learning_starts else "")
-                  + f", before --prune-end ({args.prune_end}); the schedule reaches sparsity {reached:.4f} of the "
-                  f"target {args.target_sparsity}")
+                  f"{' (updates pause after each memory reset while the buffer refills)' if paused else ''}, before "
+                  f"--prune-end ({args.prune_end}); the schedule reaches sparsity {reached:.4f} of the target "
+                  f"{args.target_sparsity}")
     if args.batch_size > args.buffer_size:
         fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
     positive = {"policy-lr": args.policy_lr, "q-lr": args.q_lr, "dwr-eps": args.dwr_eps, "alpha": args.alpha}
