@@ -8,10 +8,12 @@ script logs those metrics online, writes checkpoints for `wsr_probe.py`, and pru
 same rules as `plad_sac_jax.py` (`--prune-method {dense,plad,magnitude,random}`).
 
     python plad_dqn_jax.py --env-id BreakoutNoFrameskip-v4 --prune-method dense --track-wsr-freq 200000
+
+Reading order: Args, make_env, the Q-network, PlaD's parts, the DQN update, the training loop;
+after it the replay memory, the checks of the flags and the run plumbing.
 """
 
 import dataclasses
-import functools
 import glob
 import json
 import os
@@ -40,7 +42,6 @@ from tensorboard.util import tensor_util
 import common_prune as cp
 
 gym.register_envs(ale_py)
-CHECKPOINT_FORMAT = 2  # 2: replay memory, env state and loop state, for an exact resume
 
 
 @dataclass
@@ -133,89 +134,6 @@ class Args:
     arguments come from the checkpoint: only --total-timesteps and logging/output flags may be given"""
 
 
-def resolve_args(args: Args) -> Args:
-    """Fill method-dependent defaults and reject bad input with one line naming the flag."""
-
-    def fail(msg: str):
-        raise SystemExit(f"error: {msg}")
-
-    args = dataclasses.replace(args)
-    try:
-        spec = gym.spec(args.env_id)
-    except gym.error.Error:
-        fail(f"--env-id {args.env_id!r} is not a registered gymnasium env (e.g. BreakoutNoFrameskip-v4, PongNoFrameskip-v4)")
-    if "ale_py" not in str(spec.entry_point) or spec.kwargs.get("frameskip", 1) != 1:
-        fail(f"--env-id {args.env_id!r} is not an ale-py Atari id without frame skip; allowed: *NoFrameskip-v4 ids "
-             "such as BreakoutNoFrameskip-v4")
-    for name in ("total_timesteps", "buffer_size", "batch_size", "prune_freq", "memory_reset_interval", "train_frequency",
-                 "target_network_frequency", "log_freq", "progress_freq", "probe_batch_size"):
-        if getattr(args, name) <= 0:
-            fail(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
-    for name in ("learning_starts", "collection_after_reset", "track_wsr_freq", "checkpoint_freq"):
-        if getattr(args, name) < 0:
-            fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    if not 0.0 < args.exploration_fraction <= 1.0:
-        fail(f"--exploration-fraction must be in (0, 1], got {args.exploration_fraction}")
-    if args.exploration_steps is None:
-        args.exploration_steps = max(1, int(args.exploration_fraction * args.total_timesteps))
-    if args.exploration_steps <= 0:
-        fail(f"--exploration-steps must be a positive integer, got {args.exploration_steps}")
-    if args.keep_checkpoints < 0:
-        fail(f"--keep-checkpoints must be >= 0, got {args.keep_checkpoints}")
-    try:
-        args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
-            args.prune_method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end)
-    except ValueError as e:
-        fail(str(e))
-    args.memory_reset = args.prune_method == "plad" if args.memory_reset is None else args.memory_reset
-    args.dwr = args.prune_method == "plad" if args.dwr is None else args.dwr
-    if args.memory_reset and args.memory_reset_interval <= args.collection_after_reset:
-        fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
-             f"({args.collection_after_reset})")
-    if args.batch_size > args.buffer_size:
-        fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
-    if not (0.0 <= args.end_e <= args.start_e <= 1.0):
-        fail(f"--start-e and --end-e need 0 <= end <= start <= 1, got {args.start_e} and {args.end_e}")
-    if not 0.0 <= args.gamma <= 1.0:
-        fail(f"--gamma must be in [0, 1], got {args.gamma}")
-    positive = {"learning-rate": args.learning_rate, "dwr-eps": args.dwr_eps}
-    periodic = {"checkpoint-freq": args.checkpoint_freq, "track-wsr-freq": args.track_wsr_freq}
-    try:
-        for warning in cp.check_run_flags(args.total_timesteps, args.learning_starts, args.buffer_size, args.memory_reset,
-                                          args.collection_after_reset, positive, periodic):
-            print(warning)
-    except ValueError as e:
-        fail(str(e))
-    return args
-
-
-# --- TensorBoard (tensorboard's own event writer; no torch, no tensorflow) ------------
-class SummaryWriter:
-    def __init__(self, log_dir: str):
-        self._writer = EventFileWriter(log_dir)
-
-    def add_scalar(self, tag: str, value: float, step: int):
-        summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag=tag, simple_value=float(value))])
-        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=int(step), summary=summary))
-
-    def add_text(self, tag: str, text: str, step: int = 0):
-        value = summary_pb2.Summary.Value(
-            tag=tag,
-            metadata=text_metadata.create_summary_metadata(display_name=None, description=None),
-            tensor=tensor_util.make_tensor_proto(np.array(text, dtype=object)),
-        )
-        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=step, summary=summary_pb2.Summary(value=[value])))
-
-    def purge_from(self, step: int):
-        """A resumed run: TensorBoard drops the events of earlier sessions at `step` and after
-        (a SessionLog START event, the mechanism of torch's SummaryWriter(purge_step=...))."""
-        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=int(step),
-                                               session_log=event_pb2.SessionLog(status=event_pb2.SessionLog.START)))
-
-    def close(self):
-        self._writer.close()
-
-
 # --- Atari preprocessing ----------------------------------------------------------------
 class EpisodicLife(gym.Wrapper):
     """A lost life ends the episode for learning; the game itself resets only when it is over
@@ -273,7 +191,7 @@ def make_env(env_id: str, seed: int) -> gym.Env:
     return env
 
 
-# --- Q-network (the Nature CNN, as CleanRL's DQN uses it) ------------------------------
+# --- Q-network (the Nature CNN, as CleanRL's DQN uses it; Table 6) ------------------------
 ACTIVATIONS = {"relu": nn.relu, "leaky_relu": nn.leaky_relu, "sigmoid": nn.sigmoid}
 Q_HEAD = ("q_head",)  # output layer, left out of DWR unless --dwr-heads
 
@@ -292,6 +210,251 @@ class QNetwork(nn.Module):
         x = x.reshape((x.shape[0], -1))
         x = act(nn.Dense(512, name="fc1")(x))
         return nn.Dense(self.action_dim, name="q_head")(x)
+
+
+class DQNState(NamedTuple):
+    q_params: dict  # raw weights: what Adam updates and magnitude pruning scores
+    target_params: dict
+    opt_state: optax.OptState
+
+
+# --- PlaD, part 1: periodic memory reset (Section 5) ---------------------------------------
+def memory_reset_due(step: int, args) -> bool:
+    """The replay memory is emptied every --memory-reset-interval env steps (never at the run's last)."""
+    return args.memory_reset and step % args.memory_reset_interval == 0 and step < args.total_timesteps
+
+
+def memory_ready(rb, memory_resets: int, args) -> bool:
+    """Gradient steps need --learning-starts transitions at first, --collection-after-reset after a
+    memory reset, and at least a batch."""
+    return rb.size >= max(args.collection_after_reset if memory_resets else args.learning_starts, args.batch_size)
+
+
+# --- PlaD, part 2: iterative magnitude pruning (Magnitude and Random are its baselines) ----------
+PRUNE_RULES = {  # (key, raw weights, masks, kept counts) -> new masks; pruned weights stay pruned
+    "plad": lambda key, params, masks, counts: cp.magnitude_prune(params, masks, counts),
+    "magnitude": lambda key, params, masks, counts: cp.magnitude_prune(params, masks, counts),
+    "random": lambda key, params, masks, counts: cp.random_prune(key, masks, counts),
+}
+assert set(PRUNE_RULES) | {"dense"} == set(Args.__annotations__["prune_method"].__args__)
+
+
+def prune(state: DQNState, masks: dict, counts: dict, key: jax.Array, args):
+    """One mask update of the polynomial schedule; the pruned weights (also of the target) are zeroed."""
+    new_masks = PRUNE_RULES[args.prune_method](key, state.q_params, masks, counts)
+    return DQNState(cp.apply_masks(state.q_params, new_masks), cp.apply_masks(state.target_params, new_masks),
+                    state.opt_state), new_masks
+
+
+# --- PlaD, part 3: dynamic weight rescaling (Eq. 4; common_prune.dwr) -----------------------------
+def used_weights(raw: dict, masks: dict, args) -> dict:
+    """The weights the Q-network computes with (masks, and DWR with --dwr; the head only masked by default).
+    The raw weights are 0 where the masks are (re-masked after every step and prune; the target is
+    a copy), so the masking itself is not repeated here."""
+    return cp.used_weights(raw, masks, args.dwr, args.dwr_eps, args.dwr_gain, () if args.dwr_heads else Q_HEAD,
+                           masked=True)
+
+
+# --- DQN (Mnih et al. 2015; CleanRL's dqn_atari_jax update) --------------------------------------
+class DQN(NamedTuple):
+    args: "Args"
+    q_network: QNetwork
+    tx: optax.GradientTransformation
+    state: DQNState
+    masks: dict
+    target_density: dict
+    update: callable = None
+    probe_gradient: callable = None
+    greedy: callable = None
+    prune: callable = None
+
+
+def td_loss(dqn: DQN, used: dict, target_used: dict, batch):
+    next_q = dqn.q_network.apply(target_used, batch.next_obs).max(-1)
+    td_target = batch.rewards + (1.0 - batch.terminations) * dqn.args.gamma * next_q
+    q = jnp.take_along_axis(dqn.q_network.apply(used, batch.obs), batch.actions[:, None], axis=-1)[:, 0]
+    return jnp.mean(jnp.square(q - td_target)), q.mean()
+
+
+def update(dqn: DQN, state: DQNState, masks: dict, batch):
+    """One gradient step on the TD loss; pruned weights stay exactly 0."""
+    target_used = used_weights(state.target_params, masks, dqn.args)
+    (loss, q_mean), grads = jax.value_and_grad(
+        lambda raw: td_loss(dqn, used_weights(raw, masks, dqn.args), target_used, batch), has_aux=True)(state.q_params)
+    updates, opt_state = dqn.tx.update(grads, state.opt_state)
+    q_params = cp.apply_masks(optax.apply_updates(state.q_params, updates), masks)
+    return state._replace(q_params=q_params, opt_state=opt_state), used_weights(q_params, masks, dqn.args), loss, q_mean
+
+
+def probe_gradient(dqn: DQN, state: DQNState, masks: dict, batch):
+    """The TD-loss gradient on the fixed probe batch, w.r.t. the weights as the network uses them."""
+    online_used, target_used = used_weights(state.q_params, masks, dqn.args), used_weights(state.target_params, masks, dqn.args)
+    return jax.grad(lambda p: td_loss(dqn, p, target_used, batch)[0])(online_used)
+
+
+def greedy(dqn: DQN, acting_weights, obs):
+    return jnp.argmax(dqn.q_network.apply(acting_weights, obs), axis=-1)
+
+
+def make_dqn(args, n_actions: int, obs: np.ndarray) -> DQN:
+    """The Q-network, target, optimizer and masks, and the jitted DQN functions for `args` (resolved)."""
+    _, q_key, _ = jax.random.split(jax.random.PRNGKey(args.seed), 3)  # the third is the prune key (train)
+    q_network = QNetwork(n_actions, args.activation)
+    q_params = q_network.init(q_key, obs[None])
+    tx = optax.adam(args.learning_rate)
+    masks = cp.init_masks(q_params) if args.prune_method != "dense" or args.dwr else jax.tree_util.tree_map(lambda _: None, q_params)
+    target_density = cp.SPARSITY_DISTRIBUTIONS[args.sparsity_distribution](q_params, args.target_sparsity)
+    dqn = DQN(args, q_network, tx, DQNState(q_params, q_params, tx.init(q_params)), masks, target_density)
+    bind = lambda fn: jax.jit(lambda *a: fn(dqn, *a))  # noqa: E731
+    return dqn._replace(update=bind(update), probe_gradient=bind(probe_gradient), greedy=bind(greedy),
+                        prune=jax.jit(lambda *a: prune(*a, args)))
+
+
+def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> float:
+    return max(end_e, start_e + (end_e - start_e) * t / duration)
+
+
+@dataclass
+class LoopState:
+    """What the training loop carries from one step to the next besides the agent, the memory and the
+    env; a checkpoint stores it whole."""
+    global_step: int = 0
+    grad_steps: int = 0
+    memory_resets: int = 0
+    mask_updates: int = 0
+    prune_due: bool = False  # a mask update of the schedule waits for the next gradient step
+    last_return: float = float("nan")
+
+
+def train(args, resumed: Optional[dict], stop) -> str:
+    # TRY NOT TO MODIFY: seeding, env, run folder (made after every check, so bad input writes nothing)
+    sparse = args.prune_method != "dense"
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    env = make_env(args.env_id, args.seed)
+    run = Run(args, resumed)
+    writer = run.writer
+
+    # ALGO LOGIC: the agent, the replay memory, the keys
+    obs, _ = env.reset(seed=args.seed)
+    agent = make_dqn(args, int(env.action_space.n), obs)
+    state, masks = agent.state, agent.masks
+    prune_key = jax.random.split(jax.random.PRNGKey(args.seed), 3)[2]  # (make_dqn takes the second)
+    rb = FrameReplayMemory(args.buffer_size, seed=args.seed)
+    rb.start_episode(obs)
+    print(f"run: {run.dir}  method={args.prune_method} target_sparsity={args.target_sparsity} memory_reset={args.memory_reset} "
+          f"dwr={args.dwr}  replay memory {rb.nbytes / 1e9:.2f} GB ({rb.nbytes / args.buffer_size:.0f} bytes per transition)  "
+          f"devices={jax.devices()}", flush=True)
+    if resumed is None:
+        writer.add_scalar("charts/replay_bytes_per_transition", rb.nbytes / args.buffer_size, 0)
+    acting_weights = used_weights(state.q_params, masks, args)
+    probe_batch, wsr_reference = None, None  # fixed probe batch; (weights, gradient, shrinking set) of the last measurement
+    loop, pending = LoopState(), None  # pending: (loss, q mean) of the last update, logged at the next --log-freq step
+    if resumed is not None:  # put everything back as it was after step N
+        state, masks, acting_weights, probe_batch, wsr_reference, obs, pending = restore_checkpoint(
+            resumed, agent, acting_weights, loop, rb, env, run)
+
+    start_step = loop.global_step
+    start_time = window_time = time.time()
+    window_step = start_step
+    for global_step in range(start_step + 1, args.total_timesteps + 1):
+        loop.global_step = global_step
+        epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_steps, global_step)
+        if random.random() < epsilon:
+            action = env.action_space.sample()
+        else:
+            action = int(agent.greedy(acting_weights, obs[None])[0])
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        rb.add(action, reward, next_obs, terminated)
+        obs = next_obs
+        if terminated or truncated:
+            if "episode" in info:  # a whole game is over (not only a life)
+                loop.last_return = float(info["episode"]["r"])
+                writer.add_scalar("charts/episodic_return", loop.last_return, global_step)
+                writer.add_scalar("charts/episodic_length", int(info["episode"]["l"]), global_step)
+            obs, _ = env.reset()
+            rb.start_episode(obs)
+
+        # PlaD, part 1: periodic memory reset
+        if memory_reset_due(global_step, args):
+            rb.clear()
+            loop.memory_resets += 1
+            writer.add_scalar("charts/memory_resets", loop.memory_resets, global_step)
+
+        # Learning: a gradient step every --train-frequency env steps, the target copied every --target-network-frequency
+        trained = global_step > args.learning_starts and memory_ready(rb, loop.memory_resets, args) and \
+            global_step % args.train_frequency == 0
+        if trained:
+            state, acting_weights, *pending = agent.update(state, masks, rb.sample(args.batch_size))
+            loop.grad_steps += 1
+        if global_step > args.learning_starts and global_step % args.target_network_frequency == 0:
+            state = state._replace(target_params=state.q_params)
+
+        # PlaD, part 2 (and Magnitude, Random): pruning on the polynomial schedule; a mask update due
+        # where no gradient step happens waits for the next one (as in plad_sac_jax.py)
+        if sparse:
+            loop.prune_due |= cp.is_prune_step(global_step, args.prune_start, args.prune_end, args.prune_freq)
+        if loop.prune_due and trained:
+            counts = cp.target_counts(agent.target_density, masks, global_step, args.prune_start, args.prune_end)
+            state, masks = agent.prune(state, masks, counts, jax.random.fold_in(prune_key, global_step))
+            acting_weights = used_weights(state.q_params, masks, args)
+            loop.mask_updates += 1
+            loop.prune_due = False
+
+        # TRY NOT TO MODIFY: the plasticity metrics of Section 4 (WSR, gradient shrinkage, overlap), every k steps
+        if args.track_wsr_freq and global_step % args.track_wsr_freq == 0 and rb.can_sample(args.probe_batch_size):
+            if probe_batch is None:
+                probe_batch = rb.sample(args.probe_batch_size)
+            weights = jax.device_get(used_weights(state.q_params, masks, args))
+            grads = jax.device_get(agent.probe_gradient(state, masks, probe_batch))
+            shrinking = None
+            if wsr_reference is not None:
+                old_weights, old_grads, old_shrinking = wsr_reference
+                layers, grad_layers = cp.layer_wsr(weights, old_weights), cp.layer_wsr(grads, old_grads)
+                writer.add_scalar("plasticity/wsr", cp.model_wsr(layers), global_step)
+                writer.add_scalar("plasticity/wsr_mean", float(np.mean(list(layers.values()))), global_step)
+                writer.add_scalar("plasticity/grad_shrinkage", cp.model_wsr(grad_layers), global_step)
+                writer.add_scalar("plasticity/grad_shrinkage_mean", float(np.mean(list(grad_layers.values()))), global_step)
+                for name, value in layers.items():
+                    writer.add_scalar(f"plasticity/wsr/{name}", value, global_step)
+                shrinking = cp.shrinking_set(weights, old_weights)
+                if old_shrinking is not None:
+                    writer.add_scalar("plasticity/overlap", cp.overlap_coefficient(shrinking, old_shrinking), global_step)
+            wsr_reference = (weights, grads, shrinking)
+
+        # TRY NOT TO MODIFY: logging, checkpoints, progress
+        if global_step % args.log_freq == 0:
+            now = time.time()
+            writer.add_scalar("charts/SPS", (global_step - window_step) / (now - window_time), global_step)
+            window_time, window_step = now, global_step
+            writer.add_scalar("charts/epsilon", epsilon, global_step)
+            writer.add_scalar("charts/buffer_size", rb.size, global_step)
+            if pending is not None:
+                loss, q_mean = (float(x) for x in pending)
+                if not np.isfinite(loss):
+                    run.stop_nonfinite("losses/td_loss", global_step)
+                writer.add_scalar("losses/td_loss", loss, global_step)
+                writer.add_scalar("losses/q_values", q_mean, global_step)
+                pending = None
+            if sparse or args.dwr:
+                writer.add_scalar("sparsity/q_network", cp.sparsity_report(masks)["total"], global_step)
+        if (args.checkpoint_freq and global_step % args.checkpoint_freq == 0) or stop.signum is not None:
+            run.checkpoint(global_step, checkpoint_payload(args, loop, state, masks, acting_weights, probe_batch,
+                                                           wsr_reference, obs, pending, rb, env),
+                           rb, finite=(state,))
+        run.stop_if_asked(stop, global_step)
+        if global_step % args.progress_freq == 0:
+            sparsity = cp.sparsity_report(masks)["total"] if sparse else 0.0
+            elapsed = time.time() - start_time
+            eta = elapsed / (global_step - start_step) * (args.total_timesteps - global_step)
+            print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {(global_step - start_step) / elapsed:6.1f}  "
+                  f"elapsed {format_duration(elapsed)}  ETA {format_duration(eta)}  "
+                  f"return {loop.last_return:7.1f}  epsilon {epsilon:.3f}  sparsity {sparsity:.3f}  memory {rb.size}  "
+                  f"resets {loop.memory_resets}", flush=True)
+
+    run.finish(serialization.to_bytes(used_weights(state.q_params, masks, args)) if args.save_model else None)
+    env.close()
+    return run.dir
 
 
 # --- Replay memory: each 84x84 frame stored once, stacks rebuilt at sampling -------------
@@ -388,6 +551,10 @@ class FrameReplayMemory:
         return {"first": np.int64(first), "last": np.int64(last),
                 **{k: getattr(self, k)[start:start + last - first] for k in self.FIELDS}}
 
+    def live_rows(self) -> tuple:
+        """(first, last): the slots a resume needs are first..last-1."""
+        return max(self.oldest, self.next_slot - self.capacity), self.next_slot
+
     def write_rows(self, saved: dict):
         rows = np.arange(int(saved["first"]), int(saved["last"])) % self.capacity
         for k in self.FIELDS:
@@ -398,63 +565,71 @@ class FrameReplayMemory:
         return int(self.valid(slots[-4 * n:]).sum()) >= n if len(slots) else False
 
 
-class DQNState(NamedTuple):
-    q_params: dict  # raw weights: what Adam updates and magnitude pruning scores
-    target_params: dict
-    opt_state: optax.OptState
-
-
-def used_weights(raw: dict, masks: dict, args: Args) -> dict:
-    """The weights the Q-network computes with (masks, and DWR with --dwr; the head only masked by default).
-    The raw weights are 0 where the masks are (re-masked after every step and prune; the target is
-    a copy), so the masking itself is not repeated here."""
-    return cp.used_weights(raw, masks, args.dwr, args.dwr_eps, args.dwr_gain, () if args.dwr_heads else Q_HEAD,
-                           masked=True)
-
-
-def format_duration(seconds: float) -> str:
-    """'1h02m03s' (or '2m03s') for the progress line."""
-    m, s = divmod(int(seconds), 60)
-    h, m = divmod(m, 60)
-    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
-
-
-def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> float:
-    return max(end_e, start_e + (end_e - start_e) * t / duration)
-
-
-def save_atomic(path: str, data):
-    """Write `data` (bytes, or a function that writes to a file object) to a temporary file in the
-    same folder, fsync, then rename: never a half-written file. On failure (disk full, unwritable
-    folder) the temporary file is removed and whatever `path` held before is left as it was."""
-    tmp = f"{path}.tmp"
+# --- The flags: method defaults and checks (nothing is written before they pass) --------------------
+def resolve_args(args: Args) -> Args:
+    """Fill method-dependent defaults and reject bad input with one line naming the flag."""
+    args = dataclasses.replace(args)
     try:
-        with open(tmp, "wb") as f:
-            data(f) if callable(data) else f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+        spec = gym.spec(args.env_id)
+    except gym.error.Error:
+        fail(f"--env-id {args.env_id!r} is not a registered gymnasium env (e.g. BreakoutNoFrameskip-v4, PongNoFrameskip-v4)")
+    if "ale_py" not in str(spec.entry_point) or spec.kwargs.get("frameskip", 1) != 1:
+        fail(f"--env-id {args.env_id!r} is not an ale-py Atari id without frame skip; allowed: *NoFrameskip-v4 ids "
+             "such as BreakoutNoFrameskip-v4")
+    for name in ("total_timesteps", "buffer_size", "batch_size", "prune_freq", "memory_reset_interval", "train_frequency",
+                 "target_network_frequency", "log_freq", "progress_freq", "probe_batch_size"):
+        if getattr(args, name) <= 0:
+            fail(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
+    for name in ("learning_starts", "collection_after_reset", "track_wsr_freq", "checkpoint_freq"):
+        if getattr(args, name) < 0:
+            fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if not 0.0 < args.exploration_fraction <= 1.0:
+        fail(f"--exploration-fraction must be in (0, 1], got {args.exploration_fraction}")
+    if args.exploration_steps is None:
+        args.exploration_steps = max(1, int(args.exploration_fraction * args.total_timesteps))
+    if args.exploration_steps <= 0:
+        fail(f"--exploration-steps must be a positive integer, got {args.exploration_steps}")
+    if args.keep_checkpoints < 0:
+        fail(f"--keep-checkpoints must be >= 0, got {args.keep_checkpoints}")
+    try:
+        args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
+            args.prune_method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end)
+    except ValueError as e:
+        fail(str(e))
+    args.memory_reset = args.prune_method == "plad" if args.memory_reset is None else args.memory_reset
+    args.dwr = args.prune_method == "plad" if args.dwr is None else args.dwr
+    if args.memory_reset and args.memory_reset_interval <= args.collection_after_reset:
+        fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
+             f"({args.collection_after_reset})")
+    if args.batch_size > args.buffer_size:
+        fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
+    if not (0.0 <= args.end_e <= args.start_e <= 1.0):
+        fail(f"--start-e and --end-e need 0 <= end <= start <= 1, got {args.start_e} and {args.end_e}")
+    if not 0.0 <= args.gamma <= 1.0:
+        fail(f"--gamma must be in [0, 1], got {args.gamma}")
+    positive = {"learning-rate": args.learning_rate, "dwr-eps": args.dwr_eps}
+    periodic = {"checkpoint-freq": args.checkpoint_freq, "track-wsr-freq": args.track_wsr_freq}
+    try:
+        for warning in cp.check_run_flags(args.total_timesteps, args.learning_starts, args.buffer_size, args.memory_reset,
+                                          args.collection_after_reset, positive, periodic):
+            print(warning)
+    except ValueError as e:
+        fail(str(e))
+    return args
 
 
-def ring_pieces(first: int, last: int, capacity: int) -> list:
-    """[first, last) split where it wraps around a ring of `capacity` slots: each piece is one
-    contiguous slice of the arrays (written without a copy)."""
-    pieces = []
-    while first < last:
-        end = min(last, (first // capacity + 1) * capacity)
-        pieces.append((first, end))
-        first = end
-    return pieces
-
-
-# --- Checkpoints and exact resume (the same scheme as plad_sac_jax.py) -------------------
+# --- What a DQN checkpoint holds besides the plumbing's (the memory's rows) --------------------------
+ALGORITHM, CHECKPOINT_FORMAT, ROWS_DIR = "dqn", 3, "memory"  # 3: one loop state (2: counters and loop apart)
 RESUMABLE_FLAGS = ("total_timesteps", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
-                   "keep_checkpoints", "save_model", "runs_dir", "run_name", "resume")
-EXIT_STOPPED, EXIT_NONFINITE = 75, 3  # stopped by a signal after a checkpoint; a non-finite loss or parameter
+                   "keep_checkpoints", "save_model", "runs_dir", "run_name", "resume")  # the rest must match
+OLD_CHECKPOINT_DEFAULTS = {}  # checkpoints from before a flag: the value they ran with
+
+
+def run_label(args: Args) -> str:
+    """The method part of the default run name: dense, or the method and its target sparsity."""
+    return args.prune_method if args.prune_method == "dense" else f"{args.prune_method}{args.target_sparsity:g}"
+
+
 ENV_STATE = {  # wrapper -> the attributes its next steps depend on
     gym.wrappers.RecordEpisodeStatistics: ("episode_returns", "episode_lengths"),
     gym.wrappers.AtariPreprocessing: ("obs_buffer", "lives", "game_over"),
@@ -501,8 +676,232 @@ def restore_host_state(env, blob: bytes):
     random.setstate(saved["random"])
 
 
+def checkpoint_payload(args, loop, state, masks, acting_weights, probe_batch, wsr_reference, obs, pending, rb, env) -> dict:
+    to_dict = serialization.to_state_dict
+    return {
+        "format_version": CHECKPOINT_FORMAT, "algorithm": ALGORITHM, "step": loop.global_step,
+        "args": json.dumps(asdict(args)), "state": to_dict(state._asdict()), "masks": {"q_network": to_dict(masks)},
+        "acting_weights": to_dict(acting_weights), "loop": vars(loop), "obs": np.asarray(obs),
+        "pending": None if pending is None else {"loss": np.asarray(pending[0]), "q_mean": np.asarray(pending[1])},
+        "probe_batch": None if probe_batch is None else probe_batch._asdict(),
+        "wsr_reference": None if wsr_reference is None else to_dict(
+            {"weights": wsr_reference[0], "grads": wsr_reference[1], "shrinking": wsr_reference[2]}),
+        "probe_gradients": None if wsr_reference is None else to_dict(wsr_reference[1]),  # (for wsr_probe.py)
+        "numpy_rng": rng_state(rb.rng), "host_state": host_state(env),
+        "buffer": {"next_slot": rb.next_slot, "oldest": rb.oldest, "current_start": rb.current_start},
+    }
+
+
+def restore_checkpoint(ckpt, agent, acting_weights, loop, rb, env, run):
+    """Everything as it was after the checkpoint's step: (state, masks, acting weights, probe batch,
+    WSR reference, observation, pending losses); the loop state, memory, RNGs and env in place."""
+    state = DQNState(**serialization.from_state_dict(agent.state._asdict(), ckpt["state"]))
+    masks = serialization.from_state_dict(agent.masks, ckpt["masks"]["q_network"])
+    acting_weights = serialization.from_state_dict(acting_weights, ckpt["acting_weights"])
+    vars(loop).update(ckpt["loop"])
+    pending = None if ckpt["pending"] is None else [jnp.asarray(ckpt["pending"]["loss"]), jnp.asarray(ckpt["pending"]["q_mean"])]
+    probe_batch = None if ckpt["probe_batch"] is None else Batch(**{k: np.asarray(v) for k, v in ckpt["probe_batch"].items()})
+    wsr_reference = None
+    if ckpt["wsr_reference"] is not None:
+        ref, like = ckpt["wsr_reference"], jax.device_get(acting_weights)
+        wsr_reference = (serialization.from_state_dict(like, ref["weights"]), serialization.from_state_dict(like, ref["grads"]),
+                         None if ref["shrinking"] is None else np.asarray(ref["shrinking"]))
+    set_rng_state(rb.rng, ckpt["numpy_rng"])
+    restore_host_state(env, ckpt["host_state"])
+    run.restore_buffer(rb)
+    mem = ckpt["buffer"]
+    rb.next_slot, rb.oldest, rb.current_start = int(mem["next_slot"]), int(mem["oldest"]), int(mem["current_start"])
+    print(f"resumed from {ckpt['path']} at step {loop.global_step} (of {run.args.total_timesteps})", flush=True)
+    return state, masks, acting_weights, probe_batch, wsr_reference, np.asarray(ckpt["obs"]), pending
+
+
+# ======================================================================================
+# RUN PLUMBING: the run folder, TensorBoard events, checkpoints, resume and stop signals.
+# TRY NOT TO MODIFY. The same text in plad_sac_jax.py and plad_dqn_jax.py (tests/test_plumbing.py
+# compares the two). Each script defines ALGORITHM, CHECKPOINT_FORMAT, ROWS_DIR, RESUMABLE_FLAGS,
+# Args, resolve_args(args) and run_label(args), and a buffer with `capacity`, `live_rows()`,
+# `rows(first, last)` and `write_rows(rows)`.
+# ======================================================================================
+EXIT_STOPPED = 75  # stopped by a signal after writing a checkpoint: resume it (EX_TEMPFAIL)
+EXIT_NONFINITE = 3  # a loss or a parameter became NaN or infinite: the last good checkpoint is kept
+
+
+def fail(msg: str):
+    """A user's mistake or a damaged file: one line, exit status 1."""
+    raise SystemExit(f"error: {msg}")
+
+
+class SummaryWriter:
+    """TensorBoard's own event writer (no torch, no tensorflow), with torch's SummaryWriter's names."""
+
+    def __init__(self, log_dir: str):
+        self._writer = EventFileWriter(log_dir)
+
+    def add_scalar(self, tag: str, value: float, step: int):
+        summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag=tag, simple_value=float(value))])
+        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=int(step), summary=summary))
+
+    def add_text(self, tag: str, text: str, step: int = 0):
+        value = summary_pb2.Summary.Value(
+            tag=tag, metadata=text_metadata.create_summary_metadata(display_name=None, description=None),
+            tensor=tensor_util.make_tensor_proto(np.array(text, dtype=object)))
+        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=step, summary=summary_pb2.Summary(value=[value])))
+
+    def purge_from(self, step: int):
+        """A resumed run: TensorBoard drops the events of earlier sessions at `step` and after
+        (a SessionLog START event, the mechanism of torch's SummaryWriter(purge_step=...))."""
+        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=int(step),
+                                               session_log=event_pb2.SessionLog(status=event_pb2.SessionLog.START)))
+
+    def flush(self):
+        self._writer.flush()
+
+    def close(self):
+        self._writer.close()
+
+
+def format_duration(seconds: float) -> str:
+    """'1h02m03s' (or '2m03s') for the progress line."""
+    m, s = divmod(int(seconds), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
+
+
+def save_atomic(path: str, data):
+    """Write `data` (bytes, or a function that writes to a file object) to a temporary file in the
+    same folder, fsync, then rename: never a half-written file. On failure (disk full, unwritable
+    folder) the temporary file is removed and whatever `path` held before is left as it was."""
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, "wb") as f:
+            data(f) if callable(data) else f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def rng_state(generator: np.random.Generator) -> str:
+    return json.dumps(generator.bit_generator.state)
+
+
+def set_rng_state(generator: np.random.Generator, state: str):
+    generator.bit_generator.state = json.loads(state)
+
+
+# A checkpoint is checkpoints/step_{N:08d}.msgpack (everything but the buffer) plus the buffer's
+# rows added since the previous checkpoint, checkpoints/{ROWS_DIR}/rows_{first}_{last}.npz,
+# written first: a checkpoint's cost grows with the steps since the last one, not with the buffer.
+# A checkpoint is complete when its msgpack reads and every row file it lists exists.
+def ring_pieces(first: int, last: int, capacity: int) -> list:
+    """[first, last) split where it wraps around a ring of `capacity` slots: each piece is one
+    contiguous slice of the arrays (written without a copy)."""
+    pieces = []
+    while first < last:
+        end = min(last, (first // capacity + 1) * capacity)
+        pieces.append((first, end))
+        first = end
+    return pieces
+
+
+def rows_range(name: str) -> tuple:
+    """(first, last) of a buffer file rows_{first}_{last}.npz: the rows first..last-1 ever added."""
+    first, last = name[len("rows_"):-len(".npz")].split("_")
+    return int(first), int(last)
+
+
+class DamagedCheckpoint(ValueError):
+    """A checkpoint that cannot be used as it is on disk (truncated, corrupt, a buffer file missing):
+    resuming a run folder falls back to the next older one."""
+
+
+def load_checkpoint_file(path: str) -> dict:
+    """A checkpoint's dict. DamagedCheckpoint if it cannot be read or misses a buffer file it lists;
+    one line (SystemExit) if it is another script's or another format's."""
+    try:
+        with open(path, "rb") as f:
+            ckpt = serialization.msgpack_restore(f.read())
+        ckpt.get("format_version")
+    except Exception as e:  # noqa: BLE001 - a truncated or corrupt file: the same one-line answer
+        raise DamagedCheckpoint(f"checkpoint {path} cannot be read ({type(e).__name__}: truncated or corrupt)")
+    if ckpt.get("algorithm") != ALGORITHM or ckpt.get("format_version") != CHECKPOINT_FORMAT:
+        fail(f"--resume: checkpoint {path} is format {ckpt.get('format_version')!r} of {ckpt.get('algorithm')!r}; "
+             f"this script resumes format {CHECKPOINT_FORMAT} of {ALGORITHM!r}")
+    rows_dir = os.path.join(os.path.dirname(path), ROWS_DIR)
+    missing = [f for f in ckpt["buffer"]["files"] if not os.path.exists(os.path.join(rows_dir, f))]
+    if missing:
+        raise DamagedCheckpoint(f"checkpoint {path} misses its {ROWS_DIR} file(s) {', '.join(missing)}")
+    return ckpt
+
+
+def newest_complete_checkpoint(resume: str):
+    """(path, checkpoint) of --resume: that file, or the newest complete checkpoint of a run
+    folder (a damaged newer one is skipped with a warning). One line if there is none."""
+    if os.path.isfile(resume):
+        try:
+            return resume, load_checkpoint_file(resume)
+        except DamagedCheckpoint as e:
+            fail(f"--resume: {e}")
+    for path in sorted(glob.glob(os.path.join(resume, "checkpoints", "step_*.msgpack")), reverse=True):
+        try:
+            return path, load_checkpoint_file(path)
+        except DamagedCheckpoint as e:
+            print(f"warning: skipping {e}; trying the previous checkpoint", flush=True)
+    fail(f"--resume {resume!r}: no complete checkpoint (a run folder with checkpoints/step_*.msgpack "
+         "written with --checkpoint-freq, or one checkpoint file)")
+
+
+def resume_args(given: Args, stored: dict) -> Args:
+    """The run's own arguments from its checkpoint; of the flags given now, only those in
+    RESUMABLE_FLAGS may differ (a flag left at its default takes the checkpoint's value)."""
+    defaults = asdict(Args())
+    unknown = set(stored) - set(defaults)
+    if unknown:
+        fail(f"--resume: the checkpoint was written by a version with other flags ({', '.join(sorted(unknown))})")
+    merged = {**OLD_CHECKPOINT_DEFAULTS, **stored}
+    for name, value in asdict(given).items():
+        if value == defaults[name] or value == stored.get(name, defaults[name]):
+            continue
+        if name not in RESUMABLE_FLAGS:
+            fail(f"--resume: --{name.replace('_', '-')} {value} differs from the run's {stored.get(name)!r}; "
+                 "only --total-timesteps and logging/output flags may change")
+        merged[name] = value
+    merged["resume"] = given.resume
+    return Args(**merged)
+
+
+def make_run_dir(args: Args) -> str:
+    """Create the run's folder: --run-name exactly (refused if it exists), or
+    {env}__{exp}__{run_label}__{seed}__{unix time}, with -2, -3, ... appended while that exists
+    (mkdir is atomic, so parallel launches never clash)."""
+    base = os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}__{run_label(args)}__{args.seed}__{int(time.time())}")
+    try:
+        os.makedirs(args.runs_dir, exist_ok=True)
+        if args.run_name:
+            run_dir = os.path.join(args.runs_dir, args.run_name)
+            try:
+                os.mkdir(run_dir)
+            except FileExistsError:
+                fail(f"--run-name {args.run_name!r}: {run_dir} exists; continue it with --resume {run_dir}")
+            return run_dir
+        for i in range(1, 10_000):
+            run_dir = base if i == 1 else f"{base}-{i}"
+            try:
+                os.mkdir(run_dir)
+                return run_dir
+            except FileExistsError:
+                continue
+    except OSError as e:
+        fail(f"--runs-dir {args.runs_dir!r} is not a writable folder ({e.strerror})")
+    fail(f"--runs-dir {args.runs_dir!r}: no free run folder name for {base}")
+
+
 class StopRequest:
-    """SIGTERM, SIGINT, SIGUSR1, SIGUSR2: stop after the current step with a checkpoint; a second
+    """SIGTERM, SIGINT (Ctrl-C), SIGUSR1 and SIGUSR2 (what SLURM and submitit send before a time
+    limit or a preemption) ask the run to stop after the current step, with a checkpoint; a second
     signal exits at once."""
 
     SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1, signal.SIGUSR2)
@@ -521,352 +920,106 @@ class StopRequest:
             signal.signal(sig, handler)
 
 
-def rows_range(name: str) -> tuple:
-    first, last = name[len("rows_"):-len(".npz")].split("_")
-    return int(first), int(last)
+def start_run(args: Args):
+    """(args, checkpoint or None): --resume's checkpoint and the run's own arguments, resolved and
+    checked. Nothing is written."""
+    resumed = None
+    if args.resume:
+        path, resumed = newest_complete_checkpoint(args.resume)
+        args = resume_args(args, json.loads(resumed["args"]))
+        resumed["path"] = path
+    return resolve_args(args), resumed
 
 
-def load_checkpoint_file(path: str) -> dict:
-    try:
-        with open(path, "rb") as f:
-            ckpt = serialization.msgpack_restore(f.read())
-    except Exception as e:  # noqa: BLE001 - a truncated or corrupt file: the same one-line answer
-        raise ValueError(f"checkpoint {path} cannot be read ({type(e).__name__}: truncated or corrupt)")
-    if ckpt.get("algorithm") != "dqn" or ckpt.get("format_version") != CHECKPOINT_FORMAT:
-        raise ValueError(f"checkpoint {path} is format {ckpt.get('format_version')!r} of {ckpt.get('algorithm')!r}; "
-                         f"--resume reads format {CHECKPOINT_FORMAT} of 'dqn'")
-    missing = [f for f in ckpt["memory"]["files"] if not os.path.exists(os.path.join(os.path.dirname(path), "memory", f))]
-    if missing:
-        raise ValueError(f"checkpoint {path} misses its memory file(s) {', '.join(missing)}")
-    return ckpt
+class Run:
+    """One run's folder: runs/{run_name} with args.json, the TensorBoard events, checkpoints/ and,
+    at the end, done.json. Made (or, resuming, reopened) only after every check has passed."""
 
+    def __init__(self, args: Args, resumed: Optional[dict]):
+        self.args = args
+        if resumed is None:
+            self.dir = make_run_dir(args)
+        else:
+            self.dir = os.path.dirname(os.path.dirname(os.path.abspath(resumed["path"])))
+        self.ckpt_dir = os.path.join(self.dir, "checkpoints")
+        self.writer = SummaryWriter(self.dir)
+        if resumed is None:
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
+                f"|{k}|{v}|" for k, v in vars(args).items()))
+        else:  # TensorBoard drops every event of an earlier session from this step on (torch's purge_step)
+            self.writer.purge_from(int(resumed["step"]) + 1)
+        save_atomic(os.path.join(self.dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
+        # buffer files of the newest and of the previous checkpoint (a row file is deleted when neither lists it)
+        self.saved_rows = [] if resumed is None else list(resumed["buffer"]["files"])
+        self.previous_rows = list(self.saved_rows)
 
-def newest_complete_checkpoint(resume: str):
-    if os.path.isfile(resume):
+    def checkpoint(self, step: int, payload: dict, buffer, finite: tuple):
+        """Write checkpoint step_{N}: the buffer rows added since the last one, then `payload` with
+        the list of row files (atomically, last). One line and a non-zero exit if a tree in `finite`
+        holds a NaN or inf, or if the disk refuses (the previous checkpoint is left as it was)."""
+        for tree in finite:
+            if not all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(tree)):
+                self.stop_nonfinite("a parameter", step)
+        rows_dir = os.path.join(self.ckpt_dir, ROWS_DIR)
         try:
-            return resume, load_checkpoint_file(resume)
-        except ValueError as e:
-            raise SystemExit(f"error: --resume: {e}")
-    for path in sorted(glob.glob(os.path.join(resume, "checkpoints", "step_*.msgpack")), reverse=True):
-        try:
-            return path, load_checkpoint_file(path)
-        except ValueError as e:
-            if "cannot be read" not in str(e) and "misses" not in str(e):
-                raise SystemExit(f"error: --resume: {e}")
-            print(f"warning: skipping {e}; trying the previous checkpoint", flush=True)
-    raise SystemExit(f"error: --resume {resume!r}: no complete checkpoint (a run folder with checkpoints/step_*.msgpack "
-                     "written with --checkpoint-freq, or one checkpoint file)")
+            os.makedirs(rows_dir, exist_ok=True)
+            floor, end = buffer.live_rows()
+            first = max(floor, max((rows_range(f)[1] for f in self.saved_rows), default=0))
+            new = []
+            for a, b in ring_pieces(first, end, buffer.capacity):
+                new.append(f"rows_{a:012d}_{b:012d}.npz")
+                save_atomic(os.path.join(rows_dir, new[-1]), lambda f: np.savez(f, **buffer.rows(a, b)))
+            files = [f for f in self.saved_rows if rows_range(f)[1] > floor] + new
+            payload["buffer"]["files"] = files
+            save_atomic(os.path.join(self.ckpt_dir, f"step_{step:08d}.msgpack"), serialization.msgpack_serialize(payload))
+            for f in os.listdir(rows_dir):  # keep what this and the previous checkpoint list
+                if f.endswith(".npz") and f not in files and f not in self.previous_rows:
+                    os.remove(os.path.join(rows_dir, f))
+            self.saved_rows = self.previous_rows = files
+            if self.args.keep_checkpoints:
+                for old in sorted(glob.glob(os.path.join(self.ckpt_dir, "step_*.msgpack")))[:-self.args.keep_checkpoints]:
+                    os.remove(old)
+        except OSError as e:
+            fail(f"step {step}: checkpoint not written to {self.ckpt_dir} ({e.strerror}); the previous checkpoint is intact")
 
+    def restore_buffer(self, buffer):
+        """Put back the rows of the checkpoint this run resumed from."""
+        for f in self.saved_rows:
+            with np.load(os.path.join(self.ckpt_dir, ROWS_DIR, f)) as rows:
+                buffer.write_rows(dict(rows))
 
-def resume_args(given: Args, stored: dict) -> Args:
-    """The run's own arguments from its checkpoint; only RESUMABLE_FLAGS may differ."""
-    defaults = asdict(Args())
-    unknown = set(stored) - set(defaults)
-    if unknown:
-        raise SystemExit(f"error: --resume: the checkpoint was written by a version with other flags ({', '.join(sorted(unknown))})")
-    merged = dict(stored)
-    for name, value in asdict(given).items():
-        if value == defaults[name] or value == stored.get(name, defaults[name]):
-            continue
-        if name not in RESUMABLE_FLAGS:
-            raise SystemExit(f"error: --resume: --{name.replace('_', '-')} {value} differs from the run's "
-                             f"{stored.get(name)!r}; only --total-timesteps and logging/output flags may change")
-        merged[name] = value
-    merged["resume"] = given.resume
-    return Args(**merged)
+    def stop_nonfinite(self, what: str, step: int):
+        self.writer.close()
+        print(f"error: step {step}: {what} is not finite (NaN or inf); stopping. The last good "
+              f"checkpoint is kept: resume from it with --resume {self.dir}", file=sys.stderr, flush=True)
+        raise SystemExit(EXIT_NONFINITE)
 
+    def stop_if_asked(self, stop: StopRequest, step: int):
+        """After a stop signal (and the checkpoint written for it): exit with EXIT_STOPPED."""
+        if stop.signum is not None:
+            self.writer.close()
+            print(f"stopped by {signal.Signals(stop.signum).name} after step {step}; checkpoint written. "
+                  f"Continue with: python {os.path.basename(__file__)} --resume {self.dir}", flush=True)
+            raise SystemExit(EXIT_STOPPED)
 
-def make_run_dir(args: Args, sparse: bool) -> str:
-    """--run-name exactly (refused if it exists), or {env}__{exp}__{method}{sparsity}__{seed}__{time}
-    with -2, -3, ... appended while that exists (mkdir is atomic: parallel launches never clash)."""
-    method = args.prune_method if not sparse else f"{args.prune_method}{args.target_sparsity:g}"
-    base = os.path.join(args.runs_dir, args.run_name or f"{args.env_id}__{args.exp_name}__{method}__{args.seed}__{int(time.time())}")
-    try:
-        os.makedirs(args.runs_dir, exist_ok=True)
-        for i in range(1, 10_000):
-            try:
-                os.mkdir(base if i == 1 else f"{base}-{i}")
-                return base if i == 1 else f"{base}-{i}"
-            except FileExistsError:
-                if args.run_name:
-                    raise SystemExit(f"error: --run-name {args.run_name!r}: {base} exists; continue it with --resume {base}")
-    except OSError as e:
-        raise SystemExit(f"error: --runs-dir {args.runs_dir!r} is not a writable folder ({e.strerror})")
-    raise SystemExit(f"error: --runs-dir {args.runs_dir!r}: no free run folder name for {base}")
+    def finish(self, model: Optional[bytes]):
+        """The end of --total-timesteps: the saved model (--save-model), done.json (sweep.py skips the
+        run, report.py counts it as finished), the event file closed."""
+        if model is not None:
+            path = os.path.join(self.dir, f"{self.args.exp_name}.cleanrl_model")
+            save_atomic(path, model)
+            print(f"model saved to {path}")
+        save_atomic(os.path.join(self.dir, "done.json"), json.dumps({"total_timesteps": self.args.total_timesteps}).encode())
+        self.writer.close()
 
 
 def main(args: Args) -> str:
     """Train one run (or continue one with --resume); returns its folder."""
-    stop = StopRequest()
+    stop = StopRequest()  # from here on, a stop signal ends the run after a step, with a checkpoint
     try:
-        return train(args, stop)
+        return train(*start_run(args), stop)
     finally:
         stop.restore()
-
-
-def train(args: Args, stop: StopRequest) -> str:
-    resumed = None
-    if args.resume:
-        ckpt_path, resumed = newest_complete_checkpoint(args.resume)
-        args = resume_args(args, json.loads(resumed["args"]))
-    args = resolve_args(args)
-    sparse = args.prune_method != "dense"
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    env = make_env(args.env_id, args.seed)
-    n_actions = int(env.action_space.n)
-
-    run_dir = make_run_dir(args, sparse) if resumed is None else os.path.dirname(os.path.dirname(os.path.abspath(ckpt_path)))
-    writer = SummaryWriter(run_dir)
-    if resumed is None:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    else:  # TensorBoard drops every event of an earlier session from this step on
-        writer.purge_from(int(resumed["step"]) + 1)
-    save_atomic(os.path.join(run_dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
-
-    # Q-network, target, optimizer, masks
-    key = jax.random.PRNGKey(args.seed)
-    key, q_key, prune_key = jax.random.split(key, 3)
-    q_network = QNetwork(n_actions, args.activation)
-    obs, _ = env.reset(seed=args.seed)
-    q_params = q_network.init(q_key, obs[None])
-    tx = optax.adam(args.learning_rate)
-    state = DQNState(q_params, q_params, tx.init(q_params))
-    masks = cp.init_masks(q_params) if sparse or args.dwr else jax.tree_util.tree_map(lambda _: None, q_params)
-    target_density = cp.SPARSITY_DISTRIBUTIONS[args.sparsity_distribution](q_params, args.target_sparsity)
-    used = functools.partial(used_weights, args=args)
-
-    def td_loss(used: dict, target_used: dict, batch: Batch):
-        next_q = q_network.apply(target_used, batch.next_obs).max(-1)
-        td_target = batch.rewards + (1.0 - batch.terminations) * args.gamma * next_q
-        q = jnp.take_along_axis(q_network.apply(used, batch.obs), batch.actions[:, None], axis=-1)[:, 0]
-        return jnp.mean(jnp.square(q - td_target)), q.mean()
-
-    @jax.jit
-    def update(state: DQNState, masks: dict, batch: Batch):
-        target_used = used(state.target_params, masks)
-        (loss, q_mean), grads = jax.value_and_grad(
-            lambda raw: td_loss(used(raw, masks), target_used, batch), has_aux=True)(state.q_params)
-        updates, opt_state = tx.update(grads, state.opt_state)
-        q_params = cp.apply_masks(optax.apply_updates(state.q_params, updates), masks)  # pruned stay exactly 0
-        return state._replace(q_params=q_params, opt_state=opt_state), used(q_params, masks), loss, q_mean
-
-    @jax.jit
-    def probe_gradient(state: DQNState, masks: dict, batch: Batch):
-        """The TD-loss gradient on the fixed probe batch, w.r.t. the weights as the network uses them."""
-        online_used, target_used = used(state.q_params, masks), used(state.target_params, masks)
-        return jax.grad(lambda p: td_loss(p, target_used, batch)[0])(online_used)
-
-    @jax.jit
-    def greedy(acting_weights, obs):
-        return jnp.argmax(q_network.apply(acting_weights, obs), axis=-1)
-
-    @jax.jit
-    def prune(state: DQNState, masks: dict, counts: dict, key: jax.Array):
-        if args.prune_method == "random":
-            new_masks = cp.random_prune(key, masks, counts)
-        else:  # plad, magnitude: score the raw weights' magnitudes
-            new_masks = cp.magnitude_prune(state.q_params, masks, counts)
-        return DQNState(cp.apply_masks(state.q_params, new_masks), cp.apply_masks(state.target_params, new_masks),
-                        state.opt_state), new_masks
-
-    rb = FrameReplayMemory(args.buffer_size, seed=args.seed)
-    rb.start_episode(obs)
-    print(f"run: {run_dir}  method={args.prune_method} target_sparsity={args.target_sparsity} memory_reset={args.memory_reset} "
-          f"dwr={args.dwr}  replay memory {rb.nbytes / 1e9:.2f} GB ({rb.nbytes / args.buffer_size:.0f} bytes per transition)  "
-          f"devices={jax.devices()}", flush=True)
-    if resumed is None:
-        writer.add_scalar("charts/replay_bytes_per_transition", rb.nbytes / args.buffer_size, 0)
-    ckpt_dir = os.path.join(run_dir, "checkpoints")
-
-    acting_weights = used(state.q_params, masks)
-    probe_batch, wsr_reference = None, None  # fixed probe batch; (weights, gradient, shrinking set) of the last measurement
-    memory_resets, grad_steps, mask_updates, prune_due = 0, 0, 0, False
-    last_return, loss, q_mean = float("nan"), None, None
-    saved_rows, previous_files, start_step = [], [], 0  # memory files of the newest and the previous checkpoint
-
-    def checkpoint(global_step: int):
-        """The memory's slots added since the last checkpoint, then everything else (atomically, last)."""
-        nonlocal saved_rows, previous_files
-        if not all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(state)):
-            stop_nonfinite(global_step, "a parameter")
-        os.makedirs(os.path.join(ckpt_dir, "memory"), exist_ok=True)
-        floor = max(rb.oldest, rb.next_slot - rb.capacity)
-        first = max(floor, max((rows_range(f)[1] for f in saved_rows), default=0))
-        new = []
-        for a, b in ring_pieces(first, rb.next_slot, rb.capacity):
-            new.append(f"rows_{a:012d}_{b:012d}.npz")
-            save_atomic(os.path.join(ckpt_dir, "memory", new[-1]), lambda f: np.savez(f, **rb.rows(a, b)))
-        files = [f for f in saved_rows if rows_range(f)[1] > floor] + new
-        payload = {
-            "format_version": CHECKPOINT_FORMAT, "algorithm": "dqn", "step": global_step, "args": json.dumps(asdict(args)),
-            "state": serialization.to_state_dict(state._asdict()), "masks": {"q_network": serialization.to_state_dict(masks)},
-            "acting_weights": serialization.to_state_dict(acting_weights),
-            "counters": {"global_step": global_step, "grad_steps": grad_steps, "memory_resets": memory_resets,
-                         "mask_updates": mask_updates},
-            "loop": {"prune_due": prune_due, "last_return": last_return, "obs": np.asarray(obs),
-                     "pending": None if loss is None else {"loss": np.asarray(loss), "q_mean": np.asarray(q_mean)},
-                     "probe_batch": None if probe_batch is None else probe_batch._asdict(),
-                     "wsr_reference": None if wsr_reference is None else serialization.to_state_dict(
-                         {"weights": wsr_reference[0], "grads": wsr_reference[1], "shrinking": wsr_reference[2]})},
-            "numpy_rng": json.dumps(rb.rng.bit_generator.state),
-            "host_state": host_state(env),
-            "memory": {"next_slot": rb.next_slot, "oldest": rb.oldest, "current_start": rb.current_start, "files": files},
-            "probe_gradients": None if wsr_reference is None else serialization.to_state_dict(wsr_reference[1]),
-        }
-        save_atomic(os.path.join(ckpt_dir, f"step_{global_step:08d}.msgpack"), serialization.msgpack_serialize(payload))
-        for f in os.listdir(os.path.join(ckpt_dir, "memory")):
-            if f.endswith(".npz") and f not in files and f not in previous_files:
-                os.remove(os.path.join(ckpt_dir, "memory", f))
-        saved_rows, previous_files = files, files
-        if args.keep_checkpoints:
-            for old in sorted(glob.glob(os.path.join(ckpt_dir, "step_*.msgpack")))[:-args.keep_checkpoints]:
-                os.remove(old)
-
-    def stop_nonfinite(global_step: int, what: str):
-        writer.close()
-        print(f"error: step {global_step}: {what} is not finite (NaN or inf); stopping. The last good checkpoint is "
-              f"kept: resume from it with --resume {run_dir}", file=sys.stderr, flush=True)
-        raise SystemExit(EXIT_NONFINITE)
-
-    if resumed is not None:  # put everything back as it was after step N
-        state = DQNState(**serialization.from_state_dict(state._asdict(), resumed["state"]))
-        masks = serialization.from_state_dict(masks, resumed["masks"]["q_network"])
-        acting_weights = serialization.from_state_dict(acting_weights, resumed["acting_weights"])
-        c, lp = resumed["counters"], resumed["loop"]
-        start_step, grad_steps, memory_resets, mask_updates = c["global_step"], c["grad_steps"], c["memory_resets"], c["mask_updates"]
-        prune_due, last_return, obs = lp["prune_due"], lp["last_return"], np.asarray(lp["obs"])
-        if lp["pending"] is not None:
-            loss, q_mean = jnp.asarray(lp["pending"]["loss"]), jnp.asarray(lp["pending"]["q_mean"])
-        if lp["probe_batch"] is not None:
-            probe_batch = Batch(**{k: np.asarray(v) for k, v in lp["probe_batch"].items()})
-        if lp["wsr_reference"] is not None:
-            ref = lp["wsr_reference"]
-            like = jax.device_get(acting_weights)
-            wsr_reference = (serialization.from_state_dict(like, ref["weights"]), serialization.from_state_dict(like, ref["grads"]),
-                             None if ref["shrinking"] is None else np.asarray(ref["shrinking"]))
-        rb.rng.bit_generator.state = json.loads(resumed["numpy_rng"])
-        restore_host_state(env, resumed["host_state"])
-        mem = resumed["memory"]
-        for f in mem["files"]:
-            with np.load(os.path.join(ckpt_dir, "memory", f)) as rows:
-                rb.write_rows(dict(rows))
-        rb.next_slot, rb.oldest, rb.current_start = int(mem["next_slot"]), int(mem["oldest"]), int(mem["current_start"])
-        saved_rows, previous_files = list(mem["files"]), list(mem["files"])
-        print(f"resumed from {ckpt_path} at step {start_step} (of {args.total_timesteps})", flush=True)
-    start_time, window_time, window_step = time.time(), time.time(), start_step
-
-    for global_step in range(start_step + 1, args.total_timesteps + 1):
-        epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_steps, global_step)
-        if random.random() < epsilon:
-            action = env.action_space.sample()
-        else:
-            action = int(greedy(acting_weights, obs[None])[0])
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        rb.add(action, reward, next_obs, terminated)
-        obs = next_obs
-        if terminated or truncated:
-            if "episode" in info:  # a whole game is over (not only a life)
-                last_return = float(info["episode"]["r"])
-                writer.add_scalar("charts/episodic_return", last_return, global_step)
-                writer.add_scalar("charts/episodic_length", int(info["episode"]["l"]), global_step)
-            obs, _ = env.reset()
-            rb.start_episode(obs)
-
-        # Periodic memory reset (Section 5)
-        if args.memory_reset and global_step % args.memory_reset_interval == 0 and global_step < args.total_timesteps:
-            rb.clear()
-            memory_resets += 1
-            writer.add_scalar("charts/memory_resets", memory_resets, global_step)
-
-        # Learning
-        min_memory = args.collection_after_reset if memory_resets else args.learning_starts
-        trained = global_step > args.learning_starts and rb.size >= max(min_memory, args.batch_size) and \
-            global_step % args.train_frequency == 0
-        if trained:
-            state, acting_weights, loss, q_mean = update(state, masks, rb.sample(args.batch_size))
-            grad_steps += 1
-        if global_step > args.learning_starts and global_step % args.target_network_frequency == 0:
-            state = state._replace(target_params=state.q_params)
-
-        # Dense-to-sparse pruning on the polynomial schedule; a mask update due where no gradient
-        # step happens waits for the next one (as in plad_sac_jax.py)
-        if sparse:
-            prune_due |= cp.is_prune_step(global_step, args.prune_start, args.prune_end, args.prune_freq)
-        if prune_due and trained:
-            counts = cp.target_counts(target_density, masks, global_step, args.prune_start, args.prune_end)
-            state, masks = prune(state, masks, counts, jax.random.fold_in(prune_key, global_step))
-            acting_weights = used(state.q_params, masks)
-            mask_updates += 1
-            prune_due = False
-
-        # Plasticity metrics (Section 4): WSR, gradient shrinkage, overlap, every k steps
-        if args.track_wsr_freq and global_step % args.track_wsr_freq == 0 and rb.can_sample(args.probe_batch_size):
-            if probe_batch is None:
-                probe_batch = rb.sample(args.probe_batch_size)
-            weights = jax.device_get(used(state.q_params, masks))
-            grads = jax.device_get(probe_gradient(state, masks, probe_batch))
-            if wsr_reference is not None:
-                old_weights, old_grads, old_shrinking = wsr_reference
-                layers = cp.layer_wsr(weights, old_weights)
-                grad_layers = cp.layer_wsr(grads, old_grads)
-                writer.add_scalar("plasticity/wsr", cp.model_wsr(layers), global_step)
-                writer.add_scalar("plasticity/wsr_mean", float(np.mean(list(layers.values()))), global_step)
-                writer.add_scalar("plasticity/grad_shrinkage", cp.model_wsr(grad_layers), global_step)
-                writer.add_scalar("plasticity/grad_shrinkage_mean", float(np.mean(list(grad_layers.values()))), global_step)
-                for name, value in layers.items():
-                    writer.add_scalar(f"plasticity/wsr/{name}", value, global_step)
-                shrinking = cp.shrinking_set(weights, old_weights)
-                if old_shrinking is not None:
-                    writer.add_scalar("plasticity/overlap", cp.overlap_coefficient(shrinking, old_shrinking), global_step)
-                wsr_reference = (weights, grads, shrinking)
-            else:
-                wsr_reference = (weights, grads, None)
-
-        # Logging
-        if global_step % args.log_freq == 0:
-            now = time.time()
-            writer.add_scalar("charts/SPS", (global_step - window_step) / (now - window_time), global_step)
-            window_time, window_step = now, global_step
-            writer.add_scalar("charts/epsilon", epsilon, global_step)
-            writer.add_scalar("charts/buffer_size", rb.size, global_step)
-            if loss is not None:
-                if not np.isfinite(float(loss)):
-                    stop_nonfinite(global_step, "losses/td_loss")
-                writer.add_scalar("losses/td_loss", float(loss), global_step)
-                writer.add_scalar("losses/q_values", float(q_mean), global_step)
-                loss = None
-            if sparse or args.dwr:
-                writer.add_scalar("sparsity/q_network", cp.sparsity_report(masks)["total"], global_step)
-        if (args.checkpoint_freq and global_step % args.checkpoint_freq == 0) or stop.signum is not None:
-            try:
-                checkpoint(global_step)
-            except OSError as e:
-                raise SystemExit(f"error: step {global_step}: checkpoint not written to {ckpt_dir} ({e.strerror}); "
-                                 "the previous checkpoint is intact")
-        if stop.signum is not None:
-            writer.close()
-            print(f"stopped by {signal.Signals(stop.signum).name} after step {global_step}; checkpoint written. "
-                  f"Continue with: python {os.path.basename(__file__)} --resume {run_dir}", flush=True)
-            raise SystemExit(EXIT_STOPPED)
-        if global_step % args.progress_freq == 0:
-            sparsity = cp.sparsity_report(masks)["total"] if sparse else 0.0
-            elapsed = time.time() - start_time
-            eta = elapsed / (global_step - start_step) * (args.total_timesteps - global_step)
-            print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {(global_step - start_step) / elapsed:6.1f}  "
-                  f"elapsed {format_duration(elapsed)}  ETA {format_duration(eta)}  "
-                  f"return {last_return:7.1f}  epsilon {epsilon:.3f}  sparsity {sparsity:.3f}  memory {rb.size}  "
-                  f"resets {memory_resets}", flush=True)
-
-    if args.save_model:
-        model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
-        save_atomic(model_path, serialization.to_bytes(used(state.q_params, masks)))
-        print(f"model saved to {model_path}")
-    # The run reached --total-timesteps: sweep.py skips it and report.py counts it as finished
-    save_atomic(os.path.join(run_dir, "done.json"), json.dumps({"total_timesteps": args.total_timesteps}).encode())
-    env.close()
-    writer.close()
-    return run_dir
 
 
 if __name__ == "__main__":

@@ -5,21 +5,24 @@ PlaD (Sections 5-6 of the paper) = iterative magnitude pruning from a dense netw
 target sparsity (ERK layer distribution, polynomial schedule) + periodic memory reset (empty
 the replay buffer, collect fresh transitions before updating again) + dynamic weight rescaling
 (DWR). `--plad-reading` picks the paper's text (Eq. 4 DWR, a reset every 20k steps, Table 7) or
-its public reference code (LayerNorm DWR, a reset every 20% of the run; the default, see the
-README). `--prune-method` and the toggles give the baselines and the ablations of Table 1.
+its public reference code (LayerNorm DWR, a reset every 20% of the run; the default, see
+docs/readings.md). `--prune-method` and the toggles give the baselines and the ablations of Table 1.
 
     python plad_sac_jax.py --env-id Ant-v4 --target-sparsity 0.9
+
+Reading order: Args, make_env, the networks, PlaD's three parts, the baselines, the SAC update,
+the training loop; after it the replay buffer, the checks of the flags and the run plumbing.
 """
 
+import dataclasses
+import glob
 import json
+import math
 import os
 import random
-import time
-import dataclasses
-import functools
-import glob
 import signal
 import sys
+import time
 from dataclasses import asdict, dataclass
 from typing import Literal, NamedTuple, Optional
 
@@ -38,35 +41,9 @@ from tensorboard.util import tensor_util
 
 import common_prune as cp
 
-CHECKPOINT_FORMAT = 2  # 2: replay buffer, env states and loop state, for an exact resume
-
-
 PruneMethod = Literal[  # the choices of --prune-method (and of the SPS benchmark's --methods)
     "dense", "plad", "magnitude", "random", "static", "set", "rigl", "rlx2"]
-DENSE_TO_SPARSE = ("plad", "magnitude", "random")  # start dense, prune on the polynomial schedule
-SPARSE_TO_SPARSE = ("static", "set", "rigl", "rlx2")  # sparse at the target from the first step
-DYNAMIC_TOPOLOGY = ("set", "rigl", "rlx2")  # drop-and-grow topology updates
 PladReading = Literal["text", "reference"]  # the choices of --plad-reading
-DEFAULT_PLAD_READING: PladReading = "reference"  # decided by measurement: README, Implementation notes
-
-
-def plad_reading_defaults(reading: PladReading, total_timesteps: int) -> dict:
-    """The values a reading of PlaD gives the flags of its components left unset (None).
-    text: Section 5 and Table 7 as printed: DWR is Eq. 4's weight standardization; the buffer is
-    emptied every 20k env steps, then 5k transitions are collected as part of the run's steps with
-    gradient steps paused; pruning from 20% to 80% of the run, a mask update every 1000 env steps.
-    reference: the public reference code (louieworth/jaxrl, branch sparse): DWR is a LayerNorm on
-    each hidden pre-activation; reset every 20% of the run (its 200k of 1M) and 10k transitions
-    collected outside the step counter; pruning on the optimizer-step clock from 1% to 100% of the
-    run, every 1% (its 10k to 1M, every 10k). At 1M steps these are the reference code's values."""
-    t = total_timesteps
-    if reading == "text":
-        return dict(dwr_form="weights", memory_reset_interval=20_000, collection_after_reset=5000,
-                    collection_counts_steps=True, schedule_clock="env",
-                    prune_start=int(0.2 * t), prune_end=int(0.8 * t), prune_freq=1000)
-    return dict(dwr_form="layernorm", memory_reset_interval=max(1, t // 5), collection_after_reset=10_000,
-                collection_counts_steps=False, schedule_clock="grad",
-                prune_start=t // 100, prune_end=t, prune_freq=max(1, t // 100))
 
 
 @dataclass
@@ -91,7 +68,7 @@ class Args:
     """minibatch size of each gradient step"""
     learning_starts: int = 10_000
     """environment steps of uniform random actions before the first gradient step (10000: jaxrl's, the SAC that
-    App. B.1 names; CleanRL and SB3 use 5000)"""
+    App. B.1 names; CleanRL's is 5000, SB3's and sbx's 100)"""
     policy_lr: float = 3e-4
     """Adam learning rate of the actor"""
     q_lr: float = 3e-4
@@ -175,7 +152,8 @@ class Args:
     dwr_form: Optional[Literal["weights", "layernorm"]] = None
     """weights: DWR as Eq. 4 prints it, standardizing each hidden kernel's unpruned weights; layernorm: a LayerNorm
     (learned scale and bias) on each hidden layer's pre-activation, before the activation (the reference code);
-    None = the reading's (text: weights, reference: layernorm)"""
+    None = the reading's (text: weights, reference: layernorm). Under the reference reading --no-dwr removes the
+    LayerNorm"""
     dwr_gain: Literal["fan-in", "none"] = "fan-in"
     """--dwr-form weights: fan-in scales DWR's unit-variance weights by 1/sqrt(density*fan_in); none: Eq. 4 as printed"""
     dwr_eps: float = 1e-5
@@ -210,164 +188,28 @@ class Args:
     arguments come from the checkpoint: only --total-timesteps and logging/output flags may be given"""
 
 
-def gradient_steps_in_run(args: Args) -> int:
-    """How many gradient steps a run takes (for the methods without topology updates): one per env step after
-    --learning-starts, except the steps after a memory reset while the buffer holds fewer than
-    --collection-after-reset transitions (Table 7's counted collection pauses --collection-after-reset steps
-    per reset; the reference code's extra steps refill the buffer at once)."""
-    steps = max(0, args.total_timesteps - args.learning_starts)
-    if not args.memory_reset:
-        return steps
-    need = max(args.collection_after_reset, 1)  # the loop's rule: rb.size >= max(--collection-after-reset, 1)
-    fresh = 0 if args.collection_counts_steps else args.collection_after_reset  # in the buffer at the reset's step
-    paused = max(0, need - fresh)
-    for reset in range(args.memory_reset_interval, args.total_timesteps, args.memory_reset_interval):
-        first, last = max(reset, args.learning_starts + 1), min(reset + paused - 1, args.total_timesteps)
-        steps -= max(0, last - first + 1)
-    return steps
+# PlaD's two readings as data: the values each gives the flags of PlaD's components left unset.
+# A float is a fraction of --total-timesteps (at least 1 step); ints are steps. At 1M steps the
+# reference reading's values are the reference code's (louieworth/jaxrl, branch sparse).
+PLAD_READINGS = {
+    # Section 5 and Table 7 as printed: Eq. 4's weight standardization; the buffer emptied every 20k
+    # env steps, then 5k transitions collected as part of the run's steps with updates paused;
+    # pruning from 20% to 80% of the run, a mask update every 1000 env steps
+    "text": dict(dwr_form="weights", memory_reset_interval=20_000, collection_after_reset=5000,
+                 collection_counts_steps=True, schedule_clock="env", prune_start=0.2, prune_end=0.8, prune_freq=1000),
+    # the public reference code: a LayerNorm on each hidden pre-activation; a reset every 20% of the
+    # run (its 200k of 1M) and 10k transitions collected outside the step counter; pruning on the
+    # optimizer-step clock from 1% to 100% of the run, every 1% (its 10k to 1M, every 10k)
+    "reference": dict(dwr_form="layernorm", memory_reset_interval=0.2, collection_after_reset=10_000,
+                      collection_counts_steps=False, schedule_clock="grad", prune_start=0.01, prune_end=1.0,
+                      prune_freq=0.01),
+}
+DEFAULT_PLAD_READING: PladReading = "reference"  # decided by measurement: docs/readings.md
 
 
-def resolve_args(args: Args) -> Args:
-    """Fill method-dependent defaults and reject bad input with one line naming the flag.
-    Nothing is written before this returns."""
-
-    def fail(msg: str):
-        raise SystemExit(f"error: {msg}")
-
-    args = dataclasses.replace(args)  # the caller's object is left as it was
-    if args.plad_reading is not None and args.plad_reading not in ("text", "reference"):
-        fail(f"--plad-reading must be text or reference, got {args.plad_reading!r}")
-    if args.plad_reading is None:
-        args.plad_reading = DEFAULT_PLAD_READING if args.prune_method == "plad" else "text"
-    elif args.plad_reading == "reference" and args.prune_method not in DENSE_TO_SPARSE + ("dense",):
-        fail(f"--plad-reading reference sets a pruning schedule and PlaD's components, for --prune-method "
-             f"{', '.join(DENSE_TO_SPARSE)} or dense, not {args.prune_method}")
-    if args.total_timesteps > 0:  # (a bad value is refused below)
-        for name, value in plad_reading_defaults(args.plad_reading, args.total_timesteps).items():
-            if getattr(args, name) is None:
-                setattr(args, name, value)
-
-    try:
-        spec = gym.spec(args.env_id)
-    except gym.error.Error:
-        fail(f"--env-id {args.env_id!r} is not a registered gymnasium env (e.g. HalfCheetah-v4, Hopper-v4, Walker2d-v4, Ant-v4)")
-    if "mujoco" not in str(spec.entry_point):
-        fail(f"--env-id {args.env_id!r} is not a MuJoCo env; allowed: gymnasium MuJoCo ids such as Hopper-v4, Ant-v4")
-    for name in ("total_timesteps", "buffer_size", "batch_size", "prune_freq", "memory_reset_interval", "hidden_dim", "eval_episodes", "log_freq", "progress_freq"):
-        if getattr(args, name) <= 0:
-            fail(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
-    for name in ("learning_starts", "collection_after_reset", "eval_freq", "track_wsr_freq", "checkpoint_freq"):
-        if getattr(args, name) < 0:
-            fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    if not 0.0 < args.tau <= 1.0:
-        fail(f"--tau must be in (0, 1], got {args.tau}")
-    if not 0.0 <= args.gamma <= 1.0:
-        fail(f"--gamma must be in [0, 1], got {args.gamma}")
-
-    try:
-        args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
-            args.prune_method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end)
-    except ValueError as e:
-        fail(str(e))
-    rlx2 = args.prune_method == "rlx2"
-    if args.mask_update_freq is None:
-        args.mask_update_freq = 10_000 if rlx2 else 1000
-    if args.mask_update_end is None:
-        args.mask_update_end = args.total_timesteps - args.learning_starts if rlx2 else int(0.8 * args.total_timesteps)
-    if not 0.0 < args.drop_fraction < 1.0:
-        fail(f"--drop-fraction must be in (0, 1), got {args.drop_fraction}")
-    if args.mask_update_freq <= 0:
-        fail(f"--mask-update-freq must be a positive integer, got {args.mask_update_freq}")
-    if args.prune_method in DYNAMIC_TOPOLOGY and not 0 < args.mask_update_end <= args.total_timesteps:
-        fail(f"--mask-update-end must be in (0, --total-timesteps={args.total_timesteps}], got {args.mask_update_end}")
-    if not rlx2 and (args.nstep not in (None, 1) or args.nstep_delay not in (None, 0) or args.dynamic_buffer):
-        fail("--nstep, --nstep-delay and --dynamic-buffer are RLx2's; use them with --prune-method rlx2")
-    args.nstep = (3 if rlx2 else 1) if args.nstep is None else args.nstep
-    args.nstep_delay = (300_000 if rlx2 else 0) if args.nstep_delay is None else args.nstep_delay
-    args.dynamic_buffer = rlx2 if args.dynamic_buffer is None else args.dynamic_buffer
-    if args.nstep < 1 or args.nstep_delay < 0:
-        fail(f"--nstep must be >= 1 and --nstep-delay >= 0, got {args.nstep} and {args.nstep_delay}")
-    if not 0.0 < args.buffer_drop_fraction < 1.0:
-        fail(f"--buffer-drop-fraction must be in (0, 1), got {args.buffer_drop_fraction}")
-    if args.buffer_adjust_interval <= 0 or args.buffer_min_size <= 0:
-        fail("--buffer-adjust-interval and --buffer-min-size must be positive integers")
-    if args.memory_reset is None:
-        args.memory_reset = args.prune_method == "plad"
-    if args.dwr is None:
-        args.dwr = args.prune_method == "plad"
-    if args.memory_reset and not args.collection_counts_steps and args.memory_reset_interval <= args.collection_after_reset:
-        print(f"warning: --collection-after-reset ({args.collection_after_reset}) is not below --memory-reset-interval "
-              f"({args.memory_reset_interval}): every reset refills more transitions than the run takes between resets "
-              f"(the reference reading's interval is 20% of --total-timesteps; give a smaller --collection-after-reset "
-              f"or a longer run)")
-    if args.memory_reset and args.collection_counts_steps and args.memory_reset_interval <= args.collection_after_reset:
-        fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset ({args.collection_after_reset})")
-    if not (np.isfinite(args.target_entropy_scale) and args.target_entropy_scale >= 0.0):
-        fail(f"--target-entropy-scale must be a finite number >= 0, got {args.target_entropy_scale}")
-    if args.dwr_heads and args.dwr_form != "weights":
-        fail("--dwr-heads rescales output kernels, which only --dwr-form weights does; drop it with --dwr-form layernorm")
-    if args.schedule_clock == "grad" and args.prune_method not in DENSE_TO_SPARSE + ("dense",):
-        fail(f"--schedule-clock grad applies to the pruning schedule of {', '.join(DENSE_TO_SPARSE)}, "
-             f"not to --prune-method {args.prune_method}")
-    if args.schedule_clock == "grad" and args.prune_method in DENSE_TO_SPARSE:
-        most = gradient_steps_in_run(args)
-        reached = cp.polynomial_sparsity(min(most, args.prune_end), args.target_sparsity, args.prune_start, args.prune_end)
-        if reached < args.target_sparsity - 5e-4:  # (the reference reading at 1M: 0.9 to four decimals, no warning)
-            paused = most < args.total_timesteps - args.learning_starts
-            print(f"warning: --schedule-clock grad: {most} gradient steps happen"
-                  f"{' (updates pause after each memory reset while the buffer refills)' if paused else ''}, before "
-                  f"--prune-end ({args.prune_end}); the schedule reaches sparsity {reached:.4f} of the target "
-                  f"{args.target_sparsity}")
-    if args.batch_size > args.buffer_size:
-        fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
-    positive = {"policy-lr": args.policy_lr, "q-lr": args.q_lr, "dwr-eps": args.dwr_eps, "alpha": args.alpha}
-    periodic = {"eval-freq": args.eval_freq, "checkpoint-freq": args.checkpoint_freq, "track-wsr-freq": args.track_wsr_freq}
-    try:
-        for warning in cp.check_run_flags(args.total_timesteps, args.learning_starts, args.buffer_size, args.memory_reset,
-                                          args.collection_after_reset, positive, periodic):
-            print(warning)
-    except ValueError as e:
-        fail(str(e))
-    if args.keep_checkpoints < 0:
-        fail(f"--keep-checkpoints must be >= 0, got {args.keep_checkpoints}")
-    return args
-
-
-# --- TensorBoard (tensorboard's own event writer; no torch, no tensorflow) ------------
-class SummaryWriter:
-    def __init__(self, log_dir: str):
-        self._writer = EventFileWriter(log_dir)
-
-    def add_scalar(self, tag: str, value: float, step: int):
-        summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag=tag, simple_value=float(value))])
-        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=int(step), summary=summary))
-
-    def add_text(self, tag: str, text: str, step: int = 0):
-        value = summary_pb2.Summary.Value(
-            tag=tag,
-            metadata=text_metadata.create_summary_metadata(display_name=None, description=None),
-            tensor=tensor_util.make_tensor_proto(np.array(text, dtype=object)),
-        )
-        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=step, summary=summary_pb2.Summary(value=[value])))
-
-    def purge_from(self, step: int):
-        """A resumed run: TensorBoard drops the events of earlier sessions at `step` and after
-        (a SessionLog START event, the mechanism of torch's SummaryWriter(purge_step=...))."""
-        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=int(step),
-                                               session_log=event_pb2.SessionLog(status=event_pb2.SessionLog.START)))
-
-    def flush(self):
-        self._writer.flush()
-
-    def close(self):
-        self._writer.close()
-
-
-def format_duration(seconds: float) -> str:
-    """'1h02m03s' (or '2m03s') for the progress line."""
-    m, s = divmod(int(seconds), 60)
-    h, m = divmod(m, 60)
-    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
+def plad_reading_defaults(reading: PladReading, total_timesteps: int) -> dict:
+    """The flag values of PLAD_READINGS[reading] for a run of `total_timesteps` steps."""
+    return {k: max(1, int(v * total_timesteps)) if isinstance(v, float) else v for k, v in PLAD_READINGS[reading].items()}
 
 
 def make_env(env_id: str, seed: int) -> gym.Env:
@@ -377,7 +219,7 @@ def make_env(env_id: str, seed: int) -> gym.Env:
     return env
 
 
-# --- Networks -------------------------------------------------------------------------
+# --- Networks (Table 7: two hidden layers of 256, ReLU) ----------------------------------
 ACTIVATIONS = {"relu": nn.relu, "leaky_relu": nn.leaky_relu, "sigmoid": nn.sigmoid}
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 ACTOR_HEADS = ("fc_mean", "fc_logstd")  # output layers, left out of DWR unless --dwr-heads
@@ -386,7 +228,7 @@ WSR_MEMBERS = {"actor": (), "critic": ("qf1", "qf2")}  # the critic's model WSR:
 
 
 def hidden_layer(module: nn.Module, x, name: str):
-    """Dense, then (with --dwr-form layernorm: DWR as the reference code implements it) a
+    """Dense, then (PlaD's DWR as the reference code implements it, --dwr-form layernorm) a
     LayerNorm with learned scale and bias on the pre-activation, then the activation. The
     LayerNorm is named "ln1"/"ln2" beside the kernel "fc1"/"fc2", so without it the parameter
     tree (and every layer name) is the plain MLP's."""
@@ -425,7 +267,536 @@ class Actor(nn.Module):
         return mean, log_std
 
 
-# --- Replay buffer: preallocated numpy arrays ------------------------------------------
+class SACState(NamedTuple):
+    actor_params: dict  # raw weights: what the optimizer updates and magnitude pruning scores
+    critic_params: dict  # {"qf1": ..., "qf2": ...}
+    target_params: dict
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    log_alpha: jax.Array
+    alpha_opt_state: optax.OptState
+    key: jax.Array
+
+
+class PerNetwork(NamedTuple):
+    """One tree per network, shaped like its parameters: the masks (Eq. 3), each kernel's
+    target density, or each kernel's count of kept weights."""
+    actor: dict
+    critic: dict  # one tree for {"qf1", "qf2"}; the target critics share the critics' masks
+
+
+# --- PlaD, part 1: periodic memory reset (Section 5) ---------------------------------------
+def memory_reset_due(step: int, args) -> bool:
+    """The buffer is emptied every --memory-reset-interval env steps (never at the run's last step)."""
+    return args.memory_reset and step % args.memory_reset_interval == 0 and step < args.total_timesteps
+
+
+def buffer_ready(buffer_size: int, memory_resets: int, args) -> bool:
+    """Gradient steps need --learning-starts transitions at first, and --collection-after-reset after
+    a memory reset: Table 7's counted collection pauses the updates until the buffer holds them."""
+    return buffer_size >= max(args.collection_after_reset if memory_resets else args.learning_starts, 1)
+
+
+def memory_reset(rb, collect_step, args) -> int:
+    """Empty the buffer; with --no-collection-counts-steps (the reference code) refill it at once with
+    --collection-after-reset extra env steps of the current policy, outside the step counter
+    (`collect_step()` takes one). Returns the number of extra env steps taken."""
+    rb.clear()
+    if args.collection_counts_steps:
+        return 0
+    for _ in range(args.collection_after_reset):
+        collect_step()
+    return args.collection_after_reset
+
+
+# --- PlaD, part 2: iterative magnitude pruning (Section 5; Magnitude and Random are its baselines) -
+# A rule maps (key, raw weights, masks, kept counts) to new masks; pruned weights stay pruned.
+PRUNE_RULES = {
+    "plad": lambda key, params, masks, counts: cp.magnitude_prune(params, masks, counts),
+    "magnitude": lambda key, params, masks, counts: cp.magnitude_prune(params, masks, counts),
+    "random": lambda key, params, masks, counts: cp.random_prune(key, masks, counts),
+}
+
+
+def prune(state: SACState, masks: PerNetwork, counts: PerNetwork, key: jax.Array, args):
+    """One mask update of the polynomial schedule; the pruned weights (also of the target) are zeroed."""
+    rule = PRUNE_RULES[args.prune_method]
+    ka, kc = jax.random.split(key)
+    new_masks = PerNetwork(rule(ka, state.actor_params, masks.actor, counts.actor),
+                           rule(kc, state.critic_params, masks.critic, counts.critic))
+    return state._replace(actor_params=cp.apply_masks(state.actor_params, new_masks.actor),
+                          critic_params=cp.apply_masks(state.critic_params, new_masks.critic),
+                          target_params=cp.apply_masks(state.target_params, new_masks.critic)), new_masks
+
+
+# --- PlaD, part 3: dynamic weight rescaling (DWR) ------------------------------------------
+# Eq. 4 on the weights (--dwr-form weights): here and in common_prune.dwr. The reference code's
+# form, --dwr-form layernorm, is the LayerNorm inside the networks (hidden_layer).
+def used_weights(raw: dict, net_masks: dict, heads: tuple, args) -> dict:
+    """The weights a network computes with: the masks (Eq. 3) and, with --dwr --dwr-form weights,
+    Eq. 4; the heads only masked unless --dwr-heads. Every raw tree this script holds is 0 where its
+    mask is (re-masked after every optimizer step, Polyak update, prune and topology update), so the
+    masking itself is not repeated here."""
+    rescale = args.dwr and args.dwr_form == "weights"
+    return cp.used_weights(raw, net_masks, rescale, args.dwr_eps, args.dwr_gain, () if args.dwr_heads else heads,
+                           masked=True)
+
+
+# --- Baselines: sparse-to-sparse training (Static, SET, RigL, RLx2; Section 6.1) ---------------
+# The initial mask at the target sparsity: RLx2 keeps the largest initial weights; static sparse
+# (Lee et al. 2019, as the paper uses it), SET and RigL draw it at random.
+INITIAL_MASKS = {
+    "static": lambda key, params, counts: cp.random_masks(key, params, counts),
+    "set": lambda key, params, counts: cp.random_masks(key, params, counts),
+    "rigl": lambda key, params, counts: cp.random_masks(key, params, counts),
+    "rlx2": lambda key, params, counts: cp.magnitude_prune(params, cp.init_masks(params), counts),
+}
+
+
+def set_drop_and_grow(sac, state, masks, batch, drop_fraction, key):
+    """SET (Mocanu et al. 2018): drop the smallest weights, grow as many at random."""
+    ka, kc = jax.random.split(key)
+    return (cp.set_update(ka, state.actor_params, masks.actor, drop_fraction),
+            cp.set_update(kc, state.critic_params, masks.critic, drop_fraction))
+
+
+def rigl_drop_and_grow(sac, state, masks, batch, drop_fraction, key):
+    """RigL (Evci et al. 2020; RLx2 grows as it does): drop the smallest weights, grow where the
+    gradient of this batch's losses w.r.t. the dense weights, as the networks use them, is largest."""
+    key, next_key, pi_key = jax.random.split(key, 3)
+    args = sac.args
+    actor_used = used_weights(state.actor_params, masks.actor, ACTOR_HEADS, args)
+    critic_used = used_weights(state.critic_params, masks.critic, CRITIC_HEADS, args)
+    td_target = soft_td_target(sac, state, masks, batch, next_key)
+    critic_grads = jax.grad(lambda p: critic_loss(sac, p, batch, td_target)[0])(critic_used)
+    actor_grads = jax.grad(lambda p: actor_loss(sac, p, critic_used, batch, jnp.exp(state.log_alpha), pi_key)[0])(actor_used)
+    return (cp.rigl_update(state.actor_params, masks.actor, actor_grads, drop_fraction),
+            cp.rigl_update(state.critic_params, masks.critic, critic_grads, drop_fraction))
+
+
+DROP_AND_GROW = {"set": set_drop_and_grow, "rigl": rigl_drop_and_grow, "rlx2": rigl_drop_and_grow}
+# every method is dense, dense-to-sparse (a prune rule) or sparse-to-sparse (an initial mask); a
+# method without its entries is refused at the start (check_args), never a fall-through
+DENSE_TO_SPARSE, SPARSE_TO_SPARSE = tuple(PRUNE_RULES), tuple(INITIAL_MASKS)
+assert set(PruneMethod.__args__) == {"dense", *DENSE_TO_SPARSE, *SPARSE_TO_SPARSE} and set(DROP_AND_GROW) <= set(INITIAL_MASKS)
+
+
+def topology_update(sac, state: SACState, masks: PerNetwork, batch, drop_fraction: jax.Array, key: jax.Array):
+    """SET / RigL / RLx2: drop and grow in every kernel; replaces the gradient step of its env step.
+    Grown weights start at 0 with zeroed Adam moments, in the target critics too."""
+    (actor_masks, actor_grown), (critic_masks, critic_grown) = DROP_AND_GROW[sac.args.prune_method](
+        sac, state, masks, batch, drop_fraction, key)
+    actor_keep = cp.restart_multipliers(state.actor_params, actor_masks, actor_grown)
+    critic_keep = cp.restart_multipliers(state.critic_params, critic_masks, critic_grown)
+    mul = lambda tree, keep: jax.tree_util.tree_map(jnp.multiply, tree, keep)  # noqa: E731
+    state = state._replace(
+        actor_params=mul(state.actor_params, actor_keep), critic_params=mul(state.critic_params, critic_keep),
+        target_params=mul(state.target_params, critic_keep),
+        actor_opt_state=cp.restart_moments(sac.actor_tx, state.actor_opt_state, actor_keep),
+        critic_opt_state=cp.restart_moments(sac.critic_tx, state.critic_opt_state, critic_keep))
+    new_masks = PerNetwork(actor_masks, critic_masks)
+    return state, new_masks, used_weights(state.actor_params, new_masks.actor, ACTOR_HEADS, sac.args)
+
+
+# --- SAC (Haarnoja et al. 2018; the jaxrl/CleanRL update, Table 7) ------------------------------
+class SAC(NamedTuple):
+    """One configured SAC agent: its networks and optimizers, the initial state and masks, and its
+    jitted functions (built by make_sac)."""
+    args: "Args"
+    actor: Actor
+    qf: QNetwork
+    actor_tx: optax.GradientTransformation
+    critic_tx: optax.GradientTransformation
+    alpha_tx: optax.GradientTransformation
+    action_scale: jax.Array
+    action_bias: jax.Array
+    target_entropy: float  # of the autotuned temperature: -scale * dim(A)
+    state: SACState
+    masks: PerNetwork
+    target_density: PerNetwork  # each network's per-kernel density at the target sparsity
+    act: callable = None
+    act_deterministic: callable = None
+    update: callable = None
+    prune: callable = None
+    topology_update: callable = None
+    used_weights_of: callable = None
+    diagnostics: callable = None
+
+
+def sample_action(sac: SAC, mean, log_std, key):
+    """Tanh-squashed Gaussian action and its log-probability."""
+    std = jnp.exp(log_std)
+    x = mean + std * jax.random.normal(key, mean.shape)
+    y = jnp.tanh(x)
+    log_prob = -0.5 * jnp.square((x - mean) / std) - log_std - 0.5 * jnp.log(2 * jnp.pi)
+    log_prob = log_prob - jnp.log(sac.action_scale * (1 - jnp.square(y)) + 1e-6)
+    return y * sac.action_scale + sac.action_bias, log_prob.sum(-1)
+
+
+def act(sac: SAC, acting_weights, obs, key, step):
+    """A sampled action, and the policy's mean action (stored for RLx2's buffer distance)."""
+    mean, log_std = sac.actor.apply(acting_weights, obs)
+    action = sample_action(sac, mean, log_std, jax.random.fold_in(key, step))[0]
+    return action, jnp.tanh(mean) * sac.action_scale + sac.action_bias
+
+
+def act_deterministic(sac: SAC, acting_weights, obs):
+    mean, _ = sac.actor.apply(acting_weights, obs)
+    return jnp.tanh(mean) * sac.action_scale + sac.action_bias
+
+
+def soft_td_target(sac: SAC, state: SACState, masks: PerNetwork, batch, key: jax.Array):
+    """Eq. 1 with SAC's entropy term, from the target critics. For an n-step batch (RLx2): the soft
+    n-step return, i.e. the next n rewards and entropy bonuses, cut at a termination or an episode's
+    end, then the bootstrap from the last state reached."""
+    args, qf = sac.args, sac.qf
+    alpha = jnp.exp(state.log_alpha)
+    next_mean, next_log_std = sac.actor.apply(used_weights(state.actor_params, masks.actor, ACTOR_HEADS, args),
+                                              batch.next_obs)
+    next_actions, next_log_prob = sample_action(sac, next_mean, next_log_std, key)
+    target_p = used_weights(state.target_params, masks.critic, CRITIC_HEADS, args)
+    min_q = lambda o, a: jnp.minimum(qf.apply(target_p["qf1"], o, a), qf.apply(target_p["qf2"], o, a))  # noqa: E731
+    if batch.rewards.ndim == 1:
+        next_q = min_q(batch.next_obs, next_actions)
+        return batch.rewards + (1.0 - batch.terminations) * args.gamma * (next_q - alpha * next_log_prob)
+    # n-step: the entropy bonus needs log pi at every state reached, Q' only at the last one
+    last = nstep_last(batch.episode_ends)[:, None, None]
+    at_last = lambda x: jnp.take_along_axis(x, last, axis=1)[:, 0]  # noqa: E731
+    last_q = min_q(at_last(batch.next_obs), at_last(next_actions))
+    return soft_nstep_target(batch.rewards, batch.terminations, batch.episode_ends, last_q, next_log_prob,
+                             alpha, args.gamma)
+
+
+def critic_loss(sac: SAC, critic_used: dict, batch, td_target: jax.Array):
+    q1 = sac.qf.apply(critic_used["qf1"], batch.obs, batch.actions)
+    q2 = sac.qf.apply(critic_used["qf2"], batch.obs, batch.actions)
+    l1, l2 = jnp.mean(jnp.square(q1 - td_target)), jnp.mean(jnp.square(q2 - td_target))
+    return l1 + l2, (l1, l2, q1.mean(), q2.mean())
+
+
+def actor_loss(sac: SAC, actor_used: dict, critic_used: dict, batch, alpha: jax.Array, key: jax.Array):
+    """Maximize min Q - alpha * log pi."""
+    mean, log_std = sac.actor.apply(actor_used, batch.obs)
+    actions, log_prob = sample_action(sac, mean, log_std, key)
+    q = jnp.minimum(sac.qf.apply(critic_used["qf1"], batch.obs, actions), sac.qf.apply(critic_used["qf2"], batch.obs, actions))
+    return jnp.mean(alpha * log_prob - q), log_prob
+
+
+def update(sac: SAC, state: SACState, masks: PerNetwork, batch):
+    """One SAC gradient step: both critics, actor, temperature, Polyak target, masking."""
+    args = sac.args
+    key, next_key, pi_key = jax.random.split(state.key, 3)
+    alpha = jnp.exp(state.log_alpha)
+
+    # Critics: regress both on the soft Bellman target
+    td_target = soft_td_target(sac, state, masks, batch, next_key)
+    (_, (qf1_loss, qf2_loss, q1_mean, q2_mean)), grads = jax.value_and_grad(
+        lambda raw: critic_loss(sac, used_weights(raw, masks.critic, CRITIC_HEADS, args), batch, td_target), has_aux=True
+    )(state.critic_params)
+    updates, critic_opt_state = sac.critic_tx.update(grads, state.critic_opt_state)
+    # Pruned weights stay exactly 0 after every optimizer step (Adam moments may not be 0)
+    critic_params = cp.apply_masks(optax.apply_updates(state.critic_params, updates), masks.critic)
+
+    # Actor, under the updated critics
+    critic_used = used_weights(critic_params, masks.critic, CRITIC_HEADS, args)
+    (actor_loss_value, log_prob), grads = jax.value_and_grad(
+        lambda raw: actor_loss(sac, used_weights(raw, masks.actor, ACTOR_HEADS, args), critic_used, batch, alpha, pi_key),
+        has_aux=True,
+    )(state.actor_params)
+    updates, actor_opt_state = sac.actor_tx.update(grads, state.actor_opt_state)
+    actor_params = cp.apply_masks(optax.apply_updates(state.actor_params, updates), masks.actor)
+
+    # Temperature: keep the policy's entropy near the target, -scale * dim(A)
+    log_alpha, alpha_opt_state, alpha_loss = state.log_alpha, state.alpha_opt_state, jnp.zeros(())
+    if args.autotune:
+        entropy_gap = jax.lax.stop_gradient(log_prob + sac.target_entropy)
+        alpha_loss, grad = jax.value_and_grad(lambda la: -jnp.mean(la * entropy_gap))(state.log_alpha)
+        updates, alpha_opt_state = sac.alpha_tx.update(grad, state.alpha_opt_state)
+        log_alpha = optax.apply_updates(state.log_alpha, updates)
+
+    # Polyak target update every step; the target critics share the critics' masks
+    target_params = cp.apply_masks(optax.incremental_update(critic_params, state.target_params, args.tau), masks.critic)
+
+    new_state = SACState(actor_params, critic_params, target_params, actor_opt_state, critic_opt_state,
+                         log_alpha, alpha_opt_state, key)
+    info = {"losses/qf1_loss": qf1_loss, "losses/qf2_loss": qf2_loss, "losses/qf1_values": q1_mean,
+            "losses/qf2_values": q2_mean, "losses/actor_loss": actor_loss_value, "losses/alpha": jnp.exp(log_alpha),
+            "losses/alpha_loss": alpha_loss}
+    # Acting uses these, computed once per update (masking in the batch-1 forward is slow)
+    return new_state, used_weights(actor_params, masks.actor, ACTOR_HEADS, args), info
+
+
+def used_weights_of(sac: SAC, state: SACState, masks: PerNetwork):
+    return (used_weights(state.actor_params, masks.actor, ACTOR_HEADS, sac.args),
+            used_weights(state.critic_params, masks.critic, CRITIC_HEADS, sac.args))
+
+
+def make_sac(args, obs_dim: int, action_dim: int, action_scale: np.ndarray, action_bias: np.ndarray) -> SAC:
+    """Networks, optimizers, the initial state and masks, and the jitted SAC functions for `args` (resolved)."""
+    key = jax.random.PRNGKey(args.seed)
+    key, actor_key, qf1_key, qf2_key = jax.random.split(key, 4)
+    layer_norm = args.dwr and args.dwr_form == "layernorm"  # DWR as the reference code implements it
+    actor = Actor(action_dim, args.hidden_dim, args.activation, layer_norm, args.dwr_eps)
+    qf = QNetwork(args.hidden_dim, args.activation, layer_norm, args.dwr_eps)
+    dummy_obs, dummy_act = jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))
+    actor_params = actor.init(actor_key, dummy_obs)
+    critic_params = {"qf1": qf.init(qf1_key, dummy_obs, dummy_act), "qf2": qf.init(qf2_key, dummy_obs, dummy_act)}
+    actor_tx, critic_tx, alpha_tx = optax.adam(args.policy_lr), optax.adam(args.q_lr), optax.adam(args.q_lr)
+    # autotuned temperature starts at 1.0 (log alpha = 0), as in CleanRL, SB3 and jaxrl
+    log_alpha = jnp.array(0.0 if args.autotune else np.log(args.alpha), jnp.float32)
+
+    # Masks (Eq. 3). Each network's ERK is solved on its own tree; on the twin-critic tree it
+    # equals the per-critic solve (duplicating every layer leaves the ERK epsilon unchanged).
+    distribution = cp.SPARSITY_DISTRIBUTIONS[args.sparsity_distribution]
+    target_density = PerNetwork(distribution(actor_params, args.target_sparsity), distribution(critic_params, args.target_sparsity))
+    if args.prune_method in SPARSE_TO_SPARSE:  # sparse at the target from the start
+        mask_keys = jax.random.split(jax.random.fold_in(key, 3))
+        masks = PerNetwork(*(INITIAL_MASKS[args.prune_method](k, p, cp.target_counts(d, cp.init_masks(p), 1, 0, 1))
+                             for k, p, d in zip(mask_keys, (actor_params, critic_params), target_density)))
+        actor_params, critic_params = cp.apply_masks(actor_params, masks.actor), cp.apply_masks(critic_params, masks.critic)
+    elif args.prune_method in DENSE_TO_SPARSE or (args.dwr and args.dwr_form == "weights"):  # all ones at the start
+        masks = PerNetwork(cp.init_masks(actor_params), cp.init_masks(critic_params))
+    else:  # plain dense SAC: no masks at all
+        masks = PerNetwork(*(jax.tree_util.tree_map(lambda _: None, p) for p in (actor_params, critic_params)))
+    state = SACState(actor_params, critic_params, critic_params, actor_tx.init(actor_params),
+                     critic_tx.init(critic_params), log_alpha, alpha_tx.init(log_alpha), key)
+
+    sac = SAC(args, actor, qf, actor_tx, critic_tx, alpha_tx, jnp.asarray(action_scale, jnp.float32),
+              jnp.asarray(action_bias, jnp.float32), -args.target_entropy_scale * action_dim, state, masks, target_density)
+    bind = lambda fn: jax.jit(lambda *a: fn(sac, *a))  # noqa: E731
+    return sac._replace(act=bind(act), act_deterministic=bind(act_deterministic), update=bind(update),
+                        prune=jax.jit(lambda *a: prune(*a, args)), topology_update=bind(topology_update),
+                        used_weights_of=bind(used_weights_of), diagnostics=bind(diagnostics))
+
+
+@dataclass
+class LoopState:
+    """What the training loop carries from one step to the next besides the agent, the buffer and the
+    envs; a checkpoint stores it whole."""
+    global_step: int = 0
+    grad_steps: int = 0
+    memory_resets: int = 0
+    mask_updates: int = 0
+    extra_env_steps: int = 0  # the uncounted refills' env steps (--no-collection-counts-steps)
+    prune_due: bool = False  # a mask update of the schedule waits for the next gradient step
+    last_return: float = float("nan")
+    last_eval: float = float("nan")
+
+
+def train(args, resumed: Optional[dict], stop) -> str:
+    # TRY NOT TO MODIFY: seeding, envs, run folder (made after every check, so bad input writes nothing)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    env = make_env(args.env_id, args.seed)
+    eval_envs = gym.vector.SyncVectorEnv([lambda: gym.make(args.env_id) for _ in range(args.eval_episodes)])
+    if not isinstance(env.action_space, gym.spaces.Box):
+        fail(f"--env-id {args.env_id!r} has a discrete action space; SAC needs a continuous (Box) one")
+    obs_dim, action_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+    run = Run(args, resumed)
+    writer = run.writer
+    action_scale = (env.action_space.high - env.action_space.low) / 2.0
+    action_bias = (env.action_space.high + env.action_space.low) / 2.0
+
+    # ALGO LOGIC: the agent, the buffer, the keys
+    agent = make_sac(args, obs_dim, action_dim, action_scale, action_bias)
+    state, masks = agent.state, agent.masks
+    use_masks = bool(cp.named_kernels(masks.actor))
+    print(f"run: {run.dir}  method={args.prune_method} target_sparsity={args.target_sparsity} reading={args.plad_reading} "
+          f"memory_reset={args.memory_reset} dwr={args.dwr} ({args.dwr_form}{', ' + args.dwr_gain if args.dwr_form == 'weights' else ''})  "
+          f"devices={jax.devices()}")
+    rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, args.seed)
+    acting_weights = agent.used_weights_of(state, masks)[0]
+    wsr_reference = agent.used_weights_of(state, masks) if args.track_wsr_freq else None
+    act_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 1)
+    prune_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 2)
+    collect_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 4)
+    diagnostics_rng = np.random.default_rng([args.seed, 5])
+    obs, _ = env.reset(seed=args.seed)
+    eval_envs.reset(seed=args.seed + 10_000)  # evaluation episodes: their own seed stream
+    loop, info = LoopState(), None  # info: the losses of the last update, logged at the next --log-freq step
+    if resumed is not None:  # put everything back as it was after step N
+        state, masks, acting_weights, wsr_reference, obs, info = restore_checkpoint(
+            resumed, agent, acting_weights, wsr_reference, loop, rb, diagnostics_rng, env, eval_envs, run)
+
+    def evaluate(acting_weights) -> float:
+        """Mean return of the deterministic policy over --eval-episodes parallel episodes."""
+        obs, _ = eval_envs.reset()
+        returns, running = np.zeros(args.eval_episodes), np.ones(args.eval_episodes, bool)
+        while running.any():
+            obs, rewards, terminations, truncations, _ = eval_envs.step(np.asarray(agent.act_deterministic(acting_weights, obs)))
+            returns += rewards * running
+            running &= ~(terminations | truncations)
+        return float(returns.mean())
+
+    def env_step(action, policy_action, global_step: int):
+        """One step of the training env into the buffer; a finished episode is logged and restarted."""
+        nonlocal obs
+        next_obs, reward, terminated, truncated, ep_info = env.step(action)
+        rb.add(obs, action, reward, next_obs, terminated, terminated or truncated, policy_action)  # truncation bootstraps
+        obs = next_obs
+        if terminated or truncated:
+            loop.last_return = float(ep_info["episode"]["r"])
+            writer.add_scalar("charts/episodic_return", loop.last_return, global_step)
+            writer.add_scalar("charts/episodic_length", int(ep_info["episode"]["l"]), global_step)
+            obs, _ = env.reset()
+
+    def policy_step(key, i: int):
+        """The stochastic policy's action (and its mean action) at the current observation."""
+        return (x[0] for x in jax.device_get(agent.act(acting_weights, obs[None], key, i)))
+
+    def collect_step():
+        """One env step of an uncounted refill after a memory reset (reference reading)."""
+        loop.extra_env_steps += 1
+        env_step(*policy_step(collect_key, loop.extra_env_steps), global_step)
+
+    start_step = loop.global_step
+    start_time = window_time = time.time()
+    window_step = start_step
+    for global_step in range(start_step + 1, args.total_timesteps + 1):
+        loop.global_step = global_step
+        # Act: uniform random actions before learning starts, the stochastic policy after
+        if global_step <= args.learning_starts:
+            action = policy_action = env.action_space.sample()
+        else:
+            action, policy_action = policy_step(act_key, global_step)
+        env_step(action, policy_action, global_step)
+
+        # PlaD, part 1: periodic memory reset
+        if memory_reset_due(global_step, args):
+            loop.memory_resets += 1
+            writer.add_scalar("charts/memory_resets", loop.memory_resets, global_step)
+            if memory_reset(rb, collect_step, args):
+                writer.add_scalar("charts/extra_env_steps", loop.extra_env_steps, global_step)
+
+        # One gradient step per env step once enough data is in the buffer
+        learning = global_step > args.learning_starts and buffer_ready(rb.size, loop.memory_resets, args)
+        if learning and args.prune_method in DROP_AND_GROW and global_step % args.mask_update_freq == 0 \
+                and global_step <= args.mask_update_end:
+            # Baselines SET / RigL / RLx2: a topology update takes the place of this step's gradient step
+            drop_fraction = cp.cosine_drop_fraction(global_step, args.drop_fraction, args.mask_update_end)
+            state, masks, acting_weights = agent.topology_update(
+                state, masks, rb.sample(args.batch_size), jnp.float32(drop_fraction), jax.random.fold_in(prune_key, global_step))
+            loop.mask_updates += 1
+        elif learning:
+            nstep = args.nstep if loop.grad_steps >= args.nstep_delay else 1  # RLx2's delayed multi-step target
+            state, acting_weights, info = agent.update(state, masks, rb.sample(args.batch_size, nstep))
+            loop.grad_steps += 1
+
+        # Baseline RLx2's dynamic buffer: forget the oldest data while it is far from the current policy
+        if args.dynamic_buffer and global_step % args.buffer_adjust_interval == 0 and rb.size:
+            distance = adjust_dynamic_buffer(rb, lambda o: np.asarray(agent.act_deterministic(acting_weights, o)),
+                                             action_scale, args)
+            writer.add_scalar("charts/rlx2_buffer_distance", distance, global_step)
+
+        # PlaD, part 2 (and Magnitude, Random): iterative pruning on the polynomial schedule, counted
+        # in env steps (--schedule-clock env) or gradient steps (grad: it moves only when one happened).
+        # A mask update due where no gradient step happens (before learning starts, while the buffer
+        # refills after a reset) waits for the next one, so pruned networks always train on (as in
+        # Jaxpruner, whose schedule counts optimizer steps); it then prunes to the current sparsity.
+        schedule_step = loop.grad_steps if args.schedule_clock == "grad" else global_step
+        if args.prune_method in DENSE_TO_SPARSE and (args.schedule_clock == "env" or learning):
+            loop.prune_due |= cp.is_prune_step(schedule_step, args.prune_start, args.prune_end, args.prune_freq)
+        if loop.prune_due and learning:
+            counts = PerNetwork(*(cp.target_counts(d, m, schedule_step, args.prune_start, args.prune_end)
+                                  for d, m in zip(agent.target_density, masks)))
+            state, masks = agent.prune(state, masks, counts, jax.random.fold_in(prune_key, global_step))
+            acting_weights = agent.used_weights_of(state, masks)[0]
+            loop.mask_updates += 1
+            loop.prune_due = False
+
+        # TRY NOT TO MODIFY: logging, the plasticity metrics, evaluation, checkpoints, progress
+        if global_step % args.log_freq == 0:
+            now = time.time()
+            writer.add_scalar("charts/SPS", (global_step - window_step) / (now - window_time), global_step)
+            window_time, window_step = now, global_step
+            writer.add_scalar("charts/buffer_size", rb.size, global_step)
+            writer.add_scalar("charts/mask_updates", loop.mask_updates, global_step)
+            if info is not None:  # losses of the last update, if one happened since the last log
+                if rb.size:  # (not right after a memory reset)
+                    info.update(agent.diagnostics(state, masks, rb.sample(args.batch_size, rng=diagnostics_rng)))
+                for tag, value in jax.device_get(info).items():
+                    if not np.isfinite(value):
+                        run.stop_nonfinite(tag, global_step)
+                    writer.add_scalar(tag, value, global_step)
+                info = None
+            if use_masks:
+                writer.add_scalar("sparsity/actor", cp.sparsity_report(masks.actor)["total"], global_step)
+                writer.add_scalar("sparsity/critic", cp.sparsity_report(masks.critic)["total"], global_step)
+        if args.track_wsr_freq and global_step % args.track_wsr_freq == 0:
+            current = agent.used_weights_of(state, masks)
+            for net, new, old in zip(("actor", "critic"), current, wsr_reference):  # Eq. 2, k = --track-wsr-freq
+                layers = cp.layer_wsr(new, old)
+                writer.add_scalar(f"plasticity/wsr_{net}", cp.model_wsr(layers, members=WSR_MEMBERS[net]), global_step)
+                for name, value in layers.items():
+                    writer.add_scalar(f"plasticity/wsr_{net}/{name}", value, global_step)
+            wsr_reference = current
+            if rb.size:  # App. B.2: how far the oldest data in the buffer is from the current policy
+                oldest_obs, oldest_actions, _ = rb.oldest(POLICY_DISTANCE_K)
+                distance = policy_distance(np.asarray(agent.act_deterministic(acting_weights, oldest_obs)), oldest_actions)
+                writer.add_scalar("plasticity/policy_distance", distance, global_step)
+        if args.eval_freq and global_step % args.eval_freq == 0:
+            t0 = time.time()
+            loop.last_eval = evaluate(acting_weights)
+            writer.add_scalar("eval/episodic_return", loop.last_eval, global_step)
+            window_time += time.time() - t0  # keep evaluation out of the training SPS
+        if (args.checkpoint_freq and global_step % args.checkpoint_freq == 0) or stop.signum is not None:
+            run.checkpoint(global_step, checkpoint_payload(args, loop, state, masks, acting_weights, wsr_reference, obs,
+                                                           info, rb, diagnostics_rng, env, eval_envs),
+                           rb, finite=(state, acting_weights))
+        run.stop_if_asked(stop, global_step)
+        if global_step % args.progress_freq == 0:
+            sparsity = cp.sparsity_report(masks.actor)["total"] if use_masks else 0.0
+            elapsed = time.time() - start_time
+            eta = elapsed / (global_step - start_step) * (args.total_timesteps - global_step)
+            print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {(global_step - start_step) / elapsed:6.1f}  "
+                  f"elapsed {format_duration(elapsed)}  ETA {format_duration(eta)}  "
+                  f"return {loop.last_return:8.1f}  eval {loop.last_eval:8.1f}  sparsity(actor) {sparsity:.3f}  "
+                  f"buffer {rb.size}  resets {loop.memory_resets}", flush=True)
+
+    # The networks as they compute (masked weights exactly 0, DWR applied): load with
+    # flax.serialization.from_bytes and run with a plain Actor(...).apply
+    actor_used, critic_used = agent.used_weights_of(state, masks)
+    run.finish(serialization.to_bytes({"actor": actor_used, "critic": critic_used}) if args.save_model else None)
+    env.close()
+    eval_envs.close()
+    return run.dir
+
+
+# --- Diagnostics, logged every --log-freq steps on a batch of their own RNG ------------------------
+def preactivations(module, params, layer_norm: bool, *inputs) -> dict:
+    """Each hidden layer's input to its activation (after the LayerNorm, if any), by layer."""
+    _, inter = module.apply(params, *inputs, capture_intermediates=True, mutable=["intermediates"])
+    inter = inter["intermediates"]
+    return {f"fc{i}": inter[f"ln{i}" if layer_norm else f"fc{i}"]["__call__"][0] for i in (1, 2)}
+
+
+def diagnostics(sac: SAC, state: SACState, masks: PerNetwork, batch) -> dict:
+    """What the networks compute on a batch: each hidden layer's pre-activation RMS and its fraction
+    of dead units (ReLU: no positive pre-activation on the whole batch), and the policy's entropy
+    estimate -mean log pi."""
+    actor_used, critic_used = used_weights_of(sac, state, masks)
+    out = {}
+    nets = {"actor": preactivations(sac.actor, actor_used, sac.actor.layer_norm, batch.obs),
+            "critic": preactivations(sac.qf, critic_used["qf1"], sac.qf.layer_norm, batch.obs, batch.actions)}  # qf1 stands for both
+    for net, layers in nets.items():
+        for name, z in layers.items():
+            out[f"diagnostics/preact_rms/{net}/{name}"] = jnp.sqrt(jnp.mean(jnp.square(z)))
+            out[f"diagnostics/dead_units/{net}/{name}"] = jnp.mean(jnp.all(z <= 0, axis=0))
+    mean, log_std = sac.actor.apply(actor_used, batch.obs)
+    out["diagnostics/entropy"] = -jnp.mean(sample_action(sac, mean, log_std, state.key)[1])
+    return out
+
+
+POLICY_DISTANCE_K = 256  # App. B.2: K = the batch size
+
+
+def policy_distance(policy_actions: np.ndarray, buffer_actions: np.ndarray) -> float:
+    """App. B.2: D(B, phi) = 1/K sum over OldK(B) of ||pi(s_i; phi) - a_i||_2, with pi the
+    deterministic (mean) action of the current policy."""
+    return float(np.mean(np.linalg.norm(policy_actions - buffer_actions, axis=-1)))
+
+
+# --- Replay buffer: preallocated numpy arrays ------------------------------------------------------
 class Batch(NamedTuple):
     """A minibatch. One-step: rewards, terminations, episode_ends (B,), next_obs (B, obs).
     n-step (RLx2): the n consecutive transitions from each sampled one, (B, n) and (B, n, obs)."""
@@ -442,6 +813,8 @@ class ReplayBuffer:
     just before `ptr`, oldest first. A memory reset empties it; RLx2's dynamic buffer drops
     its oldest part."""
 
+    FIELDS = ("obs", "next_obs", "actions", "policy_actions", "rewards", "terminations", "episode_ends")
+
     def __init__(self, capacity: int, obs_dim: int, action_dim: int, seed: int):
         self.capacity = capacity
         self.obs = np.zeros((capacity, obs_dim), np.float32)
@@ -453,8 +826,6 @@ class ReplayBuffer:
         self.episode_ends = np.zeros(capacity, np.float32)  # terminated or truncated: n-step returns stop here
         self.rng = np.random.default_rng(seed)
         self.written, self.size = 0, 0  # transitions ever added; live ones (the newest `size`)
-
-    FIELDS = ("obs", "next_obs", "actions", "policy_actions", "rewards", "terminations", "episode_ends")
 
     def clear(self):
         """Memory reset (Section 5): the buffer is emptied; the arrays are reused."""
@@ -475,6 +846,10 @@ class ReplayBuffer:
         self.terminations[i], self.episode_ends[i], self.policy_actions[i] = terminated, episode_end, policy_action
         self.written += 1
         self.size = min(self.size + 1, self.capacity)
+
+    def live_rows(self) -> tuple:
+        """(first, last): the live transitions are the first..last-1 ever added."""
+        return self.written - self.size, self.written
 
     def rows(self, first: int, last: int) -> dict:
         """The transitions added as the first..last-1 ever, for a checkpoint: views of the arrays,
@@ -513,20 +888,8 @@ class ReplayBuffer:
         return self.obs[i], self.actions[i], self.policy_actions[i]
 
 
-POLICY_DISTANCE_K = 256  # App. B.2: K = the batch size
+# --- Baseline RLx2 (Tan et al. 2023): the delayed multi-step TD target and the dynamic buffer ------
 RLX2_DISTANCE_K = 2048  # RLx2 checks its oldest 8 batches
-
-
-def policy_distance(policy_actions: np.ndarray, buffer_actions: np.ndarray) -> float:
-    """App. B.2: D(B, phi) = 1/K sum over OldK(B) of ||pi(s_i; phi) - a_i||_2, with pi the
-    deterministic (mean) action of the current policy."""
-    return float(np.mean(np.linalg.norm(policy_actions - buffer_actions, axis=-1)))
-
-
-def rlx2_buffer_distance(policy_actions: np.ndarray, behaviour_actions: np.ndarray, action_scale: np.ndarray) -> float:
-    """RLx2's distance for its dynamic buffer: half the mean squared difference between the
-    current and the behaviour policy's mean actions, in units of the action range's half-width."""
-    return float(np.mean(np.square((policy_actions - behaviour_actions) / action_scale)) / 2)
 
 
 def nstep_horizon(episode_ends):
@@ -557,6 +920,12 @@ def soft_nstep_target(rewards, terminations, episode_ends, last_q, next_log_prob
     return returns + alive_at_last * gamma ** (last + 1) * last_q
 
 
+def rlx2_buffer_distance(policy_actions: np.ndarray, behaviour_actions: np.ndarray, action_scale: np.ndarray) -> float:
+    """RLx2's distance for its dynamic buffer: half the mean squared difference between the
+    current and the behaviour policy's mean actions, in units of the action range's half-width."""
+    return float(np.mean(np.square((policy_actions - behaviour_actions) / action_scale)) / 2)
+
+
 def adjust_dynamic_buffer(rb: ReplayBuffer, policy_mean_action, action_scale: np.ndarray, args) -> float:
     """RLx2's dynamic buffer check: if the oldest data is further than --buffer-threshold from
     the current policy (and the buffer holds more than --buffer-min-size), drop its oldest
@@ -568,320 +937,128 @@ def adjust_dynamic_buffer(rb: ReplayBuffer, policy_mean_action, action_scale: np
     return distance
 
 
-# --- PlaD, part 3: dynamic weight rescaling (DWR). Eq. 4 on the weights here (and in
-# common_prune.dwr); --dwr-form layernorm is the LayerNorm inside the networks (hidden_layer).
-# Parts 1 (memory reset) and 2 (iterative magnitude pruning) are steps of the training loop.
-def used_weights(raw: dict, net_masks: dict, heads: tuple, args: Args) -> dict:
-    """The weights a network computes with (masks, and Eq. 4's DWR with --dwr --dwr-form weights;
-    heads only masked by default; --dwr-form layernorm acts inside the network, not on the weights).
-    Every raw tree this script holds is 0 where its mask is (re-masked after every optimizer step,
-    Polyak update, prune and topology update), so the masking itself is not repeated here."""
-    rescale = args.dwr and args.dwr_form == "weights"
-    return cp.used_weights(raw, net_masks, rescale, args.dwr_eps, args.dwr_gain, () if args.dwr_heads else heads,
-                           masked=True)
+# --- The flags: method defaults and checks (nothing is written before they pass) --------------------
+def gradient_steps_in_run(args) -> int:
+    """How many gradient steps a run takes (for the methods without topology updates): one per env
+    step after --learning-starts, but none while the buffer refills after a memory reset
+    (memory_reset_due and buffer_ready, the loop's own rules)."""
+    steps = max(0, args.total_timesteps - args.learning_starts)
+    fresh = 0 if args.collection_counts_steps else args.collection_after_reset  # in the buffer at the reset's step
+    for reset in range(args.memory_reset_interval, args.total_timesteps + 1, args.memory_reset_interval):
+        if not memory_reset_due(reset, args):
+            continue
+        paused = 0  # the steps from the reset's on until the buffer is ready again, the buffer growing one a step
+        while not buffer_ready(fresh + paused, 1, args) and reset + paused <= args.total_timesteps:
+            paused += 1
+        first, last = max(reset, args.learning_starts + 1), min(reset + paused - 1, args.total_timesteps)
+        steps -= max(0, last - first + 1)
+    return steps
 
 
-class SACState(NamedTuple):
-    actor_params: dict  # raw weights: what the optimizer updates and magnitude pruning scores
-    critic_params: dict  # {"qf1": ..., "qf2": ...}
-    target_params: dict
-    actor_opt_state: optax.OptState
-    critic_opt_state: optax.OptState
-    log_alpha: jax.Array
-    alpha_opt_state: optax.OptState
-    key: jax.Array
+def resolve_args(args: Args) -> Args:
+    """Fill the method's and the reading's defaults, then refuse bad input with one line naming the flag."""
+    args = dataclasses.replace(args)  # the caller's object is left as it was
+    method, rlx2, plad = args.prune_method, args.prune_method == "rlx2", args.prune_method == "plad"
+    if method not in ("dense", *DENSE_TO_SPARSE, *SPARSE_TO_SPARSE):
+        fail(f"--prune-method must be one of dense, {', '.join(DENSE_TO_SPARSE + SPARSE_TO_SPARSE)}; got {method!r}")
+    if args.plad_reading not in (None, *PLAD_READINGS):
+        fail(f"--plad-reading must be text or reference, got {args.plad_reading!r}")
+    if args.plad_reading == "reference" and method not in DENSE_TO_SPARSE + ("dense",):
+        fail(f"--plad-reading reference sets a pruning schedule and PlaD's components, for --prune-method "
+             f"{', '.join(DENSE_TO_SPARSE)} or dense, not {method}")
+    args.plad_reading = args.plad_reading or (DEFAULT_PLAD_READING if plad else "text")
+    if args.total_timesteps > 0:  # (a bad value is refused below)
+        for name, value in plad_reading_defaults(args.plad_reading, args.total_timesteps).items():
+            if getattr(args, name) is None:
+                setattr(args, name, value)
+    method_defaults = dict(memory_reset=plad, dwr=plad, mask_update_freq=10_000 if rlx2 else 1000,
+                           mask_update_end=args.total_timesteps - args.learning_starts if rlx2 else int(0.8 * args.total_timesteps),
+                           dynamic_buffer=rlx2)
+    if not rlx2 and (args.nstep not in (None, 1) or args.nstep_delay not in (None, 0) or args.dynamic_buffer):
+        fail("--nstep, --nstep-delay and --dynamic-buffer are RLx2's; use them with --prune-method rlx2")
+    method_defaults.update(nstep=3 if rlx2 else 1, nstep_delay=300_000 if rlx2 else 0)
+    for name, value in method_defaults.items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
 
-
-class PerNetwork(NamedTuple):
-    """One tree per network, shaped like its parameters: the masks (Eq. 3), each kernel's
-    target density, or each kernel's count of kept weights."""
-    actor: dict
-    critic: dict  # one tree for {"qf1", "qf2"}; the target critics share the critics' masks
-
-
-def save_atomic(path: str, data):
-    """Write `data` (bytes, or a function that writes to a file object) to a temporary file in the
-    same folder, fsync, then rename: never a half-written file. On failure (disk full, unwritable
-    folder) the temporary file is removed and whatever `path` held before is left as it was."""
-    tmp = f"{path}.tmp"
     try:
-        with open(tmp, "wb") as f:
-            data(f) if callable(data) else f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+        spec = gym.spec(args.env_id)
+    except gym.error.Error:
+        fail(f"--env-id {args.env_id!r} is not a registered gymnasium env (e.g. HalfCheetah-v4, Hopper-v4, Walker2d-v4, Ant-v4)")
+    if "mujoco" not in str(spec.entry_point):
+        fail(f"--env-id {args.env_id!r} is not a MuJoCo env; allowed: gymnasium MuJoCo ids such as Hopper-v4, Ant-v4")
+    for name in ("total_timesteps", "buffer_size", "batch_size", "prune_freq", "memory_reset_interval", "hidden_dim",
+                 "eval_episodes", "log_freq", "progress_freq", "mask_update_freq"):
+        if getattr(args, name) <= 0:
+            fail(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
+    for name in ("learning_starts", "collection_after_reset", "eval_freq", "track_wsr_freq", "checkpoint_freq",
+                 "keep_checkpoints"):
+        if getattr(args, name) < 0:
+            fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    for name, low, high, value in (("tau", 0.0, 1.0, args.tau), ("drop-fraction", 0.0, 1.0, args.drop_fraction),
+                                   ("buffer-drop-fraction", 0.0, 1.0, args.buffer_drop_fraction)):
+        if not (low < value < high or (name == "tau" and value == 1.0)):
+            fail(f"--{name} must be in ({low:g}, {high:g}{']' if name == 'tau' else ')'}, got {value}")
+    if not 0.0 <= args.gamma <= 1.0:
+        fail(f"--gamma must be in [0, 1], got {args.gamma}")
+    try:
+        args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
+            method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end)
+    except ValueError as e:
+        fail(str(e))
+    if method in DROP_AND_GROW and not 0 < args.mask_update_end <= args.total_timesteps:
+        fail(f"--mask-update-end must be in (0, --total-timesteps={args.total_timesteps}], got {args.mask_update_end}")
+    if args.nstep < 1 or args.nstep_delay < 0:
+        fail(f"--nstep must be >= 1 and --nstep-delay >= 0, got {args.nstep} and {args.nstep_delay}")
+    if args.buffer_adjust_interval <= 0 or args.buffer_min_size <= 0:
+        fail("--buffer-adjust-interval and --buffer-min-size must be positive integers")
+    if args.memory_reset and args.memory_reset_interval <= args.collection_after_reset:
+        if args.collection_counts_steps:
+            fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
+                 f"({args.collection_after_reset})")
+        print(f"warning: --collection-after-reset ({args.collection_after_reset}) is not below --memory-reset-interval "
+              f"({args.memory_reset_interval}): every reset refills more transitions than the run takes between resets "
+              f"(the reference reading's interval is 20% of --total-timesteps; give a smaller --collection-after-reset "
+              f"or a longer run)")
+    if not (np.isfinite(args.target_entropy_scale) and args.target_entropy_scale >= 0.0):
+        fail(f"--target-entropy-scale must be a finite number >= 0, got {args.target_entropy_scale}")
+    if args.dwr_heads and args.dwr_form != "weights":
+        fail("--dwr-heads rescales output kernels, which only --dwr-form weights does; drop it with --dwr-form layernorm")
+    if args.schedule_clock == "grad" and method not in DENSE_TO_SPARSE + ("dense",):
+        fail(f"--schedule-clock grad applies to the pruning schedule of {', '.join(DENSE_TO_SPARSE)}, "
+             f"not to --prune-method {method}")
+    if args.schedule_clock == "grad" and method in DENSE_TO_SPARSE:
+        most = gradient_steps_in_run(args)
+        reached = cp.polynomial_sparsity(min(most, args.prune_end), args.target_sparsity, args.prune_start, args.prune_end)
+        if reached < args.target_sparsity - 5e-4:  # (the reference reading at 1M: 0.9 to four decimals, no warning)
+            paused = most < args.total_timesteps - args.learning_starts
+            print(f"warning: --schedule-clock grad: {most} gradient steps happen"
+                  f"{' (updates pause after each memory reset while the buffer refills)' if paused else ''}, before "
+                  f"--prune-end ({args.prune_end}); the schedule reaches sparsity {reached:.4f} of the target "
+                  f"{args.target_sparsity}")
+    if args.batch_size > args.buffer_size:
+        fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
+    positive = {"policy-lr": args.policy_lr, "q-lr": args.q_lr, "dwr-eps": args.dwr_eps, "alpha": args.alpha}
+    periodic = {"eval-freq": args.eval_freq, "checkpoint-freq": args.checkpoint_freq, "track-wsr-freq": args.track_wsr_freq}
+    try:
+        for warning in cp.check_run_flags(args.total_timesteps, args.learning_starts, args.buffer_size, args.memory_reset,
+                                          args.collection_after_reset, positive, periodic):
+            print(warning)
+    except ValueError as e:
+        fail(str(e))
+    return args
 
 
-def ring_pieces(first: int, last: int, capacity: int) -> list:
-    """[first, last) split where it wraps around a ring of `capacity` slots: each piece is one
-    contiguous slice of the arrays (written without a copy)."""
-    pieces = []
-    while first < last:
-        end = min(last, (first // capacity + 1) * capacity)
-        pieces.append((first, end))
-        first = end
-    return pieces
-
-
-class SAC(NamedTuple):
-    """The initial state and masks, and the jitted functions of one configured SAC agent."""
-    state: SACState
-    masks: PerNetwork
-    target_density: PerNetwork  # each network's per-kernel density at the target sparsity
-    act: callable
-    act_deterministic: callable
-    update: callable
-    prune: callable
-    topology_update: callable
-    used_weights_of: callable
-    diagnostics: callable
-    target_entropy: float  # of the autotuned temperature
-
-
-def make_sac(args: Args, obs_dim: int, action_dim: int, action_scale: np.ndarray, action_bias: np.ndarray) -> SAC:
-    """Networks, optimizers, masks and the jitted SAC functions for `args` (resolved)."""
-    sparse = args.prune_method != "dense"
-    action_scale, action_bias = jnp.asarray(action_scale, jnp.float32), jnp.asarray(action_bias, jnp.float32)
-
-    # Networks and optimizers
-    key = jax.random.PRNGKey(args.seed)
-    key, actor_key, qf1_key, qf2_key = jax.random.split(key, 4)
-    layer_norm = args.dwr and args.dwr_form == "layernorm"  # DWR as the reference code implements it
-    actor = Actor(action_dim, args.hidden_dim, args.activation, layer_norm, args.dwr_eps)
-    qf = QNetwork(args.hidden_dim, args.activation, layer_norm, args.dwr_eps)
-    dummy_obs, dummy_act = jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))
-    actor_params = actor.init(actor_key, dummy_obs)
-    critic_params = {"qf1": qf.init(qf1_key, dummy_obs, dummy_act), "qf2": qf.init(qf2_key, dummy_obs, dummy_act)}
-    actor_tx, critic_tx = optax.adam(args.policy_lr), optax.adam(args.q_lr)
-    alpha_tx = optax.adam(args.q_lr)
-    # autotuned temperature starts at 1.0 (log alpha = 0), as in CleanRL, SB3 and jaxrl
-    log_alpha = jnp.array(0.0 if args.autotune else np.log(args.alpha), jnp.float32)
-    target_entropy = -args.target_entropy_scale * action_dim
-    # Masks (Eq. 3). Each network's ERK is solved on its own tree; on the twin-critic tree it
-    # equals the per-critic solve (duplicating every layer leaves the ERK epsilon unchanged).
-    distribution = cp.SPARSITY_DISTRIBUTIONS[args.sparsity_distribution]
-    target_density = PerNetwork(distribution(actor_params, args.target_sparsity), distribution(critic_params, args.target_sparsity))
-    if args.prune_method in SPARSE_TO_SPARSE:  # sparse at the target from the start
-        counts = [cp.target_counts(d, cp.init_masks(p), 1, 0, 1) for d, p in zip(target_density, (actor_params, critic_params))]
-        if args.prune_method == "rlx2":  # RLx2 keeps the largest initial weights
-            masks = PerNetwork(*(cp.magnitude_prune(p, cp.init_masks(p), c) for p, c in zip((actor_params, critic_params), counts)))
-        else:  # static sparse (Lee et al. 2019, as the paper uses it), SET, RigL: a random mask
-            mask_key_a, mask_key_c = jax.random.split(jax.random.fold_in(key, 3))
-            masks = PerNetwork(cp.random_masks(mask_key_a, actor_params, counts[0]), cp.random_masks(mask_key_c, critic_params, counts[1]))
-        actor_params, critic_params = cp.apply_masks(actor_params, masks.actor), cp.apply_masks(critic_params, masks.critic)
-    elif sparse or (args.dwr and args.dwr_form == "weights"):  # dense-to-sparse: all ones at the start
-        masks = PerNetwork(cp.init_masks(actor_params), cp.init_masks(critic_params))
-    else:  # plain dense SAC: no masks at all
-        masks = PerNetwork(*(jax.tree_util.tree_map(lambda _: None, p) for p in (actor_params, critic_params)))
-
-    state = SACState(actor_params, critic_params, critic_params, actor_tx.init(actor_params),
-                     critic_tx.init(critic_params), log_alpha, alpha_tx.init(log_alpha), key)
-
-    used = functools.partial(used_weights, args=args)
-
-    def sample_action(mean, log_std, key):
-        """Tanh-squashed Gaussian action and its log-probability."""
-        std = jnp.exp(log_std)
-        x = mean + std * jax.random.normal(key, mean.shape)
-        y = jnp.tanh(x)
-        log_prob = -0.5 * jnp.square((x - mean) / std) - log_std - 0.5 * jnp.log(2 * jnp.pi)
-        log_prob = log_prob - jnp.log(action_scale * (1 - jnp.square(y)) + 1e-6)
-        return y * action_scale + action_bias, log_prob.sum(-1)
-
-    @jax.jit
-    def act(acting_weights, obs, key, step):
-        """A sampled action, and the policy's mean action (stored for RLx2's buffer distance)."""
-        mean, log_std = actor.apply(acting_weights, obs)
-        action = sample_action(mean, log_std, jax.random.fold_in(key, step))[0]
-        return action, jnp.tanh(mean) * action_scale + action_bias
-
-    @jax.jit
-    def act_deterministic(acting_weights, obs):
-        mean, _ = actor.apply(acting_weights, obs)
-        return jnp.tanh(mean) * action_scale + action_bias
-
-    def soft_td_target(state: SACState, masks: PerNetwork, batch: Batch, key: jax.Array):
-        """Eq. 1 with SAC's entropy term, from the target critics. For an n-step batch (RLx2):
-        the soft n-step return, i.e. the next n rewards and entropy bonuses, cut at a termination
-        or an episode's end, then the bootstrap from the last state reached."""
-        alpha = jnp.exp(state.log_alpha)
-        next_mean, next_log_std = actor.apply(used(state.actor_params, masks.actor, ACTOR_HEADS), batch.next_obs)
-        next_actions, next_log_prob = sample_action(next_mean, next_log_std, key)
-        target_p = used(state.target_params, masks.critic, CRITIC_HEADS)
-        min_q = lambda o, a: jnp.minimum(qf.apply(target_p["qf1"], o, a), qf.apply(target_p["qf2"], o, a))  # noqa: E731
-        if batch.rewards.ndim == 1:
-            next_q = min_q(batch.next_obs, next_actions)
-            return batch.rewards + (1.0 - batch.terminations) * args.gamma * (next_q - alpha * next_log_prob)
-        # n-step: the entropy bonus needs log pi at every state reached, Q' only at the last one
-        last = nstep_last(batch.episode_ends)[:, None, None]
-        at_last = lambda x: jnp.take_along_axis(x, last, axis=1)[:, 0]  # noqa: E731
-        last_q = min_q(at_last(batch.next_obs), at_last(next_actions))
-        return soft_nstep_target(batch.rewards, batch.terminations, batch.episode_ends, last_q, next_log_prob,
-                                 alpha, args.gamma)
-
-    def critic_loss(critic_used: dict, batch: Batch, td_target: jax.Array):
-        q1 = qf.apply(critic_used["qf1"], batch.obs, batch.actions)
-        q2 = qf.apply(critic_used["qf2"], batch.obs, batch.actions)
-        l1, l2 = jnp.mean(jnp.square(q1 - td_target)), jnp.mean(jnp.square(q2 - td_target))
-        return l1 + l2, (l1, l2, q1.mean(), q2.mean())
-
-    def actor_loss(actor_used: dict, critic_used: dict, batch: Batch, alpha: jax.Array, key: jax.Array):
-        """Maximize min Q - alpha * log pi."""
-        mean, log_std = actor.apply(actor_used, batch.obs)
-        actions, log_prob = sample_action(mean, log_std, key)
-        q = jnp.minimum(qf.apply(critic_used["qf1"], batch.obs, actions), qf.apply(critic_used["qf2"], batch.obs, actions))
-        return jnp.mean(alpha * log_prob - q), log_prob
-
-    @jax.jit
-    def update(state: SACState, masks: PerNetwork, batch: Batch):
-        """One SAC gradient step: both critics, actor, temperature, Polyak target, masking."""
-        key, next_key, pi_key = jax.random.split(state.key, 3)
-        alpha = jnp.exp(state.log_alpha)
-
-        # Critics: regress both on the soft Bellman target
-        td_target = soft_td_target(state, masks, batch, next_key)
-        (_, (qf1_loss, qf2_loss, q1_mean, q2_mean)), grads = jax.value_and_grad(
-            lambda raw: critic_loss(used(raw, masks.critic, CRITIC_HEADS), batch, td_target), has_aux=True
-        )(state.critic_params)
-        updates, critic_opt_state = critic_tx.update(grads, state.critic_opt_state)
-        # Pruned weights stay exactly 0 after every optimizer step (Adam moments may not be 0)
-        critic_params = cp.apply_masks(optax.apply_updates(state.critic_params, updates), masks.critic)
-
-        # Actor, under the updated critics
-        critic_used = used(critic_params, masks.critic, CRITIC_HEADS)
-        (actor_loss_value, log_prob), grads = jax.value_and_grad(
-            lambda raw: actor_loss(used(raw, masks.actor, ACTOR_HEADS), critic_used, batch, alpha, pi_key),
-            has_aux=True,
-        )(state.actor_params)
-        updates, actor_opt_state = actor_tx.update(grads, state.actor_opt_state)
-        actor_params = cp.apply_masks(optax.apply_updates(state.actor_params, updates), masks.actor)
-
-        # Temperature: keep the policy's entropy near the target, -scale * dim(A)
-        log_alpha, alpha_opt_state, alpha_loss = state.log_alpha, state.alpha_opt_state, jnp.zeros(())
-        if args.autotune:
-            entropy_gap = jax.lax.stop_gradient(log_prob + target_entropy)
-            alpha_loss, grad = jax.value_and_grad(lambda la: -jnp.mean(la * entropy_gap))(state.log_alpha)
-            updates, alpha_opt_state = alpha_tx.update(grad, state.alpha_opt_state)
-            log_alpha = optax.apply_updates(state.log_alpha, updates)
-
-        # Polyak target update every step; the target critics share the critics' masks
-        target_params = cp.apply_masks(optax.incremental_update(critic_params, state.target_params, args.tau), masks.critic)
-
-        new_state = SACState(actor_params, critic_params, target_params, actor_opt_state, critic_opt_state,
-                             log_alpha, alpha_opt_state, key)
-        info = {"losses/qf1_loss": qf1_loss, "losses/qf2_loss": qf2_loss, "losses/qf1_values": q1_mean,
-                "losses/qf2_values": q2_mean, "losses/actor_loss": actor_loss_value, "losses/alpha": jnp.exp(log_alpha),
-                "losses/alpha_loss": alpha_loss}
-        # Acting uses these, computed once per update (masking in the batch-1 forward is slow)
-        return new_state, used(actor_params, masks.actor, ACTOR_HEADS), info
-
-    @jax.jit
-    def topology_update(state: SACState, masks: PerNetwork, batch: Batch, drop_fraction: jax.Array, key: jax.Array):
-        """Baselines SET / RigL / RLx2 (RLx2 grows as RigL): drop and grow in every kernel; replaces
-        the gradient step of its env step.
-        Grown weights start at 0 with zeroed Adam moments, in the target critics too."""
-        if args.prune_method == "set":
-            ka, kc = jax.random.split(key)
-            (actor_masks, actor_grown), (critic_masks, critic_grown) = (
-                cp.set_update(ka, state.actor_params, masks.actor, drop_fraction),
-                cp.set_update(kc, state.critic_params, masks.critic, drop_fraction))
-        else:  # rigl: the gradient of this batch's losses w.r.t. the dense weights as the networks use them
-            key, next_key, pi_key = jax.random.split(key, 3)
-            actor_used = used(state.actor_params, masks.actor, ACTOR_HEADS)
-            critic_used = used(state.critic_params, masks.critic, CRITIC_HEADS)
-            td_target = soft_td_target(state, masks, batch, next_key)
-            critic_grads = jax.grad(lambda p: critic_loss(p, batch, td_target)[0])(critic_used)
-            actor_grads = jax.grad(lambda p: actor_loss(p, critic_used, batch, jnp.exp(state.log_alpha), pi_key)[0])(actor_used)
-            (actor_masks, actor_grown), (critic_masks, critic_grown) = (
-                cp.rigl_update(state.actor_params, masks.actor, actor_grads, drop_fraction),
-                cp.rigl_update(state.critic_params, masks.critic, critic_grads, drop_fraction))
-        actor_keep = cp.restart_multipliers(state.actor_params, actor_masks, actor_grown)
-        critic_keep = cp.restart_multipliers(state.critic_params, critic_masks, critic_grown)
-        mul = lambda tree, keep: jax.tree_util.tree_map(jnp.multiply, tree, keep)  # noqa: E731
-        state = state._replace(
-            actor_params=mul(state.actor_params, actor_keep), critic_params=mul(state.critic_params, critic_keep),
-            target_params=mul(state.target_params, critic_keep),
-            actor_opt_state=cp.restart_moments(actor_tx, state.actor_opt_state, actor_keep),
-            critic_opt_state=cp.restart_moments(critic_tx, state.critic_opt_state, critic_keep))
-        new_masks = PerNetwork(actor_masks, critic_masks)
-        return state, new_masks, used(state.actor_params, new_masks.actor, ACTOR_HEADS)
-
-    @jax.jit
-    def prune(state: SACState, masks: PerNetwork, counts: PerNetwork, key: jax.Array):
-        """One mask update of the schedule; the pruned weights (also of the target) are zeroed."""
-        if args.prune_method == "random":
-            ka, kc = jax.random.split(key)
-            new_masks = PerNetwork(cp.random_prune(ka, masks.actor, counts.actor), cp.random_prune(kc, masks.critic, counts.critic))
-        else:  # plad, magnitude: score the raw weights' magnitudes
-            new_masks = PerNetwork(cp.magnitude_prune(state.actor_params, masks.actor, counts.actor),
-                              cp.magnitude_prune(state.critic_params, masks.critic, counts.critic))
-        state = state._replace(actor_params=cp.apply_masks(state.actor_params, new_masks.actor),
-                               critic_params=cp.apply_masks(state.critic_params, new_masks.critic),
-                               target_params=cp.apply_masks(state.target_params, new_masks.critic))
-        return state, new_masks
-
-    @jax.jit
-    def used_weights_of(state: SACState, masks: PerNetwork):
-        return (used(state.actor_params, masks.actor, ACTOR_HEADS),
-                used(state.critic_params, masks.critic, CRITIC_HEADS))
-
-    def preactivations(module, params, *inputs) -> dict:
-        """Each hidden layer's input to its activation (after the LayerNorm, if any), by layer."""
-        _, inter = module.apply(params, *inputs, capture_intermediates=True, mutable=["intermediates"])
-        inter = inter["intermediates"]
-        return {f"fc{i}": inter[f"ln{i}" if layer_norm else f"fc{i}"]["__call__"][0] for i in (1, 2)}
-
-    @jax.jit
-    def diagnostics(state: SACState, masks: PerNetwork, batch: Batch) -> dict:
-        """What the networks compute on a batch (logged every --log-freq steps): each hidden layer's
-        pre-activation RMS and its fraction of dead units (ReLU: no positive pre-activation on the
-        whole batch), and the policy's entropy estimate -mean log pi."""
-        actor_used, critic_used = used_weights_of(state, masks)
-        out = {}
-        nets = {"actor": preactivations(actor, actor_used, batch.obs),
-                "critic": preactivations(qf, critic_used["qf1"], batch.obs, batch.actions)}  # qf1 stands for both
-        for net, layers in nets.items():
-            for name, z in layers.items():
-                out[f"diagnostics/preact_rms/{net}/{name}"] = jnp.sqrt(jnp.mean(jnp.square(z)))
-                out[f"diagnostics/dead_units/{net}/{name}"] = jnp.mean(jnp.all(z <= 0, axis=0))
-        mean, log_std = actor.apply(actor_used, batch.obs)
-        out["diagnostics/entropy"] = -jnp.mean(sample_action(mean, log_std, state.key)[1])
-        return out
-
-    return SAC(state, masks, target_density, act, act_deterministic, update, prune, topology_update, used_weights_of,
-               diagnostics, target_entropy)
-
-
-
-# --- Checkpoints and exact resume ------------------------------------------------------
-# A checkpoint is runs/{run}/checkpoints/step_{N:08d}.msgpack (everything but the buffer) plus
-# the buffer's rows added since the previous checkpoint, checkpoints/buffer/rows_{first}_{last}.npz,
-# written first: a checkpoint's cost grows with the steps since the last one, not with the
-# buffer. A checkpoint is complete when its msgpack reads and every row file it lists exists.
+# --- What a SAC checkpoint holds besides the plumbing's (the buffer's rows) --------------------------
+ALGORITHM, CHECKPOINT_FORMAT, ROWS_DIR = "sac", 3, "buffer"  # 3: one loop state (2: counters and loop apart)
 RESUMABLE_FLAGS = ("total_timesteps", "eval_freq", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
                    "keep_checkpoints", "save_model", "runs_dir", "run_name", "resume")  # the rest must match
+OLD_CHECKPOINT_DEFAULTS = {"plad_reading": "text"}  # checkpoints from before a flag: the value they ran with
 
 
-def rows_range(name: str) -> tuple:
-    """(first, last) of a buffer file rows_{first}_{last}.npz: the transitions first..last-1 ever added."""
-    first, last = name[len("rows_"):-len(".npz")].split("_")
-    return int(first), int(last)
-
-
-def saved_rows_end(files: list) -> int:
-    return max((rows_range(f)[1] for f in files), default=0)
-
-
-def rng_state(generator: np.random.Generator) -> str:
-    return json.dumps(generator.bit_generator.state)
-
-
-def set_rng_state(generator: np.random.Generator, state: str):
-    generator.bit_generator.state = json.loads(state)
+def run_label(args: Args) -> str:
+    """The method part of the default run name: dense, or the method and its target sparsity."""
+    return args.prune_method if args.prune_method == "dense" else f"{args.prune_method}{args.target_sparsity:g}"
 
 
 def find_wrapper(env: gym.Env, kind: type):
@@ -918,73 +1095,206 @@ def restore_mujoco_env_state(env: gym.Env, saved: dict):
     stats.episode_returns, stats.episode_lengths = np.float64(saved["episode_return"]), int(saved["episode_length"])
 
 
+def checkpoint_payload(args, loop, state, masks, acting_weights, wsr_reference, obs, info, rb, diagnostics_rng, env,
+                       eval_envs) -> dict:
+    to_dict = serialization.to_state_dict
+    return {
+        "format_version": CHECKPOINT_FORMAT, "algorithm": ALGORITHM, "step": loop.global_step,
+        "args": json.dumps(asdict(args)), "state": to_dict(state._asdict()), "masks": to_dict(masks._asdict()),
+        "acting_weights": to_dict(acting_weights),
+        "wsr_reference": None if wsr_reference is None else to_dict(wsr_reference),
+        "loop": vars(loop), "obs": obs,
+        "pending_info": None if info is None else {k: np.asarray(v) for k, v in jax.device_get(info).items()},
+        "numpy_rng": rng_state(rb.rng), "diagnostics_rng": rng_state(diagnostics_rng), "env": mujoco_env_state(env),
+        "eval_envs": [rng_state(e.unwrapped.np_random) for e in eval_envs.envs],
+        "buffer": {"written": rb.written, "size": rb.size},
+    }
+
+
+def restore_checkpoint(ckpt, agent, acting_weights, wsr_reference, loop, rb, diagnostics_rng, env, eval_envs, run):
+    """Everything as it was after the checkpoint's step: (state, masks, acting weights, WSR reference,
+    observation, pending losses); the loop state, buffer, RNGs and envs in place."""
+    state = SACState(**serialization.from_state_dict(agent.state._asdict(), ckpt["state"]))
+    masks = PerNetwork(**serialization.from_state_dict(agent.masks._asdict(), ckpt["masks"]))
+    acting_weights = serialization.from_state_dict(acting_weights, ckpt["acting_weights"])
+    if wsr_reference is not None and ckpt["wsr_reference"] is not None:
+        wsr_reference = serialization.from_state_dict(wsr_reference, ckpt["wsr_reference"])
+    vars(loop).update(ckpt["loop"])
+    info = None if ckpt["pending_info"] is None else {k: jnp.asarray(v) for k, v in ckpt["pending_info"].items()}
+    set_rng_state(rb.rng, ckpt["numpy_rng"])
+    set_rng_state(diagnostics_rng, ckpt["diagnostics_rng"])
+    restore_mujoco_env_state(env, ckpt["env"])
+    for e, saved in zip(eval_envs.envs, ckpt["eval_envs"]):
+        set_rng_state(e.unwrapped.np_random, saved)
+    run.restore_buffer(rb)
+    rb.written, rb.size = int(ckpt["buffer"]["written"]), int(ckpt["buffer"]["size"])
+    print(f"resumed from {ckpt['path']} at step {loop.global_step} (of {run.args.total_timesteps})", flush=True)
+    return state, masks, acting_weights, wsr_reference, np.asarray(ckpt["obs"]), info
+
+
+# ======================================================================================
+# RUN PLUMBING: the run folder, TensorBoard events, checkpoints, resume and stop signals.
+# TRY NOT TO MODIFY. The same text in plad_sac_jax.py and plad_dqn_jax.py (tests/test_plumbing.py
+# compares the two). Each script defines ALGORITHM, CHECKPOINT_FORMAT, ROWS_DIR, RESUMABLE_FLAGS,
+# Args, resolve_args(args) and run_label(args), and a buffer with `capacity`, `live_rows()`,
+# `rows(first, last)` and `write_rows(rows)`.
+# ======================================================================================
+EXIT_STOPPED = 75  # stopped by a signal after writing a checkpoint: resume it (EX_TEMPFAIL)
+EXIT_NONFINITE = 3  # a loss or a parameter became NaN or infinite: the last good checkpoint is kept
+
+
+def fail(msg: str):
+    """A user's mistake or a damaged file: one line, exit status 1."""
+    raise SystemExit(f"error: {msg}")
+
+
+class SummaryWriter:
+    """TensorBoard's own event writer (no torch, no tensorflow), with torch's SummaryWriter's names."""
+
+    def __init__(self, log_dir: str):
+        self._writer = EventFileWriter(log_dir)
+
+    def add_scalar(self, tag: str, value: float, step: int):
+        summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag=tag, simple_value=float(value))])
+        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=int(step), summary=summary))
+
+    def add_text(self, tag: str, text: str, step: int = 0):
+        value = summary_pb2.Summary.Value(
+            tag=tag, metadata=text_metadata.create_summary_metadata(display_name=None, description=None),
+            tensor=tensor_util.make_tensor_proto(np.array(text, dtype=object)))
+        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=step, summary=summary_pb2.Summary(value=[value])))
+
+    def purge_from(self, step: int):
+        """A resumed run: TensorBoard drops the events of earlier sessions at `step` and after
+        (a SessionLog START event, the mechanism of torch's SummaryWriter(purge_step=...))."""
+        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=int(step),
+                                               session_log=event_pb2.SessionLog(status=event_pb2.SessionLog.START)))
+
+    def flush(self):
+        self._writer.flush()
+
+    def close(self):
+        self._writer.close()
+
+
+def format_duration(seconds: float) -> str:
+    """'1h02m03s' (or '2m03s') for the progress line."""
+    m, s = divmod(int(seconds), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
+
+
+def save_atomic(path: str, data):
+    """Write `data` (bytes, or a function that writes to a file object) to a temporary file in the
+    same folder, fsync, then rename: never a half-written file. On failure (disk full, unwritable
+    folder) the temporary file is removed and whatever `path` held before is left as it was."""
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, "wb") as f:
+            data(f) if callable(data) else f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def rng_state(generator: np.random.Generator) -> str:
+    return json.dumps(generator.bit_generator.state)
+
+
+def set_rng_state(generator: np.random.Generator, state: str):
+    generator.bit_generator.state = json.loads(state)
+
+
+# A checkpoint is checkpoints/step_{N:08d}.msgpack (everything but the buffer) plus the buffer's
+# rows added since the previous checkpoint, checkpoints/{ROWS_DIR}/rows_{first}_{last}.npz,
+# written first: a checkpoint's cost grows with the steps since the last one, not with the buffer.
+# A checkpoint is complete when its msgpack reads and every row file it lists exists.
+def ring_pieces(first: int, last: int, capacity: int) -> list:
+    """[first, last) split where it wraps around a ring of `capacity` slots: each piece is one
+    contiguous slice of the arrays (written without a copy)."""
+    pieces = []
+    while first < last:
+        end = min(last, (first // capacity + 1) * capacity)
+        pieces.append((first, end))
+        first = end
+    return pieces
+
+
+def rows_range(name: str) -> tuple:
+    """(first, last) of a buffer file rows_{first}_{last}.npz: the rows first..last-1 ever added."""
+    first, last = name[len("rows_"):-len(".npz")].split("_")
+    return int(first), int(last)
+
+
+class DamagedCheckpoint(ValueError):
+    """A checkpoint that cannot be used as it is on disk (truncated, corrupt, a buffer file missing):
+    resuming a run folder falls back to the next older one."""
+
+
 def load_checkpoint_file(path: str) -> dict:
-    """A checkpoint's dict; ValueError (one line) if it cannot be read, is of another format, or
-    misses a buffer file it lists."""
+    """A checkpoint's dict. DamagedCheckpoint if it cannot be read or misses a buffer file it lists;
+    one line (SystemExit) if it is another script's or another format's."""
     try:
         with open(path, "rb") as f:
             ckpt = serialization.msgpack_restore(f.read())
+        ckpt.get("format_version")
     except Exception as e:  # noqa: BLE001 - a truncated or corrupt file: the same one-line answer
-        raise ValueError(f"checkpoint {path} cannot be read ({type(e).__name__}: truncated or corrupt)")
-    if ckpt.get("algorithm") != "sac" or ckpt.get("format_version") != CHECKPOINT_FORMAT:
-        raise ValueError(f"checkpoint {path} is format {ckpt.get('format_version')!r} of {ckpt.get('algorithm')!r}; "
-                         f"--resume reads format {CHECKPOINT_FORMAT} of 'sac'")
-    missing = [f for f in ckpt["buffer"]["files"] if not os.path.exists(os.path.join(os.path.dirname(path), "buffer", f))]
+        raise DamagedCheckpoint(f"checkpoint {path} cannot be read ({type(e).__name__}: truncated or corrupt)")
+    if ckpt.get("algorithm") != ALGORITHM or ckpt.get("format_version") != CHECKPOINT_FORMAT:
+        fail(f"--resume: checkpoint {path} is format {ckpt.get('format_version')!r} of {ckpt.get('algorithm')!r}; "
+             f"this script resumes format {CHECKPOINT_FORMAT} of {ALGORITHM!r}")
+    rows_dir = os.path.join(os.path.dirname(path), ROWS_DIR)
+    missing = [f for f in ckpt["buffer"]["files"] if not os.path.exists(os.path.join(rows_dir, f))]
     if missing:
-        raise ValueError(f"checkpoint {path} misses its buffer file(s) {', '.join(missing)}")
+        raise DamagedCheckpoint(f"checkpoint {path} misses its {ROWS_DIR} file(s) {', '.join(missing)}")
     return ckpt
 
 
 def newest_complete_checkpoint(resume: str):
     """(path, checkpoint) of --resume: that file, or the newest complete checkpoint of a run
-    folder (an incomplete newer one is skipped with a warning). SystemExit if there is none."""
+    folder (a damaged newer one is skipped with a warning). One line if there is none."""
     if os.path.isfile(resume):
         try:
             return resume, load_checkpoint_file(resume)
-        except ValueError as e:
-            raise SystemExit(f"error: --resume: {e}")
-    ckpt_dir = os.path.join(resume, "checkpoints")
-    paths = sorted(glob.glob(os.path.join(ckpt_dir, "step_*.msgpack")), reverse=True)
-    for path in paths:
+        except DamagedCheckpoint as e:
+            fail(f"--resume: {e}")
+    for path in sorted(glob.glob(os.path.join(resume, "checkpoints", "step_*.msgpack")), reverse=True):
         try:
             return path, load_checkpoint_file(path)
-        except ValueError as e:
-            if "format" in str(e) and "cannot be read" not in str(e):
-                raise SystemExit(f"error: --resume: {e}")
+        except DamagedCheckpoint as e:
             print(f"warning: skipping {e}; trying the previous checkpoint", flush=True)
-    raise SystemExit(f"error: --resume {resume!r}: no complete checkpoint (a run folder with checkpoints/step_*.msgpack "
-                     "written with --checkpoint-freq, or one checkpoint file)")
+    fail(f"--resume {resume!r}: no complete checkpoint (a run folder with checkpoints/step_*.msgpack "
+         "written with --checkpoint-freq, or one checkpoint file)")
 
 
 def resume_args(given: Args, stored: dict) -> Args:
     """The run's own arguments from its checkpoint; of the flags given now, only those in
     RESUMABLE_FLAGS may differ (a flag left at its default takes the checkpoint's value)."""
     defaults = asdict(Args())
-    known = {f.name for f in dataclasses.fields(Args)}
-    unknown = set(stored) - known
+    unknown = set(stored) - set(defaults)
     if unknown:
-        raise SystemExit(f"error: --resume: the checkpoint was written by a version with other flags ({', '.join(sorted(unknown))})")
-    merged = {"plad_reading": "text", **stored}  # (older checkpoints: their unset flags had the text's values)
+        fail(f"--resume: the checkpoint was written by a version with other flags ({', '.join(sorted(unknown))})")
+    merged = {**OLD_CHECKPOINT_DEFAULTS, **stored}
     for name, value in asdict(given).items():
         if value == defaults[name] or value == stored.get(name, defaults[name]):
             continue
         if name not in RESUMABLE_FLAGS:
-            raise SystemExit(f"error: --resume: --{name.replace('_', '-')} {value} differs from the run's "
-                             f"{stored.get(name)!r}; only --total-timesteps and logging/output flags may change")
+            fail(f"--resume: --{name.replace('_', '-')} {value} differs from the run's {stored.get(name)!r}; "
+                 "only --total-timesteps and logging/output flags may change")
         merged[name] = value
     merged["resume"] = given.resume
     return Args(**merged)
 
 
-def default_run_name(args: Args) -> str:
-    """{env}__{exp}__{method}{sparsity}__{seed}__{unix time}: says which method a folder holds."""
-    method = args.prune_method if args.prune_method == "dense" else f"{args.prune_method}{args.target_sparsity:g}"
-    return f"{args.env_id}__{args.exp_name}__{method}__{args.seed}__{int(time.time())}"
-
-
 def make_run_dir(args: Args) -> str:
-    """Create the run's folder: --run-name exactly (refused if it exists), or the default name,
-    with -2, -3, ... appended while that exists (mkdir is atomic, so parallel launches never clash)."""
+    """Create the run's folder: --run-name exactly (refused if it exists), or
+    {env}__{exp}__{run_label}__{seed}__{unix time}, with -2, -3, ... appended while that exists
+    (mkdir is atomic, so parallel launches never clash)."""
+    base = os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}__{run_label(args)}__{args.seed}__{int(time.time())}")
     try:
         os.makedirs(args.runs_dir, exist_ok=True)
         if args.run_name:
@@ -992,9 +1302,8 @@ def make_run_dir(args: Args) -> str:
             try:
                 os.mkdir(run_dir)
             except FileExistsError:
-                raise SystemExit(f"error: --run-name {args.run_name!r}: {run_dir} exists; continue it with --resume {run_dir}")
+                fail(f"--run-name {args.run_name!r}: {run_dir} exists; continue it with --resume {run_dir}")
             return run_dir
-        base = os.path.join(args.runs_dir, default_run_name(args))
         for i in range(1, 10_000):
             run_dir = base if i == 1 else f"{base}-{i}"
             try:
@@ -1003,8 +1312,8 @@ def make_run_dir(args: Args) -> str:
             except FileExistsError:
                 continue
     except OSError as e:
-        raise SystemExit(f"error: --runs-dir {args.runs_dir!r} is not a writable folder ({e.strerror})")
-    raise SystemExit(f"error: --runs-dir {args.runs_dir!r}: no free run folder name for {base}")
+        fail(f"--runs-dir {args.runs_dir!r} is not a writable folder ({e.strerror})")
+    fail(f"--runs-dir {args.runs_dir!r}: no free run folder name for {base}")
 
 
 class StopRequest:
@@ -1028,307 +1337,106 @@ class StopRequest:
             signal.signal(sig, handler)
 
 
-EXIT_STOPPED = 75  # stopped by a signal after writing a checkpoint: resume it (EX_TEMPFAIL)
-EXIT_NONFINITE = 3  # a loss or a parameter became NaN or infinite: the last good checkpoint is kept
+def start_run(args: Args):
+    """(args, checkpoint or None): --resume's checkpoint and the run's own arguments, resolved and
+    checked. Nothing is written."""
+    resumed = None
+    if args.resume:
+        path, resumed = newest_complete_checkpoint(args.resume)
+        args = resume_args(args, json.loads(resumed["args"]))
+        resumed["path"] = path
+    return resolve_args(args), resumed
+
+
+class Run:
+    """One run's folder: runs/{run_name} with args.json, the TensorBoard events, checkpoints/ and,
+    at the end, done.json. Made (or, resuming, reopened) only after every check has passed."""
+
+    def __init__(self, args: Args, resumed: Optional[dict]):
+        self.args = args
+        if resumed is None:
+            self.dir = make_run_dir(args)
+        else:
+            self.dir = os.path.dirname(os.path.dirname(os.path.abspath(resumed["path"])))
+        self.ckpt_dir = os.path.join(self.dir, "checkpoints")
+        self.writer = SummaryWriter(self.dir)
+        if resumed is None:
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
+                f"|{k}|{v}|" for k, v in vars(args).items()))
+        else:  # TensorBoard drops every event of an earlier session from this step on (torch's purge_step)
+            self.writer.purge_from(int(resumed["step"]) + 1)
+        save_atomic(os.path.join(self.dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
+        # buffer files of the newest and of the previous checkpoint (a row file is deleted when neither lists it)
+        self.saved_rows = [] if resumed is None else list(resumed["buffer"]["files"])
+        self.previous_rows = list(self.saved_rows)
+
+    def checkpoint(self, step: int, payload: dict, buffer, finite: tuple):
+        """Write checkpoint step_{N}: the buffer rows added since the last one, then `payload` with
+        the list of row files (atomically, last). One line and a non-zero exit if a tree in `finite`
+        holds a NaN or inf, or if the disk refuses (the previous checkpoint is left as it was)."""
+        for tree in finite:
+            if not all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(tree)):
+                self.stop_nonfinite("a parameter", step)
+        rows_dir = os.path.join(self.ckpt_dir, ROWS_DIR)
+        try:
+            os.makedirs(rows_dir, exist_ok=True)
+            floor, end = buffer.live_rows()
+            first = max(floor, max((rows_range(f)[1] for f in self.saved_rows), default=0))
+            new = []
+            for a, b in ring_pieces(first, end, buffer.capacity):
+                new.append(f"rows_{a:012d}_{b:012d}.npz")
+                save_atomic(os.path.join(rows_dir, new[-1]), lambda f: np.savez(f, **buffer.rows(a, b)))
+            files = [f for f in self.saved_rows if rows_range(f)[1] > floor] + new
+            payload["buffer"]["files"] = files
+            save_atomic(os.path.join(self.ckpt_dir, f"step_{step:08d}.msgpack"), serialization.msgpack_serialize(payload))
+            for f in os.listdir(rows_dir):  # keep what this and the previous checkpoint list
+                if f.endswith(".npz") and f not in files and f not in self.previous_rows:
+                    os.remove(os.path.join(rows_dir, f))
+            self.saved_rows = self.previous_rows = files
+            if self.args.keep_checkpoints:
+                for old in sorted(glob.glob(os.path.join(self.ckpt_dir, "step_*.msgpack")))[:-self.args.keep_checkpoints]:
+                    os.remove(old)
+        except OSError as e:
+            fail(f"step {step}: checkpoint not written to {self.ckpt_dir} ({e.strerror}); the previous checkpoint is intact")
+
+    def restore_buffer(self, buffer):
+        """Put back the rows of the checkpoint this run resumed from."""
+        for f in self.saved_rows:
+            with np.load(os.path.join(self.ckpt_dir, ROWS_DIR, f)) as rows:
+                buffer.write_rows(dict(rows))
+
+    def stop_nonfinite(self, what: str, step: int):
+        self.writer.close()
+        print(f"error: step {step}: {what} is not finite (NaN or inf); stopping. The last good "
+              f"checkpoint is kept: resume from it with --resume {self.dir}", file=sys.stderr, flush=True)
+        raise SystemExit(EXIT_NONFINITE)
+
+    def stop_if_asked(self, stop: StopRequest, step: int):
+        """After a stop signal (and the checkpoint written for it): exit with EXIT_STOPPED."""
+        if stop.signum is not None:
+            self.writer.close()
+            print(f"stopped by {signal.Signals(stop.signum).name} after step {step}; checkpoint written. "
+                  f"Continue with: python {os.path.basename(__file__)} --resume {self.dir}", flush=True)
+            raise SystemExit(EXIT_STOPPED)
+
+    def finish(self, model: Optional[bytes]):
+        """The end of --total-timesteps: the saved model (--save-model), done.json (sweep.py skips the
+        run, report.py counts it as finished), the event file closed."""
+        if model is not None:
+            path = os.path.join(self.dir, f"{self.args.exp_name}.cleanrl_model")
+            save_atomic(path, model)
+            print(f"model saved to {path}")
+        save_atomic(os.path.join(self.dir, "done.json"), json.dumps({"total_timesteps": self.args.total_timesteps}).encode())
+        self.writer.close()
 
 
 def main(args: Args) -> str:
     """Train one run (or continue one with --resume); returns its folder."""
     stop = StopRequest()  # from here on, a stop signal ends the run after a step, with a checkpoint
     try:
-        return train(args, stop)
+        return train(*start_run(args), stop)
     finally:
         stop.restore()
-
-
-def train(args: Args, stop: StopRequest) -> str:
-    resumed = None
-    if args.resume:
-        ckpt_path, resumed = newest_complete_checkpoint(args.resume)
-        args = resume_args(args, json.loads(resumed["args"]))
-    args = resolve_args(args)
-
-    # Environments (made before anything is written, so a broken env id writes nothing)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    env = make_env(args.env_id, args.seed)
-    eval_envs = gym.vector.SyncVectorEnv([lambda: gym.make(args.env_id) for _ in range(args.eval_episodes)])
-    if not isinstance(env.action_space, gym.spaces.Box):
-        raise SystemExit(f"error: --env-id {args.env_id!r} has a discrete action space; SAC needs a continuous (Box) one")
-    obs_dim = int(np.prod(env.observation_space.shape))
-    action_dim = int(np.prod(env.action_space.shape))
-
-    if resumed is None:
-        run_dir = make_run_dir(args)
-    else:
-        run_dir = os.path.dirname(os.path.dirname(os.path.abspath(ckpt_path)))
-    writer = SummaryWriter(run_dir)
-    if resumed is None:
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    else:  # TensorBoard drops every event of an earlier session from this step on (torch's purge_step)
-        writer.purge_from(int(resumed["step"]) + 1)
-    save_atomic(os.path.join(run_dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
-    action_scale = (env.action_space.high - env.action_space.low) / 2.0
-    action_bias = (env.action_space.high + env.action_space.low) / 2.0
-    agent = make_sac(args, obs_dim, action_dim, action_scale, action_bias)
-    state, masks, update, prune, used_weights_of = agent.state, agent.masks, agent.update, agent.prune, agent.used_weights_of
-    topology_update, dynamic = agent.topology_update, args.prune_method in DYNAMIC_TOPOLOGY
-    use_masks = bool(cp.named_kernels(masks.actor))
-    print(f"run: {run_dir}  method={args.prune_method} target_sparsity={args.target_sparsity} reading={args.plad_reading} "
-          f"memory_reset={args.memory_reset} dwr={args.dwr} ({args.dwr_form}{', ' + args.dwr_gain if args.dwr_form == 'weights' else ''})  "
-          f"devices={jax.devices()}")
-
-    def evaluate(acting_weights) -> float:
-        """Mean return of the deterministic policy over --eval-episodes parallel episodes."""
-        obs, _ = eval_envs.reset()
-        returns = np.zeros(args.eval_episodes)
-        running = np.ones(args.eval_episodes, bool)
-        while running.any():
-            actions = np.asarray(agent.act_deterministic(acting_weights, obs))
-            obs, rewards, terminations, truncations, _ = eval_envs.step(actions)
-            returns += rewards * running
-            running &= ~(terminations | truncations)
-        return float(returns.mean())
-
-    rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, args.seed)
-    ckpt_dir = os.path.join(run_dir, "checkpoints")
-    acting_weights = used_weights_of(state, masks)[0]
-    wsr_reference = used_weights_of(state, masks) if args.track_wsr_freq else None
-    act_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 1)
-    prune_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 2)
-    collect_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 4)
-    diagnostics_rng = np.random.default_rng([args.seed, 5])
-    obs, _ = env.reset(seed=args.seed)
-    eval_envs.reset(seed=args.seed + 10_000)  # evaluation episodes: their own seed stream
-    # the loop's counters; with the state, masks, buffer and envs they are all a checkpoint holds
-    loop = dict(global_step=0, grad_steps=0, memory_resets=0, mask_updates=0, extra_env_steps=0, prune_due=False,
-                last_return=float("nan"), last_eval=float("nan"))
-    info = None  # the losses of the last update, logged at the next --log-freq step
-    saved_rows, previous_files = [], []  # buffer files of the newest and of the previous checkpoint
-
-    def checkpoint_payload() -> dict:
-        return {
-            "format_version": CHECKPOINT_FORMAT, "algorithm": "sac", "step": loop["global_step"],
-            "args": json.dumps(asdict(args)),
-            "state": serialization.to_state_dict(state._asdict()), "masks": serialization.to_state_dict(masks._asdict()),
-            "acting_weights": serialization.to_state_dict(acting_weights),
-            "wsr_reference": None if wsr_reference is None else serialization.to_state_dict(wsr_reference),
-            "counters": {k: loop[k] for k in ("global_step", "grad_steps", "memory_resets", "mask_updates", "extra_env_steps")},
-            "loop": {"prune_due": loop["prune_due"], "last_return": loop["last_return"], "last_eval": loop["last_eval"],
-                     "obs": obs,
-                     "pending_info": None if info is None else {k: np.asarray(v) for k, v in jax.device_get(info).items()}},
-            "numpy_rng": rng_state(rb.rng), "diagnostics_rng": rng_state(diagnostics_rng),
-            "env": mujoco_env_state(env),
-            "eval_envs": [rng_state(e.unwrapped.np_random) for e in eval_envs.envs],
-            "buffer": {"written": rb.written, "size": rb.size, "files": list(saved_rows)},
-        }
-
-    def checkpoint():
-        """Write checkpoint step_{N}: the buffer rows added since the last one, then the rest
-        (atomically, last). Row files no checkpoint of the last two needs are deleted."""
-        nonlocal saved_rows, previous_files
-        for tree in (state, acting_weights):
-            if not all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(tree)):
-                stop_nonfinite("a parameter", loop["global_step"])
-        step = loop["global_step"]
-        os.makedirs(os.path.join(ckpt_dir, "buffer"), exist_ok=True)
-        first = saved_rows_end(saved_rows)
-        floor = rb.written - rb.size  # the oldest live row
-        new = []
-        for a, b in ring_pieces(max(first, floor), rb.written, rb.capacity):
-            new.append(f"rows_{a:012d}_{b:012d}.npz")
-            save_atomic(os.path.join(ckpt_dir, "buffer", new[-1]), lambda f: np.savez(f, **rb.rows(a, b)))
-        files = [f for f in saved_rows if rows_range(f)[1] > floor] + new
-        saved_rows = files
-        save_atomic(os.path.join(ckpt_dir, f"step_{step:08d}.msgpack"), serialization.msgpack_serialize(checkpoint_payload()))
-        for f in os.listdir(os.path.join(ckpt_dir, "buffer")):  # keep what this and the previous checkpoint list
-            if f.endswith(".npz") and f not in files and f not in previous_files:
-                os.remove(os.path.join(ckpt_dir, "buffer", f))
-        previous_files = files
-        if args.keep_checkpoints:
-            for old in sorted(glob.glob(os.path.join(ckpt_dir, "step_*.msgpack")))[:-args.keep_checkpoints]:
-                os.remove(old)
-
-    def stop_nonfinite(what: str, step: int):
-        writer.close()
-        print(f"error: step {step}: {what} is not finite (NaN or inf); stopping. The last good "
-              f"checkpoint is kept: resume from it with --resume {run_dir}", file=sys.stderr, flush=True)
-        raise SystemExit(EXIT_NONFINITE)
-
-    if resumed is not None:  # put everything back as it was after step N
-        state = SACState(**serialization.from_state_dict(agent.state._asdict(), resumed["state"]))
-        masks = PerNetwork(**serialization.from_state_dict(agent.masks._asdict(), resumed["masks"]))
-        acting_weights = serialization.from_state_dict(acting_weights, resumed["acting_weights"])
-        if wsr_reference is not None and resumed["wsr_reference"] is not None:
-            wsr_reference = serialization.from_state_dict(wsr_reference, resumed["wsr_reference"])
-        loop.update(resumed["counters"])
-        loop.update({k: resumed["loop"][k] for k in ("prune_due", "last_return", "last_eval")})
-        obs = np.asarray(resumed["loop"]["obs"])
-        if resumed["loop"]["pending_info"] is not None:
-            info = {k: jnp.asarray(v) for k, v in resumed["loop"]["pending_info"].items()}
-        set_rng_state(rb.rng, resumed["numpy_rng"])
-        set_rng_state(diagnostics_rng, resumed["diagnostics_rng"])
-        restore_mujoco_env_state(env, resumed["env"])
-        for e, saved in zip(eval_envs.envs, resumed["eval_envs"]):
-            set_rng_state(e.unwrapped.np_random, saved)
-        saved_rows = list(resumed["buffer"]["files"])
-        for f in saved_rows:
-            with np.load(os.path.join(ckpt_dir, "buffer", f)) as rows:
-                rb.write_rows(dict(rows))
-        rb.written, rb.size = int(resumed["buffer"]["written"]), int(resumed["buffer"]["size"])
-        previous_files = list(saved_rows)
-        print(f"resumed from {ckpt_path} at step {loop['global_step']} (of {args.total_timesteps})", flush=True)
-    memory_resets, grad_steps, mask_updates, prune_due = (loop[k] for k in ("memory_resets", "grad_steps", "mask_updates", "prune_due"))
-    extra_env_steps, last_return, last_eval = loop["extra_env_steps"], loop["last_return"], loop["last_eval"]
-    start_step = loop["global_step"]
-    start_time, window_time, window_step = time.time(), time.time(), start_step
-
-    def env_step(action, policy_action, global_step: int):
-        """One step of the training env into the buffer; a finished episode is logged and restarted."""
-        nonlocal obs, last_return
-        next_obs, reward, terminated, truncated, ep_info = env.step(action)
-        rb.add(obs, action, reward, next_obs, terminated, terminated or truncated, policy_action)  # truncation bootstraps
-        obs = next_obs
-        if terminated or truncated:
-            last_return = float(ep_info["episode"]["r"])
-            writer.add_scalar("charts/episodic_return", last_return, global_step)
-            writer.add_scalar("charts/episodic_length", int(ep_info["episode"]["l"]), global_step)
-            obs, _ = env.reset()
-
-    def policy_step(key, i: int):
-        """The stochastic policy's action (and its mean action) at the current observation."""
-        return (x[0] for x in jax.device_get(agent.act(acting_weights, obs[None], key, i)))
-    for global_step in range(start_step + 1, args.total_timesteps + 1):
-        # Act: uniform random actions before learning starts, the stochastic policy after
-        if global_step <= args.learning_starts:
-            action = policy_action = env.action_space.sample()
-        else:
-            action, policy_action = policy_step(act_key, global_step)
-        env_step(action, policy_action, global_step)
-
-        # --- PlaD, part 1: periodic memory reset (Section 5). Empty the buffer, then collect
-        # --collection-after-reset transitions with the current policy before updating again:
-        # counted steps with updates paused (Table 7), or extra uncounted steps (reference code)
-        if args.memory_reset and global_step % args.memory_reset_interval == 0 and global_step < args.total_timesteps:
-            rb.clear()
-            memory_resets += 1
-            writer.add_scalar("charts/memory_resets", memory_resets, global_step)
-            if not args.collection_counts_steps:
-                for _ in range(args.collection_after_reset):
-                    extra_env_steps += 1
-                    env_step(*policy_step(collect_key, extra_env_steps), global_step)
-                writer.add_scalar("charts/extra_env_steps", extra_env_steps, global_step)
-
-        # One gradient step per env step once enough data is in the buffer
-        min_buffer = args.collection_after_reset if memory_resets else args.learning_starts
-        learning = global_step > args.learning_starts and rb.size >= max(min_buffer, 1)
-        if learning and dynamic and global_step % args.mask_update_freq == 0 and global_step <= args.mask_update_end:
-            # Baselines SET / RigL / RLx2: a topology update takes the place of this step's gradient step
-            drop_fraction = cp.cosine_drop_fraction(global_step, args.drop_fraction, args.mask_update_end)
-            state, masks, acting_weights = topology_update(state, masks, rb.sample(args.batch_size), jnp.float32(drop_fraction),
-                                                          jax.random.fold_in(prune_key, global_step))
-            mask_updates += 1
-        elif learning:
-            nstep = args.nstep if grad_steps >= args.nstep_delay else 1  # RLx2's delayed multi-step target
-            state, acting_weights, info = update(state, masks, rb.sample(args.batch_size, nstep))
-            grad_steps += 1
-
-        # Baseline RLx2's dynamic buffer: forget the oldest data while it is far from the current policy
-        if args.dynamic_buffer and global_step % args.buffer_adjust_interval == 0 and rb.size:
-            distance = adjust_dynamic_buffer(rb, lambda o: np.asarray(agent.act_deterministic(acting_weights, o)),
-                                             action_scale, args)
-            writer.add_scalar("charts/rlx2_buffer_distance", distance, global_step)
-
-        # --- PlaD, part 2 (and Magnitude, Random): iterative pruning on the polynomial schedule,
-        # counted in env steps (--schedule-clock env) or gradient steps (grad). One due where no
-        # gradient step happens (before learning starts, while the buffer refills after a reset)
-        # waits for the next gradient step, so pruned networks always train on (as in Jaxpruner,
-        # whose schedule counts optimizer steps); it then prunes to the schedule's current sparsity.
-        # With --schedule-clock grad the schedule counts gradient steps: it moves only when one happened.
-        schedule_step = grad_steps if args.schedule_clock == "grad" else global_step
-        if args.prune_method in DENSE_TO_SPARSE and (args.schedule_clock == "env" or learning):
-            prune_due |= cp.is_prune_step(schedule_step, args.prune_start, args.prune_end, args.prune_freq)
-        if prune_due and learning:
-            counts = PerNetwork(*(cp.target_counts(d, m, schedule_step, args.prune_start, args.prune_end)
-                             for d, m in zip(agent.target_density, masks)))
-            state, masks = prune(state, masks, counts, jax.random.fold_in(prune_key, global_step))
-            acting_weights = used_weights_of(state, masks)[0]
-            mask_updates += 1
-            prune_due = False
-
-        # Logging
-        if global_step % args.log_freq == 0:
-            now = time.time()
-            sps = (global_step - window_step) / (now - window_time)
-            window_time, window_step = now, global_step
-            writer.add_scalar("charts/SPS", sps, global_step)
-            writer.add_scalar("charts/buffer_size", rb.size, global_step)
-            writer.add_scalar("charts/mask_updates", mask_updates, global_step)
-            if info is not None:  # losses of the last update, if one happened since the last log
-                if rb.size:  # (not right after a memory reset)
-                    info.update(agent.diagnostics(state, masks, rb.sample(args.batch_size, rng=diagnostics_rng)))
-                for tag, value in jax.device_get(info).items():
-                    if not np.isfinite(value):
-                        stop_nonfinite(tag, global_step)
-                    writer.add_scalar(tag, value, global_step)
-                info = None
-            if use_masks:
-                writer.add_scalar("sparsity/actor", cp.sparsity_report(masks.actor)["total"], global_step)
-                writer.add_scalar("sparsity/critic", cp.sparsity_report(masks.critic)["total"], global_step)
-        if args.track_wsr_freq and global_step % args.track_wsr_freq == 0:
-            current = used_weights_of(state, masks)
-            for net, new, old in zip(("actor", "critic"), current, wsr_reference):
-                layers = cp.layer_wsr(new, old)
-                wsr = cp.model_wsr(layers, members=WSR_MEMBERS[net])
-                writer.add_scalar(f"plasticity/wsr_{net}", wsr, global_step)
-                for name, value in layers.items():
-                    writer.add_scalar(f"plasticity/wsr_{net}/{name}", value, global_step)
-            wsr_reference = current
-            if rb.size:  # App. B.2: how far the oldest data in the buffer is from the current policy
-                oldest_obs, oldest_actions, _ = rb.oldest(POLICY_DISTANCE_K)
-                distance = policy_distance(np.asarray(agent.act_deterministic(acting_weights, oldest_obs)), oldest_actions)
-                writer.add_scalar("plasticity/policy_distance", distance, global_step)
-        if args.eval_freq and global_step % args.eval_freq == 0:
-            t0 = time.time()
-            last_eval = evaluate(acting_weights)
-            writer.add_scalar("eval/episodic_return", last_eval, global_step)
-            window_time += time.time() - t0  # keep evaluation out of the training SPS
-        if (args.checkpoint_freq and global_step % args.checkpoint_freq == 0) or stop.signum is not None:
-            loop.update(global_step=global_step, grad_steps=grad_steps, memory_resets=memory_resets,
-                        mask_updates=mask_updates, extra_env_steps=extra_env_steps, prune_due=prune_due,
-                        last_return=last_return, last_eval=last_eval)
-            try:
-                checkpoint()
-            except OSError as e:
-                raise SystemExit(f"error: step {global_step}: checkpoint not written to {ckpt_dir} ({e.strerror}); "
-                                 "the previous checkpoint is intact")
-        if stop.signum is not None:
-            writer.close()
-            print(f"stopped by {signal.Signals(stop.signum).name} after step {global_step}; checkpoint written. "
-                  f"Continue with: python {os.path.basename(__file__)} --resume {run_dir}", flush=True)
-            raise SystemExit(EXIT_STOPPED)
-        if global_step % args.progress_freq == 0:
-            sparsity = cp.sparsity_report(masks.actor)["total"] if use_masks else 0.0
-            elapsed = time.time() - start_time
-            eta = elapsed / (global_step - start_step) * (args.total_timesteps - global_step)
-            print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {(global_step - start_step) / elapsed:6.1f}  "
-                  f"elapsed {format_duration(elapsed)}  ETA {format_duration(eta)}  "
-                  f"return {last_return:8.1f}  eval {last_eval:8.1f}  sparsity(actor) {sparsity:.3f}  "
-                  f"buffer {rb.size}  resets {memory_resets}", flush=True)
-
-    if args.save_model:
-        # The networks as they compute: masked weights exactly 0, DWR applied; load with
-        # flax.serialization.from_bytes and run with a plain Actor(...).apply.
-        actor_used, critic_used = used_weights_of(state, masks)
-        model_path = os.path.join(run_dir, f"{args.exp_name}.cleanrl_model")
-        save_atomic(model_path, serialization.to_bytes({"actor": actor_used, "critic": critic_used}))
-        print(f"model saved to {model_path}")
-    # The run reached --total-timesteps: sweep.py skips it and report.py counts it as finished
-    save_atomic(os.path.join(run_dir, "done.json"), json.dumps({"total_timesteps": args.total_timesteps}).encode())
-    env.close()
-    eval_envs.close()
-    writer.close()
-    return run_dir
 
 
 if __name__ == "__main__":

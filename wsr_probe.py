@@ -32,7 +32,7 @@ import plad_dqn_jax as dqn
 import plad_sac_jax as sac
 
 SCRIPTS = {"sac": sac, "dqn": dqn}  # the checkpoint's "algorithm" -> the script that wrote it
-SUPPORTED_FORMATS = {"sac": (1, sac.CHECKPOINT_FORMAT), "dqn": (1, dqn.CHECKPOINT_FORMAT)}  # format 1: before the buffer
+SUPPORTED_FORMATS = {"sac": (1, 2, sac.CHECKPOINT_FORMAT), "dqn": (1, 2, dqn.CHECKPOINT_FORMAT)}  # 1: before the buffer; 2: before one loop state
 POLICY = {"sac": "actor", "dqn": "q_network"}  # the network `feasible` prunes
 WSR_MEMBERS = {"actor": (), "critic": sac.WSR_MEMBERS["critic"], "q_network": ()}
 

@@ -65,7 +65,7 @@ def assert_same_run(a, b):
         assert len(leaves_a) == len(leaves_b) > 0 and flat_a is not None
         for x, y in zip(leaves_a, leaves_b):
             np.testing.assert_array_equal(x, y)
-    assert ca["counters"] == cb["counters"]
+    assert ca["loop"] == cb["loop"]
     la, lb = logged(a), logged(b)
     assert la.keys() == lb.keys()
     for tag in la:  # (the same events in the same order: a step logged again after the resume would differ;
@@ -181,7 +181,7 @@ def test_dqn_sigkill_after_a_checkpoint_then_resume_is_bit_exact(tmp_path):
     for part in ("state", "masks", "acting_weights"):
         for x, y in zip(jax_leaves(a[part]), jax_leaves(b[part])):
             np.testing.assert_array_equal(x, y)
-    assert a["counters"] == b["counters"] and a["counters"]["memory_resets"] == 1
+    assert a["loop"] == b["loop"] and a["loop"]["memory_resets"] == 1
     la, lb = logged(tmp_path / "straight"), logged(tmp_path / "killed")
     assert la.keys() == lb.keys() and "plasticity/overlap" in la
     for tag in la:

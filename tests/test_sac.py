@@ -327,7 +327,7 @@ def test_end_to_end_plad_on_hopper(tmp_path):
     with open(ckpts[-1], "rb") as f:
         ckpt = serialization.msgpack_restore(f.read())
     assert ckpt["format_version"] == sac.CHECKPOINT_FORMAT and ckpt["step"] == 2500
-    assert ckpt["counters"]["memory_resets"] == 3
+    assert ckpt["loop"]["memory_resets"] == 3
     assert json.loads(ckpt["args"])["env_id"] == "Hopper-v4"
     for name, m in cp.named_kernels(ckpt["masks"]["actor"]).items():
         w = cp.named_kernels(ckpt["state"]["actor_params"])[name]
@@ -425,7 +425,7 @@ def test_post_reset_collection_counted_or_extra_env_steps(tmp_path, monkeypatch,
                     checkpoint_freq=1000, runs_dir=str(tmp_path))
     run_dir = sac.main(args)
     with open(glob.glob(os.path.join(run_dir, "checkpoints", "*.msgpack"))[-1], "rb") as f:
-        counters = serialization.msgpack_restore(f.read())["counters"]
+        counters = serialization.msgpack_restore(f.read())["loop"]
     s = scalars(run_dir)
     buffer = dict(s["charts/buffer_size"])
     assert counters["memory_resets"] == 2  # at 400 and 800
