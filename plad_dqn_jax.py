@@ -34,10 +34,7 @@ import numpy as np
 import optax
 import tyro
 from flax import serialization
-from tensorboard.compat.proto import event_pb2, summary_pb2
-from tensorboard.plugins.text import metadata as text_metadata
-from tensorboard.summary.writer.event_file_writer import EventFileWriter
-from tensorboard.util import tensor_util
+from tensorboardX import SummaryWriter
 
 import common_prune as cp
 
@@ -731,35 +728,6 @@ def fail(msg: str):
     raise SystemExit(f"error: {msg}")
 
 
-class SummaryWriter:
-    """TensorBoard's own event writer (no torch, no tensorflow), with torch's SummaryWriter's names."""
-
-    def __init__(self, log_dir: str):
-        self._writer = EventFileWriter(log_dir)
-
-    def add_scalar(self, tag: str, value: float, step: int):
-        summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag=tag, simple_value=float(value))])
-        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=int(step), summary=summary))
-
-    def add_text(self, tag: str, text: str, step: int = 0):
-        value = summary_pb2.Summary.Value(
-            tag=tag, metadata=text_metadata.create_summary_metadata(display_name=None, description=None),
-            tensor=tensor_util.make_tensor_proto(np.array(text, dtype=object)))
-        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=step, summary=summary_pb2.Summary(value=[value])))
-
-    def purge_from(self, step: int):
-        """A resumed run: TensorBoard drops the events of earlier sessions at `step` and after
-        (a SessionLog START event, the mechanism of torch's SummaryWriter(purge_step=...))."""
-        self._writer.add_event(event_pb2.Event(wall_time=time.time(), step=int(step),
-                                               session_log=event_pb2.SessionLog(status=event_pb2.SessionLog.START)))
-
-    def flush(self):
-        self._writer.flush()
-
-    def close(self):
-        self._writer.close()
-
-
 def format_duration(seconds: float) -> str:
     """'1h02m03s' (or '2m03s') for the progress line."""
     m, s = divmod(int(seconds), 60)
@@ -942,12 +910,11 @@ class Run:
         else:
             self.dir = os.path.dirname(os.path.dirname(os.path.abspath(resumed["path"])))
         self.ckpt_dir = os.path.join(self.dir, "checkpoints")
-        self.writer = SummaryWriter(self.dir)
+        # resumed: TensorBoard drops every event of an earlier session from the step after the checkpoint's on
+        self.writer = SummaryWriter(self.dir, purge_step=None if resumed is None else int(resumed["step"]) + 1)
         if resumed is None:
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
                 f"|{k}|{v}|" for k, v in vars(args).items()))
-        else:  # TensorBoard drops every event of an earlier session from this step on (torch's purge_step)
-            self.writer.purge_from(int(resumed["step"]) + 1)
         save_atomic(os.path.join(self.dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
         # buffer files of the newest and of the previous checkpoint (a row file is deleted when neither lists it)
         self.saved_rows = [] if resumed is None else list(resumed["buffer"]["files"])
@@ -962,6 +929,7 @@ class Run:
                 self.stop_nonfinite("a parameter", step)
         rows_dir = os.path.join(self.ckpt_dir, ROWS_DIR)
         try:
+            self.writer.flush()  # every event up to this step is on disk before the checkpoint is
             os.makedirs(rows_dir, exist_ok=True)
             floor, end = buffer.live_rows()
             first = max(floor, max((rows_range(f)[1] for f in self.saved_rows), default=0))
