@@ -22,6 +22,8 @@ import random
 import signal
 import sys
 import time
+import zipfile
+import zlib
 from dataclasses import asdict, dataclass
 from typing import Literal, NamedTuple, Optional
 
@@ -618,7 +620,7 @@ def resolve_args(args: Args) -> Args:
 # --- What a DQN checkpoint holds besides the plumbing's (the memory's rows) --------------------------
 ALGORITHM, CHECKPOINT_FORMAT, ROWS_DIR = "dqn", 3, "memory"  # 3: one loop state (2: counters and loop apart)
 RESUMABLE_FLAGS = ("total_timesteps", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
-                   "keep_checkpoints", "save_model", "runs_dir", "run_name", "resume")  # the rest must match
+                   "keep_checkpoints", "save_model")  # the rest must match the run's
 OLD_CHECKPOINT_DEFAULTS = {}  # checkpoints from before a flag: the value they ran with
 
 
@@ -782,26 +784,48 @@ def rows_range(name: str) -> tuple:
 
 
 class DamagedCheckpoint(ValueError):
-    """A checkpoint that cannot be used as it is on disk (truncated, corrupt, a buffer file missing):
-    resuming a run folder falls back to the next older one."""
+    """A checkpoint that cannot be used as it is on disk (truncated, corrupt, a buffer file missing or
+    damaged): resuming a run folder falls back to the next older one."""
+
+
+def checkpoint_bytes(payload: dict) -> bytes:
+    """A checkpoint file: the msgpack of `payload` wrapped with its CRC-32, so that a damaged file is
+    found on reading (the buffer's .npz files carry zip's own CRC-32 of every array)."""
+    body = serialization.msgpack_serialize(payload)
+    return serialization.msgpack_serialize({"crc32": zlib.crc32(body), "checkpoint": body})
+
+
+def read_checkpoint(path: str) -> dict:
+    """The payload of a checkpoint file (older formats: the file as it is); DamagedCheckpoint if it
+    is truncated or its checksum does not match."""
+    try:
+        with open(path, "rb") as f:
+            outer = serialization.msgpack_restore(f.read())
+        if "crc32" not in outer:
+            return outer
+        if zlib.crc32(outer["checkpoint"]) != outer["crc32"]:
+            raise ValueError("checksum mismatch")
+        return serialization.msgpack_restore(outer["checkpoint"])
+    except Exception as e:  # noqa: BLE001 - a truncated or corrupt file: the same one-line answer
+        raise DamagedCheckpoint(f"checkpoint {path} cannot be read ({type(e).__name__}: truncated or corrupt)")
 
 
 def load_checkpoint_file(path: str) -> dict:
-    """A checkpoint's dict. DamagedCheckpoint if it cannot be read or misses a buffer file it lists;
-    one line (SystemExit) if it is another script's or another format's."""
-    try:
-        with open(path, "rb") as f:
-            ckpt = serialization.msgpack_restore(f.read())
-        ckpt.get("format_version")
-    except Exception as e:  # noqa: BLE001 - a truncated or corrupt file: the same one-line answer
-        raise DamagedCheckpoint(f"checkpoint {path} cannot be read ({type(e).__name__}: truncated or corrupt)")
+    """A checkpoint's dict. DamagedCheckpoint if it or a buffer file it lists is missing, truncated or
+    corrupt; one line (SystemExit) if it is another script's or another format's."""
+    ckpt = read_checkpoint(path)
     if ckpt.get("algorithm") != ALGORITHM or ckpt.get("format_version") != CHECKPOINT_FORMAT:
         fail(f"--resume: checkpoint {path} is format {ckpt.get('format_version')!r} of {ckpt.get('algorithm')!r}; "
              f"this script resumes format {CHECKPOINT_FORMAT} of {ALGORITHM!r}")
-    rows_dir = os.path.join(os.path.dirname(path), ROWS_DIR)
-    missing = [f for f in ckpt["buffer"]["files"] if not os.path.exists(os.path.join(rows_dir, f))]
-    if missing:
-        raise DamagedCheckpoint(f"checkpoint {path} misses its {ROWS_DIR} file(s) {', '.join(missing)}")
+    for f in ckpt["buffer"]["files"]:
+        rows = os.path.join(os.path.dirname(path), ROWS_DIR, f)
+        try:
+            with zipfile.ZipFile(rows) as z:
+                bad = z.testzip()  # reads every array and checks its CRC-32
+        except (OSError, zipfile.BadZipFile) as e:
+            raise DamagedCheckpoint(f"checkpoint {path}: its {ROWS_DIR} file {f} is missing or truncated ({type(e).__name__})")
+        if bad is not None:
+            raise DamagedCheckpoint(f"checkpoint {path}: its {ROWS_DIR} file {f} is corrupt ({bad} fails its CRC-32)")
     return ckpt
 
 
@@ -822,23 +846,45 @@ def newest_complete_checkpoint(resume: str):
          "written with --checkpoint-freq, or one checkpoint file)")
 
 
-def resume_args(given: Args, stored: dict) -> Args:
-    """The run's own arguments from its checkpoint; of the flags given now, only those in
-    RESUMABLE_FLAGS may differ (a flag left at its default takes the checkpoint's value)."""
+def flags_given(argv: list) -> set:
+    """The Args fields named on a command line (--flag, --flag=value, --no-flag), so that a flag given
+    at its default value is told from one not given."""
+    fields = {f.name for f in dataclasses.fields(Args)}
+    names = set()
+    for arg in argv:
+        name = arg[2:].split("=", 1)[0].replace("-", "_") if arg.startswith("--") else ""
+        names.add(name[3:] if name.startswith("no_") and name not in fields else name)
+    return names & fields
+
+
+def resume_args(given: Args, stored: dict, named: Optional[set] = None) -> Args:
+    """The run's own arguments from its checkpoint. Of the flags given now (`named`: those on the
+    command line; None: those not at their default), only RESUMABLE_FLAGS may differ from the run's."""
     defaults = asdict(Args())
     unknown = set(stored) - set(defaults)
     if unknown:
         fail(f"--resume: the checkpoint was written by a version with other flags ({', '.join(sorted(unknown))})")
     merged = {**OLD_CHECKPOINT_DEFAULTS, **stored}
     for name, value in asdict(given).items():
-        if value == defaults[name] or value == stored.get(name, defaults[name]):
+        if name == "resume" or (name not in named if named is not None else value == defaults[name]):
+            continue
+        if name in ("run_name", "runs_dir"):
+            fail(f"--resume continues the run in its own folder; drop --{name.replace('_', '-')}")
+        if value == merged.get(name, defaults[name]):
             continue
         if name not in RESUMABLE_FLAGS:
-            fail(f"--resume: --{name.replace('_', '-')} {value} differs from the run's {stored.get(name)!r}; "
+            fail(f"--resume: --{name.replace('_', '-')} {value} differs from the run's {merged.get(name)!r}; "
                  "only --total-timesteps and logging/output flags may change")
         merged[name] = value
     merged["resume"] = given.resume
     return Args(**merged)
+
+
+def check_run_name(args: Args):
+    """--run-name and --exp-name name one folder inside --runs-dir."""
+    for flag, name in (("--run-name", args.run_name), ("--exp-name", args.exp_name)):
+        if name is not None and (name in ("", ".", "..") or "/" in name or os.sep in name):
+            fail(f"{flag} {name!r} must be one folder name (no '/', not '.' or '..')")
 
 
 def make_run_dir(args: Args) -> str:
@@ -888,14 +934,18 @@ class StopRequest:
             signal.signal(sig, handler)
 
 
-def start_run(args: Args):
+def start_run(args: Args, named: Optional[set] = None):
     """(args, checkpoint or None): --resume's checkpoint and the run's own arguments, resolved and
-    checked. Nothing is written."""
+    checked (`named`: the flags on the command line). Nothing is written."""
     resumed = None
+    check_run_name(args)
     if args.resume:
         path, resumed = newest_complete_checkpoint(args.resume)
-        args = resume_args(args, json.loads(resumed["args"]))
+        args = resume_args(args, json.loads(resumed["args"]), named)
         resumed["path"] = path
+        if args.total_timesteps < resumed["step"]:
+            fail(f"--total-timesteps {args.total_timesteps} is below the step of the checkpoint resumed, "
+                 f"{resumed['step']} ({path})")
     return resolve_args(args), resumed
 
 
@@ -910,12 +960,18 @@ class Run:
         else:
             self.dir = os.path.dirname(os.path.dirname(os.path.abspath(resumed["path"])))
         self.ckpt_dir = os.path.join(self.dir, "checkpoints")
-        # resumed: TensorBoard drops every event of an earlier session from the step after the checkpoint's on
-        self.writer = SummaryWriter(self.dir, purge_step=None if resumed is None else int(resumed["step"]) + 1)
-        if resumed is None:
-            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
-                f"|{k}|{v}|" for k, v in vars(args).items()))
-        save_atomic(os.path.join(self.dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
+        for tmp in glob.glob(os.path.join(self.ckpt_dir, "**", "*.tmp"), recursive=True):
+            os.remove(tmp)  # left by a run killed inside save_atomic (a second stop signal, SIGKILL)
+        try:
+            # resumed: TensorBoard drops every event of an earlier session from the step after the checkpoint's on
+            self.writer = SummaryWriter(self.dir, purge_step=None if resumed is None else int(resumed["step"]) + 1)
+            if resumed is None:
+                self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
+                    f"|{k}|{v}|" for k, v in vars(args).items()))
+            save_atomic(os.path.join(self.dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
+            self.writer.flush()
+        except OSError as e:
+            fail(f"the run folder {self.dir} cannot be written ({e.strerror})")
         # buffer files of the newest and of the previous checkpoint (a row file is deleted when neither lists it)
         self.saved_rows = [] if resumed is None else list(resumed["buffer"]["files"])
         self.previous_rows = list(self.saved_rows)
@@ -939,7 +995,7 @@ class Run:
                 save_atomic(os.path.join(rows_dir, new[-1]), lambda f: np.savez(f, **buffer.rows(a, b)))
             files = [f for f in self.saved_rows if rows_range(f)[1] > floor] + new
             payload["buffer"]["files"] = files
-            save_atomic(os.path.join(self.ckpt_dir, f"step_{step:08d}.msgpack"), serialization.msgpack_serialize(payload))
+            save_atomic(os.path.join(self.ckpt_dir, f"step_{step:08d}.msgpack"), checkpoint_bytes(payload))
             for f in os.listdir(rows_dir):  # keep what this and the previous checkpoint list
                 if f.endswith(".npz") and f not in files and f not in self.previous_rows:
                     os.remove(os.path.join(rows_dir, f))
@@ -948,7 +1004,9 @@ class Run:
                 for old in sorted(glob.glob(os.path.join(self.ckpt_dir, "step_*.msgpack")))[:-self.args.keep_checkpoints]:
                     os.remove(old)
         except OSError as e:
-            fail(f"step {step}: checkpoint not written to {self.ckpt_dir} ({e.strerror}); the previous checkpoint is intact")
+            kept = "the previous checkpoint is intact" if glob.glob(os.path.join(self.ckpt_dir, "step_*.msgpack")) \
+                else "no earlier checkpoint exists"
+            fail(f"step {step}: checkpoint not written to {self.ckpt_dir} ({e.strerror}); {kept}")
 
     def restore_buffer(self, buffer):
         """Put back the rows of the checkpoint this run resumed from."""
@@ -981,14 +1039,14 @@ class Run:
         self.writer.close()
 
 
-def main(args: Args) -> str:
-    """Train one run (or continue one with --resume); returns its folder."""
+def main(args: Args, named: Optional[set] = None) -> str:
+    """Train one run (or continue one with --resume; `named`: the flags on its command line); returns its folder."""
     stop = StopRequest()  # from here on, a stop signal ends the run after a step, with a checkpoint
     try:
-        return train(*start_run(args), stop)
+        return train(*start_run(args, named), stop)
     finally:
         stop.restore()
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main(tyro.cli(Args), flags_given(sys.argv[1:]))

@@ -65,10 +65,9 @@ def checkpoint_paths(run_dir: str) -> List[str]:
 def load_checkpoint(path: str) -> Checkpoint:
     """One checkpoint, with the networks as they compute (Eq. 3 masks, Eq. 4 DWR if used)."""
     try:
-        with open(path, "rb") as f:
-            raw = serialization.msgpack_restore(f.read())
-    except Exception as e:  # noqa: BLE001 - any unreadable file gets the same one-line answer
-        fail(f"checkpoint {path!r} cannot be read ({type(e).__name__})")
+        raw = sac.read_checkpoint(path)  # (the two scripts' readers are one text: either reads both)
+    except sac.DamagedCheckpoint as e:
+        fail(str(e))
     version, algorithm = raw.get("format_version"), raw.get("algorithm")
     if algorithm not in SCRIPTS or version not in SUPPORTED_FORMATS[algorithm]:
         fail(f"checkpoint {path!r} has format {version!r} of algorithm {algorithm!r}; this probe reads "

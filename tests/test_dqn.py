@@ -117,12 +117,10 @@ def test_end_to_end_trains_prunes_and_logs_plasticity(tmp_path):
     assert zeros / sum(k.size for k in kernels) == pytest.approx(0.9, abs=0.002)
     ckpts = sorted(glob.glob(os.path.join(run_dir, "checkpoints", "*.msgpack")))
     assert [os.path.basename(c) for c in ckpts] == [f"step_{s:08d}.msgpack" for s in (175, 350, 525, 700)]
-    with open(ckpts[-1], "rb") as f:
-        ckpt = serialization.msgpack_restore(f.read())
+    ckpt = dqn.read_checkpoint(ckpts[-1])
     assert ckpt["algorithm"] == "dqn" and ckpt["probe_gradients"] is not None
     # the online WSR at 700 (k = 175) against Eq. 2 computed here from the two checkpoints' weights
-    with open(ckpts[-2], "rb") as f:
-        old = serialization.msgpack_restore(f.read())
+    old = dqn.read_checkpoint(ckpts[-2])
     kernels = lambda c: [v["kernel"] for v in c["state"]["q_params"]["params"].values()]  # noqa: E731
     per_layer = [np.mean(np.abs(new) < np.abs(prev)) for new, prev in zip(kernels(ckpt), kernels(old))]
     assert ea.Scalars("plasticity/wsr_mean")[-1].step == 700

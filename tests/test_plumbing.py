@@ -6,6 +6,7 @@ falling back; another script's checkpoint taken as this one's."""
 
 import os
 
+import numpy as np
 import pytest
 from flax import serialization
 
@@ -32,24 +33,45 @@ def test_the_plumbing_sections_of_both_scripts_are_the_same_text():
 
 def write_checkpoint(script, path, step, files=(), **extra):
     payload = {"format_version": script.CHECKPOINT_FORMAT, "algorithm": script.ALGORITHM, "step": step,
-               "buffer": {"files": list(files)}, **extra}
-    with open(path, "wb") as f:
-        f.write(serialization.msgpack_serialize(payload))
+               "buffer": {"files": list(files)}, "params": np.arange(1000, dtype=np.float32), **extra}
+    path.write_bytes(script.checkpoint_bytes(payload))
 
 
+def flip(path, at):
+    data = bytearray(path.read_bytes())
+    data[at:at + 64] = bytes(255 - x for x in data[at:at + 64])
+    path.write_bytes(bytes(data))
+
+
+DAMAGE = {  # what happens to the newest checkpoint (step 200) or to the buffer file only it lists
+    "truncated checkpoint": lambda ckpts, rows: (ckpts / "step_00000200.msgpack").write_bytes(
+        (ckpts / "step_00000200.msgpack").read_bytes()[:500]),
+    "flipped bytes in the checkpoint": lambda ckpts, rows: flip(ckpts / "step_00000200.msgpack", 2000),
+    "buffer file missing": lambda ckpts, rows: os.remove(rows),
+    "buffer file truncated": lambda ckpts, rows: rows.write_bytes(rows.read_bytes()[:300]),
+    "flipped bytes in the buffer file": lambda ckpts, rows: flip(rows, 1000),
+}
+
+
+@pytest.mark.parametrize("damage", DAMAGE)
 @pytest.mark.parametrize("script", [sac, dqn], ids=["sac", "dqn"])
-def test_a_damaged_newest_checkpoint_falls_back_to_the_previous_one(tmp_path, script, capsys):
+def test_a_damaged_newest_checkpoint_falls_back_to_the_previous_one(tmp_path, script, damage, capsys):
+    """Before checksums a checkpoint with flipped bytes loaded (and the run took NaN actions), and a
+    truncated buffer file ended the resume in zipfile's traceback."""
     ckpts = tmp_path / "checkpoints"
     (ckpts / script.ROWS_DIR).mkdir(parents=True)
-    (ckpts / script.ROWS_DIR / "rows_000000000000_000000000010.npz").write_bytes(b"x")
-    write_checkpoint(script, ckpts / "step_00000100.msgpack", 100, files=["rows_000000000000_000000000010.npz"])
-    write_checkpoint(script, ckpts / "step_00000200.msgpack", 200, files=["rows_000000000010_000000000020.npz"])
-    good = (ckpts / "step_00000100.msgpack").read_bytes()
-    (ckpts / "step_00000300.msgpack").write_bytes(good[: len(good) // 2])  # truncated
+    names = ["rows_000000000000_000000000500.npz", "rows_000000000500_000000001000.npz"]
+    for name in names:
+        np.savez(ckpts / script.ROWS_DIR / name, obs=np.ones((500, 11), np.float32))
+    write_checkpoint(script, ckpts / "step_00000100.msgpack", 100, files=names[:1])
+    write_checkpoint(script, ckpts / "step_00000200.msgpack", 200, files=names)
+    assert script.newest_complete_checkpoint(str(tmp_path))[1]["step"] == 200
+    DAMAGE[damage](ckpts, ckpts / script.ROWS_DIR / names[1])
     path, ckpt = script.newest_complete_checkpoint(str(tmp_path))
     assert path.endswith("step_00000100.msgpack") and ckpt["step"] == 100
+    np.testing.assert_array_equal(ckpt["params"], np.arange(1000, dtype=np.float32))
     out = capsys.readouterr().out
-    assert "step_00000300.msgpack cannot be read" in out and "misses its" in out  # both skips said
+    assert "warning: skipping checkpoint" in out and "step_00000200.msgpack" in out
 
 
 @pytest.mark.parametrize("script, other", [(sac, dqn), (dqn, sac)], ids=["sac", "dqn"])
@@ -74,3 +96,20 @@ def test_a_failed_atomic_write_keeps_the_old_file_and_leaves_no_temporary(tmp_pa
     with pytest.raises(OSError):
         script.save_atomic(str(path), broken)
     assert path.read_bytes() == b"old" and os.listdir(tmp_path) == ["args.json"]
+
+
+@pytest.mark.parametrize("script", [sac, dqn], ids=["sac", "dqn"])
+def test_a_resume_removes_the_temporary_files_a_killed_run_left(tmp_path, script):
+    """A second stop signal exits at once, inside save_atomic perhaps: its .tmp files were never cleaned."""
+    ckpts = tmp_path / "run" / "checkpoints"
+    (ckpts / script.ROWS_DIR).mkdir(parents=True)
+    write_checkpoint(script, ckpts / "step_00000100.msgpack", 100)
+    (ckpts / "step_00000200.msgpack.tmp").write_bytes(b"half")
+    (ckpts / script.ROWS_DIR / "rows_000000000000_000000000200.npz.tmp").write_bytes(b"half")
+    args = script.resolve_args(script.Args(total_timesteps=1000, learning_starts=100, buffer_size=1000,
+                                           **({"env_id": "Hopper-v4", "prune_method": "dense"} if script is sac else {})))
+    resumed = {**script.read_checkpoint(str(ckpts / "step_00000100.msgpack")), "path": str(ckpts / "step_00000100.msgpack")}
+    run = script.Run(args, resumed)
+    run.writer.close()
+    assert sorted(os.listdir(ckpts)) == [script.ROWS_DIR, "step_00000100.msgpack"]
+    assert os.listdir(ckpts / script.ROWS_DIR) == []

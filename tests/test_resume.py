@@ -15,6 +15,8 @@ import time
 import numpy as np
 import pytest
 from flax import serialization
+
+import plad_sac_jax
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -47,8 +49,7 @@ def wait_for(path, proc, timeout=600):
 
 
 def final_checkpoint(run_dir):
-    with open(os.path.join(run_dir, "checkpoints", "step_00001200.msgpack"), "rb") as f:
-        return serialization.msgpack_restore(f.read())
+    return plad_sac_jax.read_checkpoint(os.path.join(run_dir, "checkpoints", "step_00001200.msgpack"))
 
 
 def logged(run_dir) -> dict:
@@ -154,8 +155,7 @@ DQN_FLAGS = ["--env-id", "BreakoutNoFrameskip-v4", "--prune-method", "plad", "--
 
 
 def dqn_final(run_dir):
-    with open(os.path.join(run_dir, "checkpoints", "step_00000400.msgpack"), "rb") as f:
-        return serialization.msgpack_restore(f.read())
+    return plad_sac_jax.read_checkpoint(os.path.join(run_dir, "checkpoints", "step_00000400.msgpack"))
 
 
 @pytest.mark.slow
@@ -204,8 +204,7 @@ def test_nonfinite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_pat
     assert len(err) == 1 and err[0].startswith("error: step 300: ") and "not finite" in err[0]
     ckpts = sorted(os.listdir(tmp_path / "nan" / "checkpoints"))
     assert ckpts == ["buffer", "step_00000200.msgpack"]
-    with open(tmp_path / "nan" / "checkpoints" / "step_00000200.msgpack", "rb") as f:
-        ckpt = serialization.msgpack_restore(f.read())
+    ckpt = plad_sac_jax.read_checkpoint(tmp_path / "nan" / "checkpoints" / "step_00000200.msgpack")
     assert all(np.isfinite(x).all() for x in jax_leaves(ckpt["state"]))
 
 

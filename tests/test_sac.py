@@ -324,8 +324,7 @@ def test_end_to_end_plad_on_hopper(tmp_path):
     # checkpoints: raw params zero where pruned, counters and args to resume from
     ckpts = sorted(glob.glob(os.path.join(run_dir, "checkpoints", "step_*.msgpack")))
     assert [os.path.basename(c) for c in ckpts] == ["step_00001250.msgpack", "step_00002500.msgpack"]
-    with open(ckpts[-1], "rb") as f:
-        ckpt = serialization.msgpack_restore(f.read())
+    ckpt = sac.read_checkpoint(ckpts[-1])
     assert ckpt["format_version"] == sac.CHECKPOINT_FORMAT and ckpt["step"] == 2500
     assert ckpt["loop"]["memory_resets"] == 3
     assert json.loads(ckpt["args"])["env_id"] == "Hopper-v4"
@@ -424,8 +423,7 @@ def test_post_reset_collection_counted_or_extra_env_steps(tmp_path, monkeypatch,
                     batch_size=32, hidden_dim=16, eval_freq=0, log_freq=50, progress_freq=1000, track_wsr_freq=0,
                     checkpoint_freq=1000, runs_dir=str(tmp_path))
     run_dir = sac.main(args)
-    with open(glob.glob(os.path.join(run_dir, "checkpoints", "*.msgpack"))[-1], "rb") as f:
-        counters = serialization.msgpack_restore(f.read())["loop"]
+    counters = sac.read_checkpoint(glob.glob(os.path.join(run_dir, "checkpoints", "*.msgpack"))[-1])["loop"]
     s = scalars(run_dir)
     buffer = dict(s["charts/buffer_size"])
     assert counters["memory_resets"] == 2  # at 400 and 800

@@ -147,8 +147,7 @@ def test_curves_and_feasible_read_dqn_checkpoints_with_gradient_shrinkage(tmp_pa
     # Eq. 2 on the probe gradients, computed here from the checkpoint files
     probe = {}
     for step in (200, 400, 600):
-        with open(os.path.join(run, "checkpoints", f"step_{step:08d}.msgpack"), "rb") as f:
-            g = serialization.msgpack_restore(f.read())["probe_gradients"]["params"]
+        g = dqn.read_checkpoint(os.path.join(run, "checkpoints", f"step_{step:08d}.msgpack"))["probe_gradients"]["params"]
         probe[step] = [g[layer]["kernel"] for layer in sorted(g)]
     for step, prev in ((400, 200), (600, 400)):
         expected = np.mean([np.mean(np.abs(a) < np.abs(b)) for a, b in zip(probe[step], probe[prev])])
