@@ -21,6 +21,7 @@ import math
 import os
 import random
 import signal
+import socket
 import sys
 import time
 import zipfile
@@ -36,7 +37,10 @@ import numpy as np
 import optax
 import tyro
 from flax import serialization
-from tensorboardX import SummaryWriter
+from tensorboard.compat.proto import event_pb2, summary_pb2
+from tensorboard.plugins.text import metadata as text_metadata
+from tensorboard.summary.writer.record_writer import RecordWriter
+from tensorboard.util import tensor_util
 
 import common_prune as cp
 
@@ -1149,6 +1153,48 @@ EXIT_NONFINITE = 3  # a loss or a parameter became NaN or infinite: the last goo
 def fail(msg: str):
     """A user's mistake or a damaged file: one line, exit status 1."""
     raise SystemExit(f"error: {msg}")
+
+
+class SummaryWriter:
+    """TensorBoard events, written in this process (tensorboard's record format, torch's SummaryWriter's
+    method names): a full disk is one line and exit 1, never a writer thread's traceback or a hang."""
+
+    def __init__(self, log_dir: str, purge_step: Optional[int] = None):
+        self.path = os.path.join(log_dir, f"events.out.tfevents.{time.time():.6f}.{socket.gethostname()}.{os.getpid()}")
+        try:
+            self._records = RecordWriter(open(self.path, "ab"))
+        except OSError as e:
+            fail(f"the event file {self.path} cannot be written ({e.strerror})")
+        self._add(event_pb2.Event(file_version="brain.Event:2"))
+        if purge_step is not None:  # resumed: TensorBoard drops the earlier sessions' events from this step on
+            self._add(event_pb2.Event(step=purge_step, session_log=event_pb2.SessionLog(status=event_pb2.SessionLog.START)))
+
+    def _add(self, event):
+        event.wall_time = time.time()
+        self._io(self._records.write, event.SerializeToString())
+
+    def _io(self, operation, *data):
+        try:
+            operation(*data)
+        except OSError as e:
+            fail(f"the event file {self.path} cannot be written ({e.strerror})")
+
+    def add_scalar(self, tag: str, value: float, step: int):
+        summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag=tag, simple_value=float(value))])
+        self._add(event_pb2.Event(step=int(step), summary=summary))
+
+    def add_text(self, tag: str, text: str, step: int = 0):
+        value = summary_pb2.Summary.Value(
+            tag=tag, metadata=text_metadata.create_summary_metadata(display_name=None, description=None),
+            tensor=tensor_util.make_tensor_proto(np.array(text, dtype=object)))
+        self._add(event_pb2.Event(step=step, summary=summary_pb2.Summary(value=[value])))
+
+    def flush(self):
+        self._io(self._records.flush)
+
+    def close(self):
+        if not self._records.closed:
+            self._io(self._records.close)
 
 
 def format_duration(seconds: float) -> str:

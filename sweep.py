@@ -196,9 +196,12 @@ def expand(args: Args, extra: List[str]) -> List[Run]:
         grid = Grid(args.envs, args.methods, args.sparsities or (), args.seeds, args.total_timesteps or PAPER_STEPS)
     else:
         grid = GRIDS[args.grid]
-    envs, methods = args.envs or grid.envs, args.methods or grid.methods
-    sparsities = args.sparsities if args.sparsities is not None else grid.sparsities
-    seeds, steps = args.seeds or grid.seeds, args.total_timesteps or grid.total_timesteps
+    if args.total_timesteps is not None and args.total_timesteps <= 0:
+        fail(f"--total-timesteps must be a positive integer, got {args.total_timesteps}")
+    unique = lambda values: tuple(dict.fromkeys(values))  # noqa: E731 - `--seeds 1 1` is one seed, not one run twice
+    envs, methods = unique(args.envs or grid.envs), unique(args.methods or grid.methods)
+    sparsities = unique(args.sparsities if args.sparsities is not None else grid.sparsities)
+    seeds, steps = unique(args.seeds or grid.seeds), args.total_timesteps or grid.total_timesteps
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         fail(f"--methods {' '.join(unknown)}: unknown; allowed: {', '.join(METHODS)}")
@@ -552,8 +555,13 @@ def main(argv: List[str]) -> int:
         fail(f"--workers must be a positive integer, got {args.workers}")
     if args.gpus < 0:
         fail(f"--gpus must be >= 0, got {args.gpus}")
+    for flag, value in (("--sps", args.sps), ("--checkpoint-freq", args.checkpoint_freq)):
+        if value is not None and not value > 0:
+            fail(f"{flag} must be a positive number, got {value}")
     runs = expand(args, extra)
     sweep_dir = os.path.abspath(args.sweep_dir or os.path.join("sweeps", args.grid))
+    if os.path.exists(sweep_dir) and not os.path.isdir(sweep_dir):
+        fail(f"--sweep-dir {sweep_dir} is a file, not a folder")
     if args.launcher == "print":
         for run in runs:
             action, cmd = plan(run, sweep_dir, args)
@@ -572,10 +580,11 @@ def main(argv: List[str]) -> int:
           f"(~{hours / max(1, args.workers or len(os.sched_getaffinity(0))):.1f} h on this machine's pool)", flush=True)
     if args.dry_run:
         return 0
+    check_run_flags(runs, sweep_dir, args)
     os.makedirs(os.path.join(sweep_dir, "logs"), exist_ok=True)
     os.makedirs(os.path.join(sweep_dir, "runs"), exist_ok=True)
     lock = hold_lock(sweep_dir)  # noqa: F841 - held until this process ends
-    previous = read_status(sweep_dir)
+    previous = read_status(sweep_dir, keep_bad=True)
     status = Status(sweep_dir, runs, args, [sys.executable] + sys.argv)
     for run in runs:  # tries add up over invocations of the sweep
         status.state[run.name]["attempts"] = previous.get(run.name, {}).get("attempts", 0)
@@ -600,12 +609,44 @@ def hold_lock(sweep_dir: str):
     return f
 
 
-def read_status(sweep_dir: str) -> dict:
+def read_status(sweep_dir: str, keep_bad: bool = False) -> dict:
+    """The runs' states of the folder's sweep.json ({} if there is none). One that cannot be read is
+    moved aside to sweep.json.bad-N with a warning when `keep_bad` (the sweep then starts a new one)."""
+    path = os.path.join(sweep_dir, "sweep.json")
     try:
-        with open(os.path.join(sweep_dir, "sweep.json")) as f:
-            return json.load(f)["runs"]
-    except (OSError, ValueError, KeyError):
+        with open(path) as f:
+            runs = json.load(f)["runs"]
+        if not isinstance(runs, dict):
+            raise ValueError("not a table of runs")
+        return runs
+    except FileNotFoundError:
         return {}
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        if keep_bad:
+            aside = next(f"{path}.bad-{i}" for i in range(1, 10_000) if not os.path.exists(f"{path}.bad-{i}"))
+            os.rename(path, aside)
+            say(f"warning: {path} cannot be read ({type(e).__name__}); kept as {aside}, the attempt counts start at 0")
+        return {}
+
+
+def check_run_flags(runs: List[Run], sweep_dir: str, args: Args):
+    """Each script's own argument check on the first command line of its runs to start, once, before
+    any run starts: a bad flag after `--`, an unknown env or a bad --checkpoint-freq is one line here,
+    not a failure of every run. Nothing is written."""
+    checked = set()
+    for run in runs:
+        action, cmd = plan(run, sweep_dir, args)
+        if action != "start" or run.script in checked:
+            continue
+        checked.add(run.script)
+        code = (f"import sys, tyro; sys.path.insert(0, {HERE!r}); import {run.script[:-3]} as s; "
+                f"s.resolve_args(tyro.cli(s.Args, args=sys.argv[1:]))")
+        out = subprocess.run([sys.executable, "-c", code, *cmd[2:]], capture_output=True, text=True)
+        if out.returncode != 0:
+            lines = [line.strip("│╭╮╰╯─ ") for line in out.stderr.strip().splitlines()]  # (tyro draws a box)
+            lines = [line for line in lines if line and not line.startswith("For full helptext")]
+            why = next((line for line in lines if line.startswith("error:")), lines[1 if len(lines) > 1 else 0] if lines else "")
+            fail(f"the runs of {run.script} would fail: {why.removeprefix('error: ')} (command: {shlex.join(cmd[2:])})")
 
 
 if __name__ == "__main__":

@@ -113,3 +113,45 @@ def test_a_resume_removes_the_temporary_files_a_killed_run_left(tmp_path, script
     run.writer.close()
     assert sorted(os.listdir(ckpts)) == [script.ROWS_DIR, "step_00000100.msgpack"]
     assert os.listdir(ckpts / script.ROWS_DIR) == []
+
+
+@pytest.mark.parametrize("script", [sac, dqn], ids=["sac", "dqn"])
+def test_a_full_disk_under_the_event_writer_is_one_line(tmp_path, script, monkeypatch):
+    """tensorboard's and tensorboardX's writers write from a thread: a full disk gave that thread's
+    traceback (and with tensorboardX's bounded queue, a run that hung)."""
+    writer = script.SummaryWriter(str(tmp_path))
+
+    def full(data):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(writer._records, "write", full)
+    with pytest.raises(SystemExit) as exc:
+        writer.add_scalar("charts/SPS", 1.0, 1)
+    assert str(exc.value).startswith("error: the event file ") and "No space left" in str(exc.value)
+
+
+@pytest.mark.parametrize("script", [sac, dqn], ids=["sac", "dqn"])
+def test_a_checkpoint_the_disk_refuses_says_whether_an_earlier_one_exists(tmp_path, script, monkeypatch):
+    args = script.resolve_args(script.Args(total_timesteps=1000, learning_starts=100, buffer_size=1000,
+                                           runs_dir=str(tmp_path), run_name="r",
+                                           **({"env_id": "Hopper-v4", "prune_method": "dense"} if script is sac else {})))
+    run = script.Run(args, None)
+
+    class Empty:
+        capacity = 10
+
+        def live_rows(self):
+            return 0, 0
+
+    def full(path, data):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(script, "save_atomic", full)
+    with pytest.raises(SystemExit) as exc:
+        run.checkpoint(100, {"buffer": {}}, Empty(), finite=())
+    assert str(exc.value).endswith("no earlier checkpoint exists")
+    write_checkpoint(script, tmp_path / "r" / "checkpoints" / "step_00000050.msgpack", 50)
+    with pytest.raises(SystemExit) as exc:
+        run.checkpoint(100, {"buffer": {}}, Empty(), finite=())
+    assert str(exc.value).endswith("the previous checkpoint is intact")
+    run.writer.close()

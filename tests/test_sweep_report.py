@@ -200,9 +200,41 @@ def test_sweep_refuses_bad_input():
     for argv, message in ((["custom", "--envs", "Hopper-v4"], "grid custom needs --methods, --seeds"),
                           (["repro", "--methods", "plad", "sac"], "--methods sac: unknown; allowed: dense, plad"),
                           (["repro", "--sparsities", "1.0"], "--sparsities 1.0: a target sparsity must lie strictly"),
-                          (["repro", "--retries", "-1"], "--retries must be >= 0")):
+                          (["repro", "--retries", "-1"], "--retries must be >= 0"),
+                          (["repro", "--total-timesteps", "0"], "--total-timesteps must be a positive"),  # was the 1M default
+                          (["fig5", "--sps", "-5"], "--sps must be a positive"),  # printed negative core-hours
+                          (["repro", "--checkpoint-freq", "0"], "--checkpoint-freq must be a positive")):
         with pytest.raises(SystemExit, match=message):
             sweep.main(argv + ["--dry-run"])
+
+
+def test_sweep_schedules_a_repeated_seed_once():
+    """`--seeds 1 1 --workers 2` scheduled one run twice: two processes wrote one run folder."""
+    args = sweep.tyro.cli(sweep.Args, args=["custom", "--envs", "Hopper-v4", "Hopper-v4", "--methods", "dense", "plad",
+                                            "dense", "--sparsities", "0.9", "0.9", "--seeds", "1", "1", "2"])
+    names = [r.name for r in sweep.expand(args, [])]
+    assert len(names) == len(set(names)) == 4  # 2 seeds x (dense, plad 0.9)
+
+
+def test_sweep_refuses_a_file_as_its_folder_and_bad_run_flags_before_starting(tmp_path):
+    a_file = tmp_path / "f"
+    a_file.write_text("")
+    with pytest.raises(SystemExit, match="is a file, not a folder"):
+        sweep.main(["repro", "--sweep-dir", str(a_file), "--dry-run"])
+    for extra, message in ((["--", "--bogus-flag"], "Unrecognized options: --bogus-flag"),
+                           (["--envs", "Hopper-v9"], "'Hopper-v9' is not a registered")):
+        with pytest.raises(SystemExit, match=message):
+            sweep.main(["custom", "--methods", "dense", "--seeds", "1", "--total-timesteps", "2000",
+                        "--sweep-dir", str(tmp_path / "sw"), *(["--envs", "Hopper-v4"] if "--envs" not in extra else []), *extra])
+    assert not (tmp_path / "sw").exists()  # refused before anything was written
+
+
+def test_a_garbage_sweep_json_is_kept_aside(tmp_path, capsys):
+    (tmp_path / "sweep.json").write_text("{not json")
+    assert sweep.read_status(str(tmp_path)) == {} and (tmp_path / "sweep.json").exists()  # (report.py reads, moves nothing)
+    assert sweep.read_status(str(tmp_path), keep_bad=True) == {}
+    assert (tmp_path / "sweep.json.bad-1").read_text() == "{not json" and not (tmp_path / "sweep.json").exists()
+    assert "kept as" in capsys.readouterr().out
 
 
 TINY = ["--envs", "Hopper-v4", "--seeds", "1", "2", "--total-timesteps", "1500", "--checkpoint-freq", "300",
