@@ -741,6 +741,7 @@ class SummaryWriter:
     def __init__(self, log_dir: str, purge_step: Optional[int] = None):
         self.path = os.path.join(log_dir, f"events.out.tfevents.{time.time():.6f}.{socket.gethostname()}.{os.getpid()}")
         try:
+            os.makedirs(log_dir, exist_ok=True)
             self._records = RecordWriter(open(self.path, "ab"))
         except OSError as e:
             fail(f"the event file {self.path} cannot be written ({e.strerror})")

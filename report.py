@@ -135,15 +135,34 @@ def find_run_dirs(folders: Tuple[str, ...]) -> List[str]:
     return found
 
 
-def load_runs(folders: Tuple[str, ...]) -> List[RunRecord]:
+def read_json(path: str, default=None):
+    """A JSON object from a run folder, or ValueError (one line) if it is not one."""
+    if default is not None and not os.path.isfile(path):
+        return default
+    try:
+        with open(path) as f:
+            value = json.load(f)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{os.path.basename(path)} cannot be read ({type(e).__name__})")
+    if not isinstance(value, dict):
+        raise ValueError(f"{os.path.basename(path)} is not a JSON object")
+    return value
+
+
+def load_runs(folders: Tuple[str, ...], unreadable: Optional[list] = None) -> List[RunRecord]:
+    """The run folders under `folders`; one that cannot be read goes to `unreadable` as (path, why)."""
     records = []
     for run_dir in find_run_dirs(folders):
-        with open(os.path.join(run_dir, "args.json")) as f:
-            args = json.load(f)
-        done = {}
-        if os.path.isfile(os.path.join(run_dir, "done.json")):
-            with open(os.path.join(run_dir, "done.json")) as f:
-                done = json.load(f)
+        try:
+            args, done = read_json(os.path.join(run_dir, "args.json")), read_json(os.path.join(run_dir, "done.json"), {})
+            for key in ("env_id", "prune_method", "seed", "total_timesteps", "target_sparsity"):
+                if key not in args:
+                    raise ValueError(f"args.json has no {key!r}")
+        except ValueError as e:
+            if unreadable is None:
+                raise
+            unreadable.append((run_dir, str(e)))
+            continue
         method = sweep_methods(os.path.dirname(run_dir)).get(os.path.basename(run_dir)) or method_label(args)
         if method == "plad" and "plad_reading" not in args:  # a sweep from before --plad-reading: "plad" was the text's
             method = method_label(args)
@@ -216,12 +235,12 @@ def usable(records: List[RunRecord], at_step: Optional[int]) -> Tuple[List[RunRe
     ok, left_out = [], []
     for r in records:
         reached = int(r.steps.max()) if len(r.steps) else 0
-        if at_step is None and not r.finished:
+        if not len(r.steps):
+            left_out.append((r, "no evaluation (eval/episodic_return) in its events"))
+        elif at_step is None and not r.finished:
             left_out.append((r, f"unfinished (last evaluation at step {reached} of {r.total_timesteps})"))
         elif at_step is not None and reached < at_step:
             left_out.append((r, f"has not reached step {at_step} (last evaluation at step {reached})"))
-        elif not len(r.steps):
-            left_out.append((r, "no evaluation (eval/episodic_return) in its events"))
         else:
             ok.append(r)
     return ok, left_out
@@ -277,9 +296,14 @@ def paper_values(prefer_table1: bool = False) -> Dict[tuple, Tuple[str, float, f
     return out
 
 
+def mean_std(mean: float, std: float, n: int) -> str:
+    """"mean ± std" over n seeds; one seed has no spread to show (its sample std is undefined)."""
+    return f"{mean:.1f} ± {std:.1f}" if n > 1 else f"{mean:.1f}"
+
+
 def cell_text(cell: Optional[Cell], paper: Optional[tuple]) -> str:
-    ours = "-" if cell is None else (f"{cell.mean:.1f} ± {cell.std:.1f} (n={len(cell.seeds)})" if np.isfinite(cell.mean)
-                                     else f"no dense reference (n={len(cell.seeds)})")
+    ours = "-" if cell is None else (f"{mean_std(cell.mean, cell.std, len(cell.seeds))} (n={len(cell.seeds)})"
+                                     if np.isfinite(cell.mean) else f"no dense reference (n={len(cell.seeds)})")
     return ours + (f" [paper {paper[1]:.1f} ± {paper[2]:.1f}]" if paper else "")
 
 
@@ -331,8 +355,8 @@ def markdown_tables(cells: Dict[tuple, Cell], paper: dict, paper_table1: dict) -
         out.append("### Dense SAC, raw final return (the 100% of each env)\n")
         out.append("| env | mean ± std | seeds | steps |\n|---|---|---|---|")
         for env, c in sorted(dense.items()):
-            std = float(np.std(c.finals, ddof=1)) if len(c.finals) > 1 else 0.0
-            out.append(f"| {env} | {np.mean(c.finals):.1f} ± {std:.1f} | {len(c.seeds)} | {c.steps} |")
+            std = float(np.std(c.finals, ddof=1)) if len(c.finals) > 1 else float("nan")
+            out.append(f"| {env} | {mean_std(np.mean(c.finals), std, len(c.finals))} | {len(c.seeds)} | {c.steps} |")
         out.append("")
     return "\n".join(out)
 
@@ -400,8 +424,9 @@ def aggregates(cells: Dict[tuple, Cell], reps: int, seed: int) -> Tuple[str, Lis
     rows = []
     for k in sorted(matrices, key=lambda k: (k[1], method_rank(k[0]), k[2])):
         n = names[k]
-        lines.append(f"| {n} | {len(envs_of[k])} | {matrices[k].shape[0]} | {100 * iqm[n][0]:.1f} | "
-                     f"[{100 * iqm_ci[n][0][0]:.1f}, {100 * iqm_ci[n][1][0]:.1f}] |")
+        ci = (f"[{100 * iqm_ci[n][0][0]:.1f}, {100 * iqm_ci[n][1][0]:.1f}]" if matrices[k].shape[0] > 1
+              else "n/a, 1 run per env")  # a bootstrap over one run per env is no interval
+        lines.append(f"| {n} | {len(envs_of[k])} | {matrices[k].shape[0]} | {100 * iqm[n][0]:.1f} | {ci} |")
         rows.append({"kind": "iqm", "method": k[0], "sparsity": k[1], "variant": k[2], "value": iqm[n][0],
                      "ci_low": iqm_ci[n][0][0], "ci_high": iqm_ci[n][1][0]})
     pairs = {}
@@ -421,7 +446,8 @@ def aggregates(cells: Dict[tuple, Cell], reps: int, seed: int) -> Tuple[str, Lis
         for p in sorted(pairs, key=lambda p: labels[p]):
             n = labels[p]
             value, (low, high) = float(np.ravel(prob[n])[0]), np.ravel(prob_ci[n])[:2].astype(float)
-            lines.append(f"| {n} | {value:.2f} | [{low:.2f}, {high:.2f}] |")
+            ci = f"[{low:.2f}, {high:.2f}]" if pairs[p][0].shape[0] > 1 else "n/a, 1 run per env"
+            lines.append(f"| {n} | {value:.2f} | {ci} |")
             rows.append({"kind": "probability_of_improvement", "method": f"{p[0][0]} > {p[1][0]}", "sparsity": p[0][1],
                          "variant": p[0][2], "value": value, "ci_low": low, "ci_high": high})
     return "\n".join(lines) + "\n", rows
@@ -525,21 +551,27 @@ def main(argv: Optional[List[str]] = None) -> str:
     if args.at_step is not None and args.at_step <= 0:
         fail(f"--at-step must be a positive integer, got {args.at_step}")
     sweep_methods.cache_clear()  # a sweep.json may have changed since an earlier call in this process
-    records = load_runs(args.folders)
-    if not records:
+    unreadable = []
+    records = load_runs(args.folders, unreadable)
+    if not records and not unreadable:
         fail(f"no run folders (with an args.json) under {', '.join(args.folders)}")
     mark_variants(records)
     ok, left_out = usable(records, args.at_step)
     cells = make_cells(ok, args.last_evals, args.at_step)  # refuses a mixed cell before anything is written
     out_dir = args.out or os.path.join(args.folders[0], "report")
-    os.makedirs(out_dir, exist_ok=True)
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+        save_atomic(os.path.join(out_dir, "report.md"), "")  # (written again below; here: can it be written at all)
+    except OSError as e:
+        fail(f"--out {out_dir!r} is not a writable folder ({e.strerror})")
     paper = paper_values()
     final = (f"mean of the last {args.last_evals} evaluations" + (f" at or before step {args.at_step}" if args.at_step else ""))
     text = [f"# Report: {', '.join(args.folders)}\n", f"Final performance = {final} (eval/episodic_return, "
             f"deterministic policy). {len(ok)} runs counted.\n", markdown_tables(cells, paper, paper_values(prefer_table1=True))]
     agg_text, agg_rows = aggregates(cells, args.bootstrap_reps, args.bootstrap_seed) if cells else ("", [])
     text.append(agg_text)
-    not_counted = [f"{os.path.relpath(r.path)}: {why}" for r, why in left_out] + missing_from_sweeps(args.folders, records)
+    not_counted = [f"{os.path.relpath(path)}: {why}" for path, why in unreadable]
+    not_counted += [f"{os.path.relpath(r.path)}: {why}" for r, why in left_out] + missing_from_sweeps(args.folders, records)
     no_dense = sorted({c.env for c in cells.values() if not np.all(np.isfinite(c.normalized))})
     if no_dense:
         not_counted += [f"env {env}: no finished dense SAC run to normalize by" for env in no_dense]
@@ -548,11 +580,13 @@ def main(argv: Optional[List[str]] = None) -> str:
     save_atomic(os.path.join(out_dir, "report.md"), report)
     write_csv(os.path.join(out_dir, "report.csv"), cells, paper)
     save_atomic(os.path.join(out_dir, "aggregates.csv"), to_csv(agg_rows))
-    if args.plots:
+    plots = args.plots and bool(ok)  # (no run to plot: no empty figure)
+    if plots:
         plot_curves(ok, os.path.join(out_dir, "curves.png"), args.at_step)
         plot_sparsity(cells, os.path.join(out_dir, "sparsity.png"))
     print(report)
-    print(f"written to {out_dir}/: report.md, report.csv, aggregates.csv" + (", curves.png, sparsity.png" if args.plots else ""))
+    print(f"written to {out_dir}/: report.md, report.csv, aggregates.csv" + (", curves.png, sparsity.png" if plots else "")
+          + ("" if ok else " (no run could be counted: see Not counted)"))
     return out_dir
 
 

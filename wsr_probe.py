@@ -188,6 +188,14 @@ def curves(runs: Positional[List[str]], k: int = 1, out: Optional[str] = None):
     """
     if k < 1:
         fail(f"--k must be a positive integer, got {k}")
+    if len(runs) > 1:  # several runs are seeds of one configuration: one script, env, method and sparsity
+        kinds = {}
+        for r in runs:
+            ckpt = load_checkpoint(checkpoint_paths(r)[-1])
+            kinds.setdefault((ckpt.algorithm, ckpt.args.env_id, ckpt.args.prune_method, ckpt.args.target_sparsity), []).append(r)
+        if len(kinds) > 1:
+            fail("the runs of one curve must be seeds of one configuration; these differ: " + "; ".join(
+                f"{', '.join(rs)} ({a}, {env}, {method}, sparsity {sparsity})" for (a, env, method, sparsity), rs in kinds.items()))
     all_rows = [run_curves(r, k) for r in runs]  # everything is read before anything is written
     for run_dir, rows in zip(runs, all_rows):
         write_csv(os.path.join(run_dir, "curves.csv"), rows, ["step", "network", "layer", "metric", "value"])

@@ -147,6 +147,42 @@ def test_report_names_each_reading_of_plad(tmp_path):
                       "old_reference": "plad-reference"}
 
 
+def test_report_lists_runs_it_cannot_read_or_count_and_never_crashes(tmp_path):
+    """Before: garbage or a JSON list in args.json was a traceback; a folder whose runs had no
+    evaluation (or --at-step past all of them) crashed in matplotlib after writing report.md."""
+    runs = tmp_path / "runs"
+    write_run(runs, "noeval", H, "dense", 1, [])  # as --eval-freq 0 writes it
+    for name, text in (("garbage", "{not json"), ("a_list", "[1, 2]"), ("no_env", '{"seed": 1}')):
+        (runs / name).mkdir()
+        (runs / name / "args.json").write_text(text)
+    for argv in ([str(tmp_path)], [str(tmp_path), "--at-step", "100000"]):
+        out_dir = report.main(argv + ["--out", str(tmp_path / "out")])
+        text = (tmp_path / "out" / "report.md").read_text()
+        section = text[text.index("### Not counted"):]
+        for name, why in (("garbage", "args.json cannot be read"), ("a_list", "not a JSON object"),
+                          ("no_env", "has no 'env_id'"), ("noeval", "no evaluation")):
+            assert name in section and why in section, (name, section)
+        assert out_dir == str(tmp_path / "out") and not (tmp_path / "out" / "curves.png").exists()
+
+
+def test_report_refuses_an_out_that_is_not_a_folder(tmp_path):
+    write_run(tmp_path / "runs", "d", H, "dense", 1, [0, 100])
+    (tmp_path / "afile").write_text("")
+    for out in (str(tmp_path / "afile"), "/proc/x"):
+        with pytest.raises(SystemExit, match="--out .* is not a writable folder"):
+            report.main([str(tmp_path), "--out", out, "--no-plots"])
+
+
+def test_report_shows_one_seed_without_a_spread(tmp_path):
+    """A one-seed cell printed "351.1 ± 0.0 (n=1)" and its rliable CI [242.9, 242.9]."""
+    runs = tmp_path / "runs"
+    for env, method, seed, evals in RUNS:
+        if seed == 1:
+            write_run(runs, f"{env}__{method}__s{seed}", env, method, seed, evals)
+    text = open(os.path.join(report.main([str(tmp_path), "--no-plots", "--last-evals", "2"]), "report.md")).read()
+    assert "± 0.0" not in text and "116.7 (n=1)" in text and "n/a, 1 run per env" in text  # plad 350 of dense 300
+
+
 def test_paper_values_typed_from_the_tables():
     """Spot checks against the paper (cells read off Tables 1-5), and the table's shape: 4 envs x
     8 methods x 5 sparsities in Tables 2-5, 4 envs x 4 methods x 2 sparsities in Table 1."""

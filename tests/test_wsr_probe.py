@@ -75,14 +75,14 @@ def test_prune_one_shot_reaches_the_ratio_by_magnitude():
     np.testing.assert_array_equal(pruned["b"], np.ones(5))
 
 
-def write_checkpoint(run_dir, step, actor_kernel, critic_kernel, version=sac.CHECKPOINT_FORMAT):
+def write_checkpoint(run_dir, step, actor_kernel, critic_kernel, version=sac.CHECKPOINT_FORMAT, env_id="Hopper-v4"):
     """A hand-made checkpoint of a dense run: one kernel per network."""
     actor = {"params": {"fc1": {"kernel": actor_kernel, "bias": np.zeros(actor_kernel.shape[1])}}}
     critic = {"qf1": {"params": {"fc1": {"kernel": critic_kernel, "bias": np.zeros(1)}}},
               "qf2": {"params": {"fc1": {"kernel": critic_kernel, "bias": np.zeros(1)}}}}
     none = lambda t: jax.tree_util.tree_map(lambda _: None, t)  # noqa: E731
     payload = {"format_version": version, "algorithm": "sac", "step": step,
-               "args": json.dumps(dataclasses.asdict(sac.Args(prune_method="dense"))),
+               "args": json.dumps(dataclasses.asdict(sac.Args(prune_method="dense", env_id=env_id))),
                "state": {"actor_params": actor, "critic_params": critic}, "masks": {"actor": none(actor), "critic": none(critic)}}
     os.makedirs(os.path.join(run_dir, "checkpoints"), exist_ok=True)
     with open(os.path.join(run_dir, "checkpoints", f"step_{step:08d}.msgpack"), "wb") as f:
@@ -108,6 +108,18 @@ def test_wsr_and_overlap_on_hand_made_checkpoints_equal_the_hand_count(tmp_path)
     write_checkpoint(run, 200, a1_alt, c * 0.5)
     assert [r["value"] for r in wsr_probe.run_curves(run, 1)
             if (r["step"], r["network"], r["metric"]) == (200, "actor", "overlap")] == [0.5]
+
+
+def test_curves_refuses_runs_of_different_configurations_as_seeds_of_one(tmp_path):
+    """Given a SAC run and a DQN run (or two envs), curves plotted them together as seeds."""
+    for name, env in (("a", "Hopper-v4"), ("b", "Hopper-v4"), ("c", "Ant-v4")):
+        for step in (100, 200):
+            write_checkpoint(str(tmp_path / name), step, np.ones((1, 2)) * step, np.ones((2, 1)), env_id=env)
+    with pytest.raises(SystemExit, match="must be seeds of one configuration.*Ant-v4"):
+        wsr_probe.curves([str(tmp_path / "a"), str(tmp_path / "c")], out=str(tmp_path / "out"))
+    assert not (tmp_path / "out").exists() and not (tmp_path / "a" / "curves.csv").exists()
+    wsr_probe.curves([str(tmp_path / "a"), str(tmp_path / "b")], out=str(tmp_path / "out"))
+    assert (tmp_path / "out" / "wsr.png").exists()
 
 
 def test_gaussian_demo_matches_the_closed_form():
