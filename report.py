@@ -99,6 +99,8 @@ def read_scalar(run_dir: str, tag: str) -> Tuple[np.ndarray, np.ndarray]:
 def method_label(args: dict) -> str:
     """The sweep's method name of a run, read from its arguments (see sweep.METHODS)."""
     method = args["prune_method"]
+    if method == "dense" and args.get("dwr"):  # a dense control with PlaD's DWR: never the 100% of an env
+        return "dense-layernorm" if args.get("dwr_form") == "layernorm" else "dense-dwr"
     if method == "plad":
         if not args["memory_reset"]:  # Table 1's and Fig. 6's ablations, in either reading (a variant tells them apart)
             return "plad-small-buffer" if args["buffer_size"] <= 200_000 else "plad-no-reset"
@@ -166,7 +168,7 @@ def load_runs(folders: Tuple[str, ...], unreadable: Optional[list] = None) -> Li
         method = sweep_methods(os.path.dirname(run_dir)).get(os.path.basename(run_dir)) or method_label(args)
         if method == "plad" and "plad_reading" not in args:  # a sweep from before --plad-reading: "plad" was the text's
             method = method_label(args)
-        sparsity = None if method in (DENSE, "dqn-dense") else float(args["target_sparsity"])
+        sparsity = None if method.startswith(DENSE) or method == "dqn-dense" else float(args["target_sparsity"])
         steps, returns = read_scalar(run_dir, EVAL_TAG)
         records.append(RunRecord(run_dir, args["env_id"], method, sparsity, int(args["seed"]), int(args["total_timesteps"]),
                                  done.get("total_timesteps", -1) >= args["total_timesteps"], steps, returns, args))
@@ -350,6 +352,16 @@ def markdown_tables(cells: Dict[tuple, Cell], paper: dict, paper_table1: dict) -
                                   paper_table1.get((env, PAPER_ROW.get(method, method), s)) if not variant else None)
                         for env in envs]
                 out.append(f"| {method}{' [' + variant + ']' if variant else ''} | {s:g} | " + " | ".join(line) + " |")
+        out.append("")
+    controls = sorted({c.method for c in cells.values() if c.sparsity is None and c.method not in (DENSE, "dqn-dense")})
+    if controls:
+        out.append("### Dense controls, % of dense SAC (dense-layernorm: the reference reading's LayerNorms, no pruning, "
+                   "no reset)\n")
+        out.append("| method | " + " | ".join(envs) + " |\n|---|" + "---|" * len(envs))
+        for method in controls:
+            line = [cell_text(next((c for c in cells.values() if (c.env, c.method, c.sparsity) == (env, method, None)), None),
+                              None) for env in envs]
+            out.append(f"| {method} | " + " | ".join(line) + " |")
         out.append("")
     if dense:
         out.append("### Dense SAC, raw final return (the 100% of each env)\n")

@@ -52,6 +52,8 @@ class Method:
 
 METHODS: Dict[str, Method] = {
     "dense": Method(SAC, ("--prune-method", "dense"), sparse=False),
+    # the control for the reference reading's DWR: dense SAC with the same LayerNorms, nothing else changed
+    "dense-layernorm": Method(SAC, ("--prune-method", "dense", "--dwr", "--dwr-form", "layernorm"), sparse=False),
     "plad": Method(SAC, ("--prune-method", "plad")),  # the reference code's reading, the default (README)
     "plad-text": Method(SAC, ("--prune-method", "plad", "--plad-reading", "text")),  # the paper's text
     "plad-no-dwr": Method(SAC, ("--prune-method", "plad", "--no-dwr")),  # Table 1
@@ -103,7 +105,8 @@ GRIDS: Dict[str, Grid] = {
 
 # Steps per second of one training process, measured on one core of the 2-core Intel Xeon that
 # built this project (charts/SPS medians of the README's learning checks); --sps overrides.
-MEASURED_SPS = {"dense": 101, "plad": 61, "plad-text": 87, "plad-no-dwr": 95, "plad-no-reset": 87,
+MEASURED_SPS = {"dense": 101, "dense-layernorm": 78,  # (dense-layernorm: dense's 101 x the LayerNorm's update-rate
+                "plad": 61,                        # cost, 0.771 in benchmarks/sac_sps.py; not run to the end here) "plad-text": 87, "plad-no-dwr": 95, "plad-no-reset": 87,
                 "plad-small-buffer": 87, "random": 95, "magnitude": 95, "static": 90, "set": 88, "rigl": 82,
                 "rlx2": 66, "rlx2-3m": 66, "dqn-dense": 42}
 
@@ -116,7 +119,7 @@ class Args:
     envs: Optional[Tuple[str, ...]] = None
     """envs of the grid (None: the grid's own)"""
     methods: Optional[Tuple[str, ...]] = None
-    """methods of the grid (None: the grid's own): dense, plad, plad-text, plad-no-dwr, plad-no-reset,
+    """methods of the grid (None: the grid's own): dense, dense-layernorm, plad, plad-text, plad-no-dwr, plad-no-reset,
     plad-small-buffer, random, magnitude, static, set, rigl, rlx2, rlx2-3m, dqn-dense"""
     sparsities: Optional[Tuple[float, ...]] = None
     """target sparsities of the sparse methods (None: the grid's own)"""

@@ -183,6 +183,20 @@ def test_report_shows_one_seed_without_a_spread(tmp_path):
     assert "± 0.0" not in text and "116.7 (n=1)" in text and "n/a, 1 run per env" in text  # plad 350 of dense 300
 
 
+def test_dense_layernorm_is_a_control_normalized_by_plain_dense_sac(tmp_path):
+    """The reference reading's LayerNorms in dense SAC (issue 24's control) must never be read as
+    dense SAC, the 100% of an env: it gets its own label and row, in % of plain dense SAC."""
+    runs = tmp_path / "runs"
+    write_run(runs, "d1", H, "dense", 1, [0, 300])
+    write_run(runs, "d2", H, "dense", 2, [0, 500])  # dense SAC: 400
+    write_run(runs, "ln1", H, "dense", 1, [0, 600], dwr=True, dwr_form="layernorm")
+    write_run(runs, "ln2", H, "dense", 2, [0, 200], dwr=True, dwr_form="layernorm")  # 100% and 50% of 400
+    assert sorted(r.method for r in report.load_runs((str(tmp_path),))) == ["dense", "dense", "dense-layernorm", "dense-layernorm"]
+    text = open(os.path.join(report.main([str(tmp_path), "--no-plots", "--last-evals", "1"]), "report.md")).read()
+    assert "| dense-layernorm | 100.0 ± 70.7 (n=2) |" in text and f"| {H} | 400.0 ± 141.4 | 2 |" in text
+    assert "dense-layernorm" in sweep.METHODS and "--dwr-form" in sweep.METHODS["dense-layernorm"].flags
+
+
 def test_paper_values_typed_from_the_tables():
     """Spot checks against the paper (cells read off Tables 1-5), and the table's shape: 4 envs x
     8 methods x 5 sparsities in Tables 2-5, 4 envs x 4 methods x 2 sparsities in Table 1."""
