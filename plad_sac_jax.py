@@ -17,7 +17,6 @@ the training loop; after it the replay buffer, the checks of the flags and the r
 import dataclasses
 import glob
 import json
-import math
 import os
 import random
 import signal

@@ -24,7 +24,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import tyro
-from flax import serialization
 from tyro.conf import Positional
 
 import common_prune as cp

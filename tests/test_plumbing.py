@@ -8,7 +8,6 @@ import os
 
 import numpy as np
 import pytest
-from flax import serialization
 
 import plad_dqn_jax as dqn
 import plad_sac_jax as sac

@@ -248,7 +248,7 @@ def test_sweep_grids_names_and_plans(tmp_path):
 
 def test_sweep_refuses_bad_input():
     for argv, message in ((["custom", "--envs", "Hopper-v4"], "grid custom needs --methods, --seeds"),
-                          (["repro", "--methods", "plad", "sac"], "--methods sac: unknown; allowed: dense, plad"),
+                          (["repro", "--methods", "plad", "sac"], "--methods sac: unknown; allowed: dense, dense-layernorm, plad"),
                           (["repro", "--sparsities", "1.0"], "--sparsities 1.0: a target sparsity must lie strictly"),
                           (["repro", "--retries", "-1"], "--retries must be >= 0"),
                           (["repro", "--total-timesteps", "0"], "--total-timesteps must be a positive"),  # was the 1M default
