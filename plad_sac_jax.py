@@ -726,9 +726,10 @@ def train(args, resumed: Optional[dict], stop) -> str:
                 writer.add_scalar("sparsity/critic", cp.sparsity_report(masks.critic)["total"], global_step)
         if args.track_wsr_freq and global_step % args.track_wsr_freq == 0:
             current = agent.used_weights_of(state, masks)
-            for net, new, old in zip(("actor", "critic"), current, wsr_reference):  # Eq. 2, k = --track-wsr-freq
+            for net, new, old, net_masks in zip(("actor", "critic"), current, wsr_reference, masks):  # Eq. 2, k = --track-wsr-freq
                 layers = cp.layer_wsr(new, old)
                 writer.add_scalar(f"plasticity/wsr_{net}", cp.model_wsr(layers, members=WSR_MEMBERS[net]), global_step)
+                writer.add_scalar(cp.plasticity_tag("grown", net), cp.growing_fraction(new, old, net_masks), global_step)
                 for name, value in layers.items():
                     writer.add_scalar(f"plasticity/wsr_{net}/{name}", value, global_step)
             wsr_reference = current
@@ -773,19 +774,31 @@ def preactivations(module, params, layer_norm: bool, *inputs) -> dict:
 
 
 def diagnostics(sac: SAC, state: SACState, masks: PerNetwork, batch) -> dict:
-    """What the networks compute on a batch: each hidden layer's pre-activation RMS and its fraction
-    of dead units (ReLU: no positive pre-activation on the whole batch), and the policy's entropy
-    estimate -mean log pi."""
+    """What the networks compute on a batch: each hidden layer's pre-activation RMS (qf1 stands for
+    both critics), the policy's entropy estimate -mean log pi, and the plasticity metrics of
+    common_prune (dormant units, srank, effective rank, feature, parameter and gradient norms; the
+    gradients of this batch's losses w.r.t. the raw weights, as the optimizer gets them)."""
+    args = sac.args
     actor_used, critic_used = used_weights_of(sac, state, masks)
+    activation = ACTIVATIONS[args.activation]
     out = {}
-    nets = {"actor": preactivations(sac.actor, actor_used, sac.actor.layer_norm, batch.obs),
-            "critic": preactivations(sac.qf, critic_used["qf1"], sac.qf.layer_norm, batch.obs, batch.actions)}  # qf1 stands for both
-    for net, layers in nets.items():
-        for name, z in layers.items():
+    nets = {"actor": [preactivations(sac.actor, actor_used, sac.actor.layer_norm, batch.obs)],
+            "critic": [preactivations(sac.qf, critic_used[m], sac.qf.layer_norm, batch.obs, batch.actions)
+                       for m in ("qf1", "qf2")]}
+    for net, members in nets.items():
+        for name, z in members[0].items():
             out[f"diagnostics/preact_rms/{net}/{name}"] = jnp.sqrt(jnp.mean(jnp.square(z)))
-            out[f"diagnostics/dead_units/{net}/{name}"] = jnp.mean(jnp.all(z <= 0, axis=0))
+        out.update(cp.activation_metrics([{name: activation(z) for name, z in m.items()} for m in members], net))
     mean, log_std = sac.actor.apply(actor_used, batch.obs)
     out["diagnostics/entropy"] = -jnp.mean(sample_action(sac, mean, log_std, state.key)[1])
+    td_key, pi_key = jax.random.split(jax.random.fold_in(state.key, 1))
+    td_target = soft_td_target(sac, state, masks, batch, td_key)
+    critic_grads = jax.grad(lambda raw: critic_loss(sac, used_weights(raw, masks.critic, CRITIC_HEADS, args),
+                                                    batch, td_target)[0])(state.critic_params)
+    actor_grads = jax.grad(lambda raw: actor_loss(sac, used_weights(raw, masks.actor, ACTOR_HEADS, args), critic_used,
+                                                  batch, jnp.exp(state.log_alpha), pi_key)[0])(state.actor_params)
+    out.update(cp.norm_metrics(state.actor_params, actor_grads, "actor"))
+    out.update(cp.norm_metrics(state.critic_params, critic_grads, "critic"))
     return out
 
 

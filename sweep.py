@@ -105,8 +105,8 @@ GRIDS: Dict[str, Grid] = {
 
 # Steps per second of one training process, measured on one core of the 2-core Intel Xeon that
 # built this project (charts/SPS medians of the README's learning checks); --sps overrides.
-MEASURED_SPS = {"dense": 101, "dense-layernorm": 78,  # (dense-layernorm: dense's 101 x the LayerNorm's update-rate
-                "plad": 61,                        # cost, 0.771 in benchmarks/sac_sps.py; not run to the end here) "plad-text": 87, "plad-no-dwr": 95, "plad-no-reset": 87,
+MEASURED_SPS = {"dense": 101, "plad": 61, "plad-text": 87, "plad-no-dwr": 95, "plad-no-reset": 87,
+                "dense-layernorm": 78,  # dense's 101 x the LayerNorm's update-rate cost, 0.771 in benchmarks/sac_sps.py
                 "plad-small-buffer": 87, "random": 95, "magnitude": 95, "static": 90, "set": 88, "rigl": 82,
                 "rlx2": 66, "rlx2-3m": 66, "dqn-dense": 42}
 

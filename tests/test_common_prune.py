@@ -352,3 +352,70 @@ def test_grown_weights_restart_from_zero_with_zeroed_adam_moments():
         k = np.asarray(tree["k"])
         assert np.all(k[g] == 0.0) and np.all(k[np.asarray(new["k"]) == 0] == 0.0) and np.all(k[kept] != 0.0)
         assert np.all(np.asarray(tree["b"]) != 0.0)  # biases untouched
+
+
+# --- The field's plasticity metrics, on hand-made examples worked out by hand ----------------------
+def layer_with_two_dead_units():
+    """Units' mean |activation| over the batch: 0, 0, 0.04, 7.96; the layer's mean of those is 2.0,
+    so the scores are 0, 0, 0.02, 3.98: tau = 0 finds the two dead units, tau = 0.025 also unit 2
+    (whose unnormalized 0.04 is above tau)."""
+    return jnp.array([[0.0, 0.0, -0.02, 7.96],
+                      [0.0, 0.0, 0.06, 7.96]])
+
+
+def test_dormant_ratio_of_a_layer_with_two_dead_units():
+    layer = layer_with_two_dead_units()
+    np.testing.assert_allclose(cp.unit_scores(layer), [0.0, 0.0, 0.02, 3.98], rtol=1e-6)
+    assert float(cp.dormant_ratio(layer, 0.0)) == 0.5
+    assert float(cp.dormant_ratio(layer, 0.025)) == 0.75
+    assert float(cp.dormant_ratio(jnp.zeros((3, 4)), 0.0)) == 1.0  # an all-zero layer is all dormant, not NaN
+
+
+def test_dormant_ratio_of_a_conv_layer_averages_over_positions():
+    """(batch, h, w, channels): a channel is a unit; its positions count like batch rows."""
+    conv = jnp.zeros((2, 3, 3, 4)).at[:, 0, 0, :].set(layer_with_two_dead_units())
+    assert float(cp.dormant_ratio(conv, 0.0)) == 0.5 and float(cp.dormant_ratio(conv, 0.025)) == 0.75
+
+
+def known_features(singular_values, rows=6, seed=0):
+    """A (rows, len(s)) matrix U diag(s) V^T with random orthogonal U and V: its singular values are s."""
+    rng = np.random.default_rng(seed)
+    u = np.linalg.qr(rng.standard_normal((rows, len(singular_values))))[0]
+    v = np.linalg.qr(rng.standard_normal((len(singular_values),) * 2))[0]
+    return jnp.asarray(u @ np.diag(singular_values) @ v.T, jnp.float32)
+
+
+def test_stable_and_effective_rank_of_matrices_of_known_spectrum():
+    # s = (3, 1, 0, 0): partial sums 0.75, 1.0 of the total; srank_0.01 = 2, srank_0.3 = 1;
+    # p = (0.75, 0.25): erank = exp(-(0.75 ln 0.75 + 0.25 ln 0.25)) = exp(0.5623) = 1.7548
+    phi = known_features([3.0, 1.0, 0.0, 0.0])
+    assert int(cp.stable_rank(phi)) == 2 and int(cp.stable_rank(phi, delta=0.3)) == 1
+    assert float(cp.effective_rank(phi)) == pytest.approx(1.7548, abs=1e-3)
+    equal = known_features([2.0, 2.0, 2.0, 0.0])  # rank 3, a flat spectrum: both ranks are 3
+    assert int(cp.stable_rank(equal)) == 3 and float(cp.effective_rank(equal)) == pytest.approx(3.0, abs=1e-3)
+    assert int(cp.stable_rank(jnp.zeros((5, 4)))) == 0 and float(cp.effective_rank(jnp.zeros((5, 4)))) == 0.0
+
+
+def test_activation_metrics_pool_the_members_and_name_the_tags():
+    """Twin critics: member 1 has the two dead units of four, member 2 none: 2 of 8 units."""
+    dead = layer_with_two_dead_units()
+    alive = jnp.array([[1.0, 2.0, 3.0, 4.0], [1.0, 2.0, 3.0, 4.0]])
+    feats = jnp.array([[3.0, 4.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])  # row norms 5 and 0
+    out = cp.activation_metrics([{"fc1": dead, "fc2": feats}, {"fc1": alive, "fc2": feats}], "critic")
+    assert float(out["plasticity/dormant_tau0_critic/fc1"]) == 2 / 8
+    assert float(out["plasticity/dormant_tau0.025_critic/fc1"]) == 3 / 8
+    # feats: units 3 and 4 never fire in either member: 4 of 8 in fc2; the network: (2 + 4) of 16
+    assert float(out["plasticity/dormant_tau0_critic/fc2"]) == 4 / 8
+    assert float(out["plasticity/dormant_tau0_critic"]) == 6 / 16
+    assert float(out["plasticity/feature_norm_critic"]) == pytest.approx(2.5)
+    assert float(out["plasticity/srank_critic"]) == 1.0  # feats has one nonzero singular value
+
+
+def test_growing_fraction_counts_the_unpruned_weights_that_grew():
+    old = {"params": {"fc": {"kernel": jnp.array([[1.0, -2.0], [0.5, 0.0]]), "bias": jnp.array([9.0, 9.0])}}}
+    new = {"params": {"fc": {"kernel": jnp.array([[-1.5, 1.0], [0.5, 0.0]]), "bias": jnp.array([0.0, 0.0])}}}
+    # grew: 1 -> -1.5 only; shrank: -2 -> 1; unchanged: 0.5, and the pruned 0 -> 0
+    masks = {"params": {"fc": {"kernel": jnp.array([[1.0, 1.0], [1.0, 0.0]]), "bias": None}}}
+    assert cp.growing_fraction(new, old, masks) == pytest.approx(1 / 3)
+    dense = jax.tree_util.tree_map(lambda _: None, old)  # no masks: every kernel weight counts (biases never)
+    assert cp.growing_fraction(new, old, dense) == pytest.approx(1 / 4)

@@ -469,3 +469,23 @@ def test_buffer_rows_saved_in_ring_pieces_restore_the_live_data():
     np.testing.assert_array_equal(restored.oldest(8)[0], rb.oldest(8)[0])
     np.testing.assert_array_equal(restored.sample(64).rewards, rb.sample(64).rewards)
     assert sorted(restored.oldest(8)[0][:, 0].tolist()) == list(range(5, 13))
+
+
+def test_diagnostics_count_dead_units_after_the_activation_and_pool_the_twin_critics():
+    """Two of the actor's fc2 units and one of qf1's fc1 units are switched off (kernel column 0,
+    bias -1: the ReLU's input is -1, its output 0). Scored on the pre-activations (|-1| > 0) they
+    would look alive; scored on qf1 alone the critic's fc1 ratio would be 1/8, not 1 of 16 units."""
+    args = sac.resolve_args(args_for(prune_method="dense", hidden_dim=8, batch_size=16, total_timesteps=100,
+                                     learning_starts=10))
+    agent = sac.make_sac(args, obs_dim=5, action_dim=2, action_scale=np.ones(2), action_bias=np.zeros(2))
+    state = agent.state
+    off = lambda layer, units: {"kernel": layer["kernel"].at[:, jnp.array(units)].set(0.0), "bias": layer["bias"].at[jnp.array(units)].set(-1.0)}  # noqa: E731
+    actor = jax.tree_util.tree_map(lambda x: x, state.actor_params)
+    actor["params"]["fc2"] = off(actor["params"]["fc2"], [0, 1])
+    critic = jax.tree_util.tree_map(lambda x: x, state.critic_params)
+    critic["qf1"]["params"]["fc1"] = off(critic["qf1"]["params"]["fc1"], [0])
+    state = state._replace(actor_params=actor, critic_params=critic, target_params=critic)
+    diag = jax.device_get(agent.diagnostics(state, agent.masks, random_batch(np.random.default_rng(0), n=64)))
+    assert diag["plasticity/dormant_tau0_actor/fc2"] == 2 / 8
+    assert diag["plasticity/dormant_tau0_critic/fc1"] == 1 / 16
+    assert diag["plasticity/grad_norm_critic"] > 0 and diag["plasticity/grad_norm_actor"] > 0

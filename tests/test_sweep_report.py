@@ -390,3 +390,12 @@ def test_worker_messages_stay_whole_lines(monkeypatch):
     for t in threads:
         t.join()
     assert sorted("".join(writes).splitlines()) == sorted(messages)
+
+
+def test_sweep_dry_run_knows_every_method(tmp_path, capsys):
+    """A comment in MEASURED_SPS swallowed plad-text, plad-no-dwr and plad-no-reset: the dry run of
+    any grid with them ended in a KeyError traceback."""
+    sac_methods = [m for m in sweep.METHODS if m != "dqn-dense"]
+    sweep.main(["custom", "--envs", "Hopper-v4", "--methods", *sac_methods, "--sparsities", "0.9", "--seeds", "1",
+                "--sweep-dir", str(tmp_path / "s"), "--dry-run"])
+    assert "core-hours" in capsys.readouterr().out
