@@ -268,6 +268,7 @@ class DQN(NamedTuple):
     target_density: dict
     update: callable = None
     probe_gradient: callable = None
+    diagnostics: callable = None
     greedy: callable = None
     prune: callable = None
 
@@ -295,6 +296,19 @@ def probe_gradient(dqn: DQN, state: DQNState, masks: dict, batch):
     return jax.grad(lambda p: td_loss(dqn, p, target_used, batch)[0])(online_used)
 
 
+def diagnostics(dqn: DQN, state: DQNState, masks: dict, batch) -> dict:
+    """The plasticity metrics of common_prune on a batch: dormant units of every hidden layer (a
+    conv layer's channels are its units), srank, effective rank and norm of fc1's features, the
+    parameter norm, and the norm of the TD-loss gradient w.r.t. the raw weights."""
+    used = used_weights(state.q_params, masks, dqn.args)
+    _, inter = dqn.q_network.apply(used, batch.obs, capture_intermediates=True, mutable=["intermediates"])
+    activation = ACTIVATIONS[dqn.args.activation]
+    hidden = {name: activation(inter["intermediates"][name]["__call__"][0]) for name in ("conv1", "conv2", "conv3", "fc1")}
+    target_used = used_weights(state.target_params, masks, dqn.args)
+    grads = jax.grad(lambda raw: td_loss(dqn, used_weights(raw, masks, dqn.args), target_used, batch)[0])(state.q_params)
+    return {**cp.activation_metrics([hidden], "q_network"), **cp.norm_metrics(state.q_params, grads, "q_network")}
+
+
 def greedy(dqn: DQN, acting_weights, obs):
     return jnp.argmax(dqn.q_network.apply(acting_weights, obs), axis=-1)
 
@@ -309,7 +323,8 @@ def make_dqn(args, n_actions: int, obs: np.ndarray) -> DQN:
     target_density = cp.SPARSITY_DISTRIBUTIONS[args.sparsity_distribution](q_params, args.target_sparsity)
     dqn = DQN(args, q_network, tx, DQNState(q_params, q_params, tx.init(q_params)), masks, target_density)
     bind = lambda fn: jax.jit(lambda *a: fn(dqn, *a))  # noqa: E731
-    return dqn._replace(update=bind(update), probe_gradient=bind(probe_gradient), greedy=bind(greedy),
+    return dqn._replace(update=bind(update), probe_gradient=bind(probe_gradient), diagnostics=bind(diagnostics),
+                        greedy=bind(greedy),
                         prune=jax.jit(lambda *a: prune(*a, args)))
 
 
@@ -345,6 +360,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
     prune_key = jax.random.split(jax.random.PRNGKey(args.seed), 3)[2]  # (make_dqn takes the second)
     rb = FrameReplayMemory(args.buffer_size, seed=args.seed)
     rb.start_episode(obs)
+    diagnostics_rng = np.random.default_rng([args.seed, 5])  # the plasticity metrics' batches
     print(f"run: {run.dir}  method={args.prune_method} target_sparsity={args.target_sparsity} memory_reset={args.memory_reset} "
           f"dwr={args.dwr}  replay memory {rb.nbytes / 1e9:.2f} GB ({rb.nbytes / args.buffer_size:.0f} bytes per transition)  "
           f"devices={jax.devices()}", flush=True)
@@ -355,7 +371,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
     loop, pending = LoopState(), None  # pending: (loss, q mean) of the last update, logged at the next --log-freq step
     if resumed is not None:  # put everything back as it was after step N
         state, masks, acting_weights, probe_batch, wsr_reference, obs, pending = restore_checkpoint(
-            resumed, agent, acting_weights, loop, rb, env, run)
+            resumed, agent, acting_weights, loop, rb, diagnostics_rng, env, run)
 
     start_step = loop.global_step
     start_time = window_time = time.time()
@@ -415,6 +431,8 @@ def train(args, resumed: Optional[dict], stop) -> str:
                 old_weights, old_grads, old_shrinking = wsr_reference
                 layers, grad_layers = cp.layer_wsr(weights, old_weights), cp.layer_wsr(grads, old_grads)
                 writer.add_scalar("plasticity/wsr", cp.model_wsr(layers), global_step)
+                writer.add_scalar(cp.plasticity_tag("grown", "q_network"), cp.growing_fraction(weights, old_weights, masks),
+                                  global_step)
                 writer.add_scalar("plasticity/wsr_mean", float(np.mean(list(layers.values()))), global_step)
                 writer.add_scalar("plasticity/grad_shrinkage", cp.model_wsr(grad_layers), global_step)
                 writer.add_scalar("plasticity/grad_shrinkage_mean", float(np.mean(list(grad_layers.values()))), global_step)
@@ -439,11 +457,15 @@ def train(args, resumed: Optional[dict], stop) -> str:
                 writer.add_scalar("losses/td_loss", loss, global_step)
                 writer.add_scalar("losses/q_values", q_mean, global_step)
                 pending = None
+                if rb.can_sample(args.batch_size):  # (not right after a memory reset)
+                    for tag, value in jax.device_get(agent.diagnostics(
+                            state, masks, rb.sample(args.batch_size, rng=diagnostics_rng))).items():
+                        writer.add_scalar(tag, value, global_step)
             if sparse or args.dwr:
                 writer.add_scalar("sparsity/q_network", cp.sparsity_report(masks)["total"], global_step)
         if (args.checkpoint_freq and global_step % args.checkpoint_freq == 0) or stop.signum is not None:
             run.checkpoint(global_step, checkpoint_payload(args, loop, state, masks, acting_weights, probe_batch,
-                                                           wsr_reference, obs, pending, rb, env),
+                                                           wsr_reference, obs, pending, rb, diagnostics_rng, env),
                            rb, finite=(state,))
         run.stop_if_asked(stop, global_step)
         if global_step % args.progress_freq == 0:
@@ -533,10 +555,13 @@ class FrameReplayMemory:
         first_frame = np.maximum(slots - self.STACK, self.episode_start[rows])
         return self.has_transition[rows] & (first_frame >= self.oldest) & (slots >= self.oldest)
 
-    def sample(self, batch_size: int) -> Batch:
+    def sample(self, batch_size: int, rng: Optional[np.random.Generator] = None) -> Batch:
+        """A uniform batch of valid transitions, drawn with the memory's own generator unless `rng`
+        is given (the diagnostics draw with their own, so logging changes no training batch)."""
+        rng = self.rng if rng is None else rng
         slots = np.empty(0, np.int64)
         while len(slots) < batch_size:
-            draw = self.rng.integers(self.oldest, self.next_slot, 2 * batch_size)
+            draw = rng.integers(self.oldest, self.next_slot, 2 * batch_size)
             slots = np.concatenate([slots, draw[self.valid(draw)]])
         slots = slots[:batch_size]
         rows = slots % self.capacity
@@ -679,7 +704,8 @@ def restore_host_state(env, blob: bytes):
     random.setstate(saved["random"])
 
 
-def checkpoint_payload(args, loop, state, masks, acting_weights, probe_batch, wsr_reference, obs, pending, rb, env) -> dict:
+def checkpoint_payload(args, loop, state, masks, acting_weights, probe_batch, wsr_reference, obs, pending, rb,
+                       diagnostics_rng, env) -> dict:
     to_dict = serialization.to_state_dict
     return {
         "format_version": CHECKPOINT_FORMAT, "algorithm": ALGORITHM, "step": loop.global_step,
@@ -690,12 +716,12 @@ def checkpoint_payload(args, loop, state, masks, acting_weights, probe_batch, ws
         "wsr_reference": None if wsr_reference is None else to_dict(
             {"weights": wsr_reference[0], "grads": wsr_reference[1], "shrinking": wsr_reference[2]}),
         "probe_gradients": None if wsr_reference is None else to_dict(wsr_reference[1]),  # (for wsr_probe.py)
-        "numpy_rng": rng_state(rb.rng), "host_state": host_state(env),
+        "numpy_rng": rng_state(rb.rng), "diagnostics_rng": rng_state(diagnostics_rng), "host_state": host_state(env),
         "buffer": {"next_slot": rb.next_slot, "oldest": rb.oldest, "current_start": rb.current_start},
     }
 
 
-def restore_checkpoint(ckpt, agent, acting_weights, loop, rb, env, run):
+def restore_checkpoint(ckpt, agent, acting_weights, loop, rb, diagnostics_rng, env, run):
     """Everything as it was after the checkpoint's step: (state, masks, acting weights, probe batch,
     WSR reference, observation, pending losses); the loop state, memory, RNGs and env in place."""
     state = DQNState(**serialization.from_state_dict(agent.state._asdict(), ckpt["state"]))
@@ -710,6 +736,8 @@ def restore_checkpoint(ckpt, agent, acting_weights, loop, rb, env, run):
         wsr_reference = (serialization.from_state_dict(like, ref["weights"]), serialization.from_state_dict(like, ref["grads"]),
                          None if ref["shrinking"] is None else np.asarray(ref["shrinking"]))
     set_rng_state(rb.rng, ckpt["numpy_rng"])
+    if "diagnostics_rng" in ckpt:  # (format-3 checkpoints written before the plasticity metrics have none)
+        set_rng_state(diagnostics_rng, ckpt["diagnostics_rng"])
     restore_host_state(env, ckpt["host_state"])
     run.restore_buffer(rb)
     mem = ckpt["buffer"]

@@ -107,7 +107,9 @@ def test_end_to_end_trains_prunes_and_logs_plasticity(tmp_path):
     ea.Reload()
     tags = set(ea.Tags()["scalars"])
     for tag in ("losses/td_loss", "losses/q_values", "charts/epsilon", "charts/SPS", "plasticity/wsr",
-                "plasticity/wsr_mean", "plasticity/grad_shrinkage", "plasticity/overlap", "plasticity/wsr/conv1/kernel"):
+                "plasticity/wsr_mean", "plasticity/grad_shrinkage", "plasticity/overlap", "plasticity/wsr/conv1/kernel",
+                "plasticity/dormant_tau0.025_q_network/conv1", "plasticity/srank_q_network",
+                "plasticity/grad_norm_q_network", "plasticity/grown_q_network"):
         assert tag in tags, tag
     assert ea.Scalars("sparsity/q_network")[-1].value == pytest.approx(0.9, abs=0.002)
     with open(os.path.join(run_dir, "plad_dqn_jax.cleanrl_model"), "rb") as f:
