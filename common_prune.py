@@ -421,6 +421,21 @@ def plasticity_tag(metric: str, net: str, layer: str = "") -> str:
     return f"plasticity/{metric}_{net}" + (f"/{layer}" if layer else "")
 
 
+NETWORKS = ("actor", "critic", "q_network")  # the networks the two scripts measure
+
+
+def split_plasticity_tag(tag: str):
+    """(metric, net, layer) of a `plasticity_tag` (layer "" for the network's own value); None for a
+    tag of another form (Section 4's wsr_*, policy_distance, ...)."""
+    if not tag.startswith("plasticity/"):
+        return None
+    head, _, layer = tag[len("plasticity/"):].partition("/")
+    for net in NETWORKS:
+        if head.endswith(f"_{net}"):
+            return head[:-len(net) - 1], net, layer
+    return None
+
+
 def dormant_tag(tau: float) -> str:
     return f"dormant_tau{tau:g}"
 

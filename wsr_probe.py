@@ -1,6 +1,7 @@
 """The implicit-sparsity analysis of Section 4 and Appendix A over a run's checkpoints.
 
     python wsr_probe.py curves runs/<run> [runs/<run2> ...]   # WSR (Eq. 2) and overlap curves, per network
+    python wsr_probe.py plasticity runs/<run> [runs/<run2> ...]  # dormant units, ranks, norms over checkpoints
     python wsr_probe.py feasible runs/<run>                    # feasible pruning ratio (Fig. 3)
     python wsr_probe.py gaussian-demo                          # the Gaussian example of Fig. 1
 
@@ -24,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import tyro
+from flax import serialization
 from tyro.conf import Positional
 
 import common_prune as cp
@@ -61,12 +63,16 @@ def checkpoint_paths(run_dir: str) -> List[str]:
     return paths
 
 
-def load_checkpoint(path: str) -> Checkpoint:
-    """One checkpoint, with the networks as they compute (Eq. 3 masks, Eq. 4 DWR if used)."""
+def read_raw(path: str) -> dict:
     try:
-        raw = sac.read_checkpoint(path)  # (the two scripts' readers are one text: either reads both)
+        return sac.read_checkpoint(path)  # (the two scripts' readers are one text: either reads both)
     except sac.DamagedCheckpoint as e:
         fail(str(e))
+
+
+def load_checkpoint(path: str) -> Checkpoint:
+    """One checkpoint, with the networks as they compute (Eq. 3 masks, Eq. 4 DWR if used)."""
+    raw = read_raw(path)
     version, algorithm = raw.get("format_version"), raw.get("algorithm")
     if algorithm not in SCRIPTS or version not in SUPPORTED_FORMATS[algorithm]:
         fail(f"checkpoint {path!r} has format {version!r} of algorithm {algorithm!r}; this probe reads "
@@ -132,18 +138,22 @@ def write_csv(path: str, rows: List[dict], columns: List[str]):
     os.replace(tmp, path)
 
 
-def plot_panels(path: str, runs_rows: List[List[dict]], panels: List[Tuple[str, str, str]]):
-    """One panel per (metric, title, y label): a line per network over steps; the mean and a band
-    of +-1 std over runs when several runs are given."""
+def plot_panels(path: str, runs_rows: List[List[dict]], panels: List[Tuple[str, str, str]], columns: int = 0):
+    """One panel per (metric, title, y label), `columns` to a row (0: all in one row): a line per
+    network over steps; the mean and a band of +-1 std over runs when several runs are given."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(panels), figsize=(6.0 * len(panels), 4.0), squeeze=False)
+    columns = columns or len(panels)
+    grid_rows = -(-len(panels) // columns)
+    fig, axes = plt.subplots(grid_rows, columns, figsize=(6.0 * columns, 4.0 * grid_rows), squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
     networks = sorted({r["network"] for rows in runs_rows for r in rows})
     n = len(runs_rows)
-    for ax, (metric, title, ylabel) in zip(axes[0], panels):
+    for ax, (metric, title, ylabel) in zip(axes.flat, panels):
         for net in networks:
             series = [{r["step"]: r["value"] for r in rows if r["network"] == net and r["metric"] == metric}
                       for rows in runs_rows]
@@ -174,6 +184,19 @@ def output_dir(runs: List[str], out: Optional[str]) -> str:
     return os.path.join(os.path.commonpath([os.path.abspath(r) for r in runs]), "probe")
 
 
+def check_one_configuration(runs: List[str]):
+    """Several runs are seeds of one configuration: one script, env, method and sparsity."""
+    if len(runs) < 2:
+        return
+    kinds = {}
+    for r in runs:
+        ckpt = load_checkpoint(checkpoint_paths(r)[-1])
+        kinds.setdefault((ckpt.algorithm, ckpt.args.env_id, ckpt.args.prune_method, ckpt.args.target_sparsity), []).append(r)
+    if len(kinds) > 1:
+        fail("the runs of one curve must be seeds of one configuration; these differ: " + "; ".join(
+            f"{', '.join(rs)} ({a}, {env}, {method}, sparsity {sparsity})" for (a, env, method, sparsity), rs in kinds.items()))
+
+
 def curves(runs: Positional[List[str]], k: int = 1, out: Optional[str] = None):
     """WSR (Eq. 2) per layer and per network between each checkpoint and the one k before, the model
     WSR (sum over layers, as the paper; and the mean), and the overlap coefficient of each
@@ -187,14 +210,7 @@ def curves(runs: Positional[List[str]], k: int = 1, out: Optional[str] = None):
     """
     if k < 1:
         fail(f"--k must be a positive integer, got {k}")
-    if len(runs) > 1:  # several runs are seeds of one configuration: one script, env, method and sparsity
-        kinds = {}
-        for r in runs:
-            ckpt = load_checkpoint(checkpoint_paths(r)[-1])
-            kinds.setdefault((ckpt.algorithm, ckpt.args.env_id, ckpt.args.prune_method, ckpt.args.target_sparsity), []).append(r)
-        if len(kinds) > 1:
-            fail("the runs of one curve must be seeds of one configuration; these differ: " + "; ".join(
-                f"{', '.join(rs)} ({a}, {env}, {method}, sparsity {sparsity})" for (a, env, method, sparsity), rs in kinds.items()))
+    check_one_configuration(runs)
     all_rows = [run_curves(r, k) for r in runs]  # everything is read before anything is written
     for run_dir, rows in zip(runs, all_rows):
         write_csv(os.path.join(run_dir, "curves.csv"), rows, ["step", "network", "layer", "metric", "value"])
@@ -223,6 +239,122 @@ def curves(runs: Positional[List[str]], k: int = 1, out: Optional[str] = None):
                   f"overlap {overlaps[0]:.3f} -> {overlaps[-1]:.3f}")
     print(f"wrote curves.csv and probe/ TensorBoard scalars per run; wsr.png, overlap.png (and grad_shrinkage.png "
           f"where checkpoints carry probe gradients) in {out_dir}")
+
+
+# --- plasticity ---------------------------------------------------------------------
+# The field's plasticity metrics (common_prune.py) of every checkpoint, by the training script's
+# own jitted `diagnostics`: the same definitions and tags as its online plasticity/ scalars, on one
+# fixed batch per run (the online ones draw a new batch each time).
+
+
+def fixed_batch(raw: dict, run_dir: str, algorithm: str, size: int, seed: int):
+    """SAC: `size` transitions drawn (generator `seed`) from the buffer rows of checkpoint `raw`;
+    DQN: the run's fixed probe batch, stored in every checkpoint after the first WSR measurement."""
+    if algorithm == "dqn":
+        if raw.get("probe_batch") is None:
+            fail(f"run folder {run_dir!r}: the newest checkpoint has no probe batch (it is drawn at the first "
+                 "--track-wsr-freq step)")
+        return dqn.Batch(**{k: np.asarray(v) for k, v in raw["probe_batch"].items()})
+    files = raw["buffer"]["files"]
+    if not files:
+        fail(f"run folder {run_dir!r}: the newest checkpoint's buffer is empty")
+    rows = {}
+    for f in files:
+        with np.load(os.path.join(run_dir, "checkpoints", sac.ROWS_DIR, f)) as saved:
+            for k in sac.Batch._fields:
+                rows.setdefault(k, []).append(saved[k])
+    rows = {k: np.concatenate(v) for k, v in rows.items()}
+    pick = np.random.default_rng(seed).choice(len(rows["obs"]), min(size, len(rows["obs"])), replace=False)
+    return sac.Batch(**{k: v[pick] for k, v in rows.items()})
+
+
+def make_agent(algorithm: str, args, batch, raw: dict):
+    """The script's agent for a checkpoint's Args, to load its states into and run `diagnostics`."""
+    if algorithm == "dqn":
+        n_actions = int(np.asarray(raw["state"]["q_params"]["params"]["q_head"]["kernel"]).shape[-1])
+        return dqn.make_dqn(args, n_actions, np.asarray(batch.obs[0]))
+    space = gym.make(args.env_id).action_space  # SAC's action scale enters the actor's loss
+    return sac.make_sac(args, batch.obs.shape[-1], space.shape[0], (space.high - space.low) / 2.0,
+                        (space.high + space.low) / 2.0)
+
+
+def run_plasticity(run_dir: str, batch_size: int, seed: int) -> List[dict]:
+    """Rows (step, network, layer, metric, value) of one run: the metrics of every checkpoint, and
+    the fraction of unpruned weights grown since the checkpoint before."""
+    paths = checkpoint_paths(run_dir)
+    newest = read_raw(paths[-1])
+    algorithm = newest["algorithm"]
+    args = load_checkpoint(paths[-1]).args
+    batch = fixed_batch(newest, run_dir, algorithm, batch_size, seed)
+    agent = make_agent(algorithm, args, batch, newest)
+    rows, previous = [], None
+    for path in paths:
+        raw = read_raw(path)
+        state = type(agent.state)(**serialization.from_state_dict(agent.state._asdict(), raw["state"]))
+        if algorithm == "sac":
+            masks = sac.PerNetwork(*(serialization.from_state_dict(m, raw["masks"][n])
+                                     for m, n in zip(agent.masks, sac.PerNetwork._fields)))
+        else:
+            masks = serialization.from_state_dict(agent.masks, raw["masks"]["q_network"])
+        for tag, value in jax.device_get(agent.diagnostics(state, masks, batch)).items():
+            parsed = cp.split_plasticity_tag(tag)
+            if parsed:
+                metric, net, layer = parsed
+                rows.append(dict(step=int(raw["step"]), network=net, layer=layer or "model", metric=metric,
+                                 value=float(value)))
+        ckpt = load_checkpoint(path)
+        net_masks = dict(zip(sac.PerNetwork._fields, masks)) if algorithm == "sac" else {"q_network": masks}
+        if previous is not None:
+            for net, weights in ckpt.networks.items():
+                rows.append(dict(step=ckpt.step, network=net, layer="model", metric="grown",
+                                 value=cp.growing_fraction(weights, previous.networks[net], net_masks[net])))
+        previous = ckpt
+    return rows
+
+
+PLASTICITY_PANELS = [(cp.dormant_tag(0.025), "Dormant units, tau = 0.025 (ReDo)", "fraction of hidden units"),
+                     (cp.dormant_tag(0.0), "Units that never fire (tau = 0)", "fraction of hidden units"),
+                     ("srank", "Stable rank (delta = 0.01) of the features", "srank"),
+                     ("effective_rank", "Effective rank of the features", "effective rank"),
+                     ("feature_norm", "Feature norm", "mean L2 norm"),
+                     ("param_norm", "Parameter norm", "L2 norm"),
+                     ("grad_norm", "Gradient norm of the losses", "L2 norm"),
+                     ("grown", "Unpruned weights grown since the last checkpoint", "fraction")]
+
+
+def plasticity(runs: Positional[List[str]], batch_size: int = 256, seed: int = 0, out: Optional[str] = None):
+    """The field's plasticity metrics (dormant units at tau 0.025 and 0, srank, effective rank,
+    feature, parameter and gradient norms, weights grown) of every checkpoint of each run, computed
+    by the training script's own diagnostics on one fixed batch per run. Writes plasticity.csv and
+    probe/ TensorBoard scalars into each run folder, plasticity.png (one panel per metric) into --out.
+
+    Args:
+        runs: one or more run folders (several: seeds of one configuration, plotted as mean ± std)
+        batch_size: SAC: transitions drawn from the newest checkpoint's buffer (DQN: its probe batch)
+        seed: seed of that draw
+        out: folder for the plot (default: the run folder, or <common parent>/probe for several runs)
+    """
+    if batch_size < 2:
+        fail(f"--batch-size must be at least 2, got {batch_size}")
+    check_one_configuration(runs)
+    all_rows = [run_plasticity(r, batch_size, seed) for r in runs]  # everything is read before anything is written
+    for run_dir, rows in zip(runs, all_rows):
+        write_csv(os.path.join(run_dir, "plasticity.csv"), rows, ["step", "network", "layer", "metric", "value"])
+        writer = sac.SummaryWriter(os.path.join(run_dir, "probe"))
+        for r in rows:
+            writer.add_scalar("probe/" + cp.plasticity_tag(r["metric"], r["network"], "" if r["layer"] == "model"
+                                                           else r["layer"])[len("plasticity/"):], r["value"], r["step"])
+        writer.close()
+    out_dir = output_dir(runs, out)
+    os.makedirs(out_dir, exist_ok=True)
+    model_rows = [[r for r in rows if r["layer"] == "model"] for rows in all_rows]
+    plot_panels(os.path.join(out_dir, "plasticity.png"), model_rows, PLASTICITY_PANELS, columns=4)
+    for run_dir, rows in zip(runs, all_rows):
+        for net in sorted({r["network"] for r in rows}):
+            series = lambda m: [r["value"] for r in rows if r["network"] == net and r["metric"] == m and r["layer"] == "model"]  # noqa: E731
+            dormant, srank = series(cp.dormant_tag(0.025)), series("srank")
+            print(f"{run_dir} {net}: dormant(0.025) {dormant[0]:.3f} -> {dormant[-1]:.3f}; srank {srank[0]:.0f} -> {srank[-1]:.0f}")
+    print(f"wrote plasticity.csv and probe/ TensorBoard scalars per run; plasticity.png in {out_dir}")
 
 
 # --- feasible -----------------------------------------------------------------------
@@ -394,4 +526,4 @@ def gaussian_demo(sigmas: Tuple[float, ...] = (0.6, 0.8, 1.0), samples: int = 10
 
 
 if __name__ == "__main__":
-    tyro.extras.subcommand_cli_from_dict({"curves": curves, "feasible": feasible, "gaussian-demo": gaussian_demo})
+    tyro.extras.subcommand_cli_from_dict({"curves": curves, "plasticity": plasticity, "feasible": feasible, "gaussian-demo": gaussian_demo})

@@ -22,7 +22,7 @@ import wsr_probe
 def tiny_run(tmp_path_factory):
     args = dataclasses.replace(sac.Args(), env_id="Hopper-v4", prune_method="dense", total_timesteps=900,
                                learning_starts=200, batch_size=16, hidden_dim=16, checkpoint_freq=300, eval_freq=0,
-                               track_wsr_freq=300, progress_freq=900, runs_dir=str(tmp_path_factory.mktemp("runs")))
+                               track_wsr_freq=300, log_freq=300, progress_freq=900, runs_dir=str(tmp_path_factory.mktemp("runs")))
     return sac.main(args)
 
 
@@ -51,6 +51,31 @@ def test_curves_writes_csv_plots_and_scalars(tiny_run):
     probe_wsr = {int(r["step"]): float(r["value"]) for r in rows if r["network"] == "actor" and r["metric"] == "wsr_sum"}
     for step, value in probe_wsr.items():
         assert value == pytest.approx(online_wsr[step], abs=1e-5)
+
+
+@pytest.mark.slow
+def test_plasticity_over_checkpoints_matches_the_online_values_that_need_no_batch(tiny_run):
+    """The offline metrics come from each checkpoint's own state: its parameter norm and grown fraction
+    (which need no batch) equal the online plasticity/ scalars at the same steps (log and WSR every
+    300 steps, like the checkpoints); a checkpoint read out of order or the wrong state would differ."""
+    wsr_probe.plasticity([tiny_run])
+    rows = read_csv(os.path.join(tiny_run, "plasticity.csv"))
+    assert {r["metric"] for r in rows} == {"dormant_tau0.025", "dormant_tau0", "srank", "effective_rank", "feature_norm",
+                                           "param_norm", "grad_norm", "grown"}
+    online = EventAccumulator(tiny_run, size_guidance={"scalars": 0})
+    online.Reload()
+    for metric, steps in (("param_norm", {300, 600, 900}), ("grown", {600, 900})):
+        for net in ("actor", "critic"):
+            offline = {int(r["step"]): float(r["value"]) for r in rows
+                       if r["metric"] == metric and r["network"] == net and r["layer"] == "model"}
+            logged = {e.step: e.value for e in online.Scalars(f"plasticity/{metric}_{net}")}
+            assert set(offline) == steps
+            for step in steps:
+                assert offline[step] == pytest.approx(logged[step], rel=1e-5), (metric, net, step)
+    assert os.path.getsize(os.path.join(tiny_run, "plasticity.png")) > 0
+    ea = EventAccumulator(os.path.join(tiny_run, "probe"))
+    ea.Reload()
+    assert {"probe/srank_actor", "probe/dormant_tau0.025_critic/fc1"} <= set(ea.Tags()["scalars"])
 
 
 @pytest.mark.slow
@@ -165,5 +190,10 @@ def test_curves_and_feasible_read_dqn_checkpoints_with_gradient_shrinkage(tmp_pa
         expected = np.mean([np.mean(np.abs(a) < np.abs(b)) for a, b in zip(probe[step], probe[prev])])
         assert grad[step] == pytest.approx(expected, abs=1e-6)
     assert os.path.getsize(os.path.join(run, "grad_shrinkage.png")) > 0
+    wsr_probe.plasticity([run])  # on the run's probe batch; conv channels are units
+    rows = read_csv(os.path.join(run, "plasticity.csv"))
+    assert {r["network"] for r in rows} == {"q_network"}
+    assert {r["layer"] for r in rows if r["metric"] == "dormant_tau0"} == {"model", "conv1", "conv2", "conv3", "fc1"}
+    assert sorted({int(r["step"]) for r in rows if r["metric"] == "grown"}) == [400, 600]
     wsr_probe.feasible(run, ratios=(0.9,), eval_episodes=1, checkpoints=[600], max_eval_steps=50)
     assert [r["ratio"] for r in read_csv(os.path.join(run, "feasible.csv"))] == ["0.0", "0.9"]
