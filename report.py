@@ -21,16 +21,20 @@ import os
 import sys
 from collections import defaultdict
 from dataclasses import dataclass
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Literal, Optional, Tuple
 
 import numpy as np
 import tyro
 
+import common_prune as cp
 from sweep import METHODS, read_status, save_atomic
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 PAPER_RESULTS = os.path.join(HERE, "paper_results.csv")
 EVAL_TAG = "eval/episodic_return"
+EXTRA_TAG = "charts/extra_env_steps"  # env steps taken outside the step counter (cumulative)
+PLASTICITY_METRICS = (cp.dormant_tag(0.025), cp.dormant_tag(0.0), "srank", "effective_rank", "feature_norm",
+                      "param_norm", "grad_norm", "grown")  # the report's plasticity section, in this order
 DENSE = "dense"
 PAPER_ROW = {"plad-text": "plad", "plad-reference": "plad"}  # every reading of PlaD sits beside the paper's one PlaD row
 # Flags that never make two runs different experiments (seeds, bookkeeping, logging, output).
@@ -58,7 +62,10 @@ class Args:
     bootstrap_seed: int = 0
     """seed of the bootstrap (the report is reproducible)"""
     plots: bool = True
-    """write the learning-curve and score-vs-sparsity PNGs"""
+    """write the learning-curve, score-vs-sparsity and plasticity PNGs"""
+    x: Literal["env-steps", "env-steps-taken"] = "env-steps"
+    """x axis of curves.png and plasticity.png: the counted env steps, or all env steps taken (with the reference
+    reading's refills after each memory reset, which the counter leaves out: equal data lines up)"""
 
 
 @dataclass
@@ -73,6 +80,7 @@ class RunRecord:
     steps: np.ndarray  # evaluation steps
     returns: np.ndarray  # eval/episodic_return at those steps
     args: dict
+    scalars: Dict[str, Tuple[np.ndarray, np.ndarray]]  # read_scalars
     variant: str = ""
 
 
@@ -83,17 +91,41 @@ def fail(msg: str):
 # --- Reading runs ----------------------------------------------------------------------------------
 
 
-def read_scalar(run_dir: str, tag: str) -> Tuple[np.ndarray, np.ndarray]:
-    """(steps, values) of one scalar, through TensorBoard's own reader (which drops the events a
-    resumed run purged, as TensorBoard does)."""
+def read_scalars(run_dir: str) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
+    """(steps, values) of every scalar the report uses (the evaluations, the uncounted env steps, the
+    plasticity metrics), through TensorBoard's own reader (which drops the events a resumed run
+    purged, as TensorBoard does); a tag the run never logged is absent."""
     from tensorboard.backend.event_processing import event_accumulator
 
     acc = event_accumulator.EventAccumulator(run_dir, size_guidance={event_accumulator.SCALARS: 0})
     acc.Reload()
-    if tag not in acc.Tags()["scalars"]:
-        return np.zeros(0, dtype=np.int64), np.zeros(0)
-    events = acc.Scalars(tag)
-    return np.array([e.step for e in events], dtype=np.int64), np.array([e.value for e in events], dtype=np.float64)
+    out = {}
+    for tag in acc.Tags()["scalars"]:
+        if tag in (EVAL_TAG, EXTRA_TAG) or plasticity_metric(tag):
+            events = acc.Scalars(tag)
+            out[tag] = (np.array([e.step for e in events], dtype=np.int64), np.array([e.value for e in events], dtype=np.float64))
+    return out
+
+
+def plasticity_metric(tag: str) -> Optional[Tuple[str, str]]:
+    """(metric, network) of a network-level plasticity scalar the report tabulates, else None."""
+    parsed = cp.split_plasticity_tag(tag)
+    if parsed is None or parsed[2] or parsed[0] not in PLASTICITY_METRICS:
+        return None
+    return parsed[0], parsed[1]
+
+
+def value_at(series: Tuple[np.ndarray, np.ndarray], step: int, default: float = 0.0) -> float:
+    """The last value of a (steps, values) series logged at or before `step`."""
+    steps, values = series
+    i = np.searchsorted(steps, step, side="right")
+    return float(values[i - 1]) if i else default
+
+
+def env_steps_taken(r: "RunRecord", step: int) -> int:
+    """The env steps a run had taken by counted step `step`: the counter plus the steps taken outside it
+    (the reference reading's refills after each memory reset, charts/extra_env_steps)."""
+    return int(step + value_at(r.scalars.get(EXTRA_TAG, (np.zeros(0), np.zeros(0))), step))
 
 
 def method_label(args: dict) -> str:
@@ -169,9 +201,10 @@ def load_runs(folders: Tuple[str, ...], unreadable: Optional[list] = None) -> Li
         if method == "plad" and "plad_reading" not in args:  # a sweep from before --plad-reading: "plad" was the text's
             method = method_label(args)
         sparsity = None if method.startswith(DENSE) or method == "dqn-dense" else float(args["target_sparsity"])
-        steps, returns = read_scalar(run_dir, EVAL_TAG)
+        scalars = read_scalars(run_dir)
+        steps, returns = scalars.get(EVAL_TAG, (np.zeros(0, dtype=np.int64), np.zeros(0)))
         records.append(RunRecord(run_dir, args["env_id"], method, sparsity, int(args["seed"]), int(args["total_timesteps"]),
-                                 done.get("total_timesteps", -1) >= args["total_timesteps"], steps, returns, args))
+                                 done.get("total_timesteps", -1) >= args["total_timesteps"], steps, returns, args, scalars))
     return records
 
 
@@ -211,6 +244,15 @@ def final_performance(steps: np.ndarray, returns: np.ndarray, last_evals: int, a
     return float(np.mean(values)) if len(values) else float("nan")
 
 
+def final_plasticity(r: "RunRecord", metric: Tuple[str, str], last_k: int, step: int) -> float:
+    """A plasticity metric at the end (or at `step`): the mean of its last `last_k` logged values at or
+    before it, as final_performance does for the return. NaN if the run never logged it."""
+    series = r.scalars.get(cp.plasticity_tag(*metric))
+    if series is None:
+        return float("nan")
+    return final_performance(series[0], series[1], last_k, step)
+
+
 @dataclass
 class Cell:
     env: str
@@ -221,6 +263,8 @@ class Cell:
     seeds: List[int]
     finals: np.ndarray  # per seed
     normalized: np.ndarray  # per seed, % of dense SAC on the env
+    env_steps: np.ndarray  # per seed, env steps taken by `steps` (env_steps_taken)
+    plasticity: Dict[Tuple[str, str], np.ndarray]  # (metric, network) -> per seed, final_plasticity
 
     @property
     def mean(self) -> float:
@@ -254,7 +298,7 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
     groups = defaultdict(list)
     for r in records:
         groups[(r.env, r.method, r.sparsity, r.variant)].append(r)
-    finals = {}
+    finals, taken, plasticity = {}, {}, {}
     for key, group in groups.items():
         steps = sorted({at_step or r.total_timesteps for r in group})
         if len(steps) > 1:
@@ -263,6 +307,9 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
         group.sort(key=lambda r: r.seed)
         finals[key] = (steps[0], [r.seed for r in group],
                        np.array([final_performance(r.steps, r.returns, last_evals, at_step) for r in group]))
+        taken[key] = np.array([env_steps_taken(r, steps[0]) for r in group])
+        metrics = sorted({m for r in group for m in map(plasticity_metric, r.scalars) if m})
+        plasticity[key] = {m: np.array([final_plasticity(r, m, last_evals, steps[0]) for r in group]) for m in metrics}
     dense = {}
     for (env, method, sparsity, variant), (steps, _, values) in finals.items():
         if method == DENSE:
@@ -274,7 +321,7 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
         env = key[0]
         reference = dense.get(env)
         normalized = values / reference * 100.0 if reference else np.full(len(values), np.nan)
-        cells[key] = Cell(env, key[1], key[2], key[3], steps, seeds, values, normalized)
+        cells[key] = Cell(env, key[1], key[2], key[3], steps, seeds, values, normalized, taken[key], plasticity[key])
     return cells
 
 
@@ -363,6 +410,7 @@ def markdown_tables(cells: Dict[tuple, Cell], paper: dict, paper_table1: dict) -
                               None) for env in envs]
             out.append(f"| {method} | " + " | ".join(line) + " |")
         out.append("")
+    out.append(env_data_table(cells))
     if dense:
         out.append("### Dense SAC, raw final return (the 100% of each env)\n")
         out.append("| env | mean ± std | seeds | steps |\n|---|---|---|---|")
@@ -373,6 +421,74 @@ def markdown_tables(cells: Dict[tuple, Cell], paper: dict, paper_table1: dict) -
     return "\n".join(out)
 
 
+def cell_label(c: Cell) -> str:
+    return c.method + (f" {c.sparsity:g}" if c.sparsity is not None else "") + (f" [{c.variant}]" if c.variant else "")
+
+
+def sorted_cells(cells: Dict[tuple, Cell]) -> List[Cell]:
+    return sorted(cells.values(), key=lambda c: (c.env, method_rank(c.method), c.sparsity or 0.0, c.variant))
+
+
+def env_data_table(cells: Dict[tuple, Cell]) -> str:
+    """Per cell, the env steps its runs took: a "% of dense SAC" compares equal data only where they match
+    (the reference reading's refills after each memory reset are taken outside the step counter)."""
+    dense = {c.env: float(np.mean(c.env_steps)) for c in cells.values() if c.method == DENSE}
+    out = ["### Environment data per cell\n",
+           "Env steps each run took by the step scored: the counted steps plus those taken outside the counter "
+           "(charts/extra_env_steps: the reference reading's refill after every memory reset). A \"% of dense SAC\" "
+           "compares equal data only where the last column is 100%.\n",
+           "| env | method | counted steps | env steps taken (mean) | % of dense SAC's |", "|---|---|---|---|---|"]
+    for c in sorted_cells(cells):
+        ratio = f"{100.0 * np.mean(c.env_steps) / dense[c.env]:.1f}%" if c.env in dense else "-"
+        out.append(f"| {c.env} | {cell_label(c)} | {c.steps} | {np.mean(c.env_steps):.0f} | {ratio} |")
+    return "\n".join(out) + "\n"
+
+
+PLASTICITY_NAMES = {cp.dormant_tag(0.025): "dormant τ=0.025", cp.dormant_tag(0.0): "dormant τ=0", "srank": "srank",
+                    "effective_rank": "eff. rank", "feature_norm": "feature norm", "param_norm": "param norm",
+                    "grad_norm": "grad norm", "grown": "grown"}
+
+
+def plasticity_tables(cells: Dict[tuple, Cell], last_k: int) -> str:
+    """Per network, each plasticity metric of each cell at the step scored (the mean of its last K logged
+    values), mean ± std over seeds."""
+    nets = [n for n in cp.NETWORKS if any(m[1] == n for c in cells.values() for m in c.plasticity)]
+    if not nets:
+        return ""
+    out = [f"## Plasticity\n\nThe field's plasticity metrics (docs/implementation-notes.md#plasticity-metrics) at the "
+           f"step scored: the mean of each run's last {last_k} logged values, then mean ± std over seeds. Dormant: "
+           "fraction of hidden units; ranks of the last hidden layer's features on a batch; grown: fraction of the "
+           "unpruned weights whose magnitude grew over the last --track-wsr-freq steps.\n"]
+    for net in nets:
+        metrics = [m for m in PLASTICITY_METRICS if any((m, net) in c.plasticity for c in cells.values())]
+        out.append(f"### {net}\n")
+        out.append("| env | method | " + " | ".join(PLASTICITY_NAMES[m] for m in metrics) + " |")
+        out.append("|---|---|" + "---|" * len(metrics))
+        for c in sorted_cells(cells):
+            if not any((m, net) in c.plasticity for m in metrics):
+                continue
+            values = []
+            for m in metrics:
+                v = c.plasticity.get((m, net), np.array([np.nan]))
+                v = v[np.isfinite(v)]
+                digits = 3 if m.startswith("dormant") or m == "grown" else 1
+                values.append("-" if not len(v) else (f"{np.mean(v):.{digits}f}" + (f" ± {np.std(v, ddof=1):.{digits}f}" if len(v) > 1 else "")))
+            out.append(f"| {c.env} | {cell_label(c)} (n={len(c.seeds)}) | " + " | ".join(values) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+def plasticity_csv_rows(cells: Dict[tuple, Cell]) -> List[dict]:
+    rows = []
+    for c in sorted_cells(cells):
+        for (metric, net), v in sorted(c.plasticity.items()):
+            v = v[np.isfinite(v)]
+            rows.append({"env": c.env, "method": c.method, "sparsity": "" if c.sparsity is None else c.sparsity,
+                         "variant": c.variant, "steps": c.steps, "network": net, "metric": metric, "n": len(v),
+                         "mean": float(np.mean(v)) if len(v) else "", "std": float(np.std(v, ddof=1)) if len(v) > 1 else ""})
+    return rows
+
+
 def write_csv(path: str, cells: Dict[tuple, Cell], paper: dict):
     rows = []
     for key, c in sorted(cells.items(), key=lambda kv: format_key(kv[0])):
@@ -380,6 +496,7 @@ def write_csv(path: str, cells: Dict[tuple, Cell], paper: dict):
         rows.append({"env": c.env, "method": c.method, "sparsity": "" if c.sparsity is None else c.sparsity,
                      "variant": c.variant, "steps": c.steps, "seeds": " ".join(map(str, c.seeds)), "n": len(c.seeds),
                      "final_mean": float(np.mean(c.finals)), "normalized_mean": c.mean, "normalized_std": c.std,
+                     "env_steps_taken": float(np.mean(c.env_steps)),
                      "paper_table": p[0] if p else "", "paper_mean": p[1] if p else "", "paper_std": p[2] if p else ""})
     save_atomic(path, to_csv(rows))
 
@@ -468,9 +585,28 @@ def aggregates(cells: Dict[tuple, Cell], reps: int, seed: int) -> Tuple[str, Lis
 # --- Plots -----------------------------------------------------------------------------------------------
 
 
-def plot_curves(records: List[RunRecord], path: str, at_step: Optional[int]):
-    """Fig. 6's layout: per env, eval return against steps, mean ± std band over seeds, one line per
-    method and sparsity, dense SAC dashed. Seeds are averaged at the evaluation steps they all have."""
+X_LABELS = {"env-steps": "env steps (counted)", "env-steps-taken": "env steps taken (with the refills outside the counter)"}
+
+
+def seed_curves(group: List[RunRecord], series, at_step: Optional[int], x: str):
+    """(x, mean, std) of one method's seeds, at the steps all of them logged (up to `at_step`);
+    `series(r)` is a run's (steps, values). x: the counted steps, or the env steps taken by then
+    (the mean over the seeds, which take the same number here)."""
+    common = set(series(group[0])[0].tolist())
+    for r in group[1:]:
+        common &= set(series(r)[0].tolist())
+    steps = np.array(sorted(s for s in common if at_step is None or s <= at_step), dtype=np.int64)
+    if not len(steps):
+        return None
+    values = np.stack([series(r)[1][np.searchsorted(series(r)[0], steps)] for r in group])
+    xs = steps if x == "env-steps" else np.mean([[env_steps_taken(r, s) for s in steps] for r in group], axis=0)
+    return xs, values.mean(0), values.std(0, ddof=1) if len(group) > 1 else np.zeros(len(steps))
+
+
+def plot_curves(records: List[RunRecord], path: str, at_step: Optional[int], x: str = "env-steps"):
+    """Fig. 6's layout: per env, eval return against steps (or env steps taken), mean ± std band over
+    seeds, one line per method and sparsity, dense SAC dashed. Seeds are averaged at the evaluation
+    steps they all have."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -485,22 +621,60 @@ def plot_curves(records: List[RunRecord], path: str, at_step: Optional[int]):
                 groups[(r.method, r.sparsity, r.variant)].append(r)
         for (method, sparsity, variant) in sorted(groups, key=lambda k: (method_rank(k[0]), str(k))):
             group = groups[(method, sparsity, variant)]
-            common = set(group[0].steps.tolist())
-            for r in group[1:]:
-                common &= set(r.steps.tolist())
-            steps = np.array(sorted(s for s in common if at_step is None or s <= at_step))
-            if not len(steps):
+            curve = seed_curves(group, lambda r: (r.steps, r.returns), at_step, x)
+            if curve is None:
                 continue
-            values = np.stack([r.returns[np.searchsorted(r.steps, steps)] for r in group])
-            mean, std = values.mean(0), values.std(0, ddof=1) if len(group) > 1 else np.zeros(len(steps))
+            steps, mean, std = curve
             label = method + (f" {sparsity:g}" if sparsity is not None else "") + (f" [{variant}]" if variant else "") + f" (n={len(group)})"
             line, = ax.plot(steps, mean, "--" if method == DENSE else "-", color="k" if method == DENSE else None, label=label)
             ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.15)
         ax.set_title(env)
-        ax.set_xlabel("env steps")
+        ax.set_xlabel(X_LABELS[x])
         ax.set_ylabel("eval return (deterministic policy)")
         ax.legend(fontsize=7)
     save_figure(fig, path)
+
+
+def plot_plasticity(records: List[RunRecord], path: str, at_step: Optional[int], x: str) -> bool:
+    """One row per env and network, one panel per plasticity metric over time, one line per method
+    (mean ± std band over seeds). False (nothing written) when no run logged the metrics."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = sorted({(r.env, m[1]) for r in records for m in map(plasticity_metric, r.scalars) if m},
+                  key=lambda en: (en[0], cp.NETWORKS.index(en[1])))
+    if not rows:
+        return False
+    fig, axes = plt.subplots(len(rows), len(PLASTICITY_METRICS), figsize=(3.6 * len(PLASTICITY_METRICS), 2.8 * len(rows)),
+                             squeeze=False)
+    for (env, net), axrow in zip(rows, axes):
+        groups = defaultdict(list)
+        for r in records:
+            if r.env == env:
+                groups[(r.method, r.sparsity, r.variant)].append(r)
+        for ax, metric in zip(axrow, PLASTICITY_METRICS):
+            tag = cp.plasticity_tag(metric, net)
+            for key in sorted(groups, key=lambda k: (method_rank(k[0]), str(k))):
+                group = [r for r in groups[key] if tag in r.scalars]
+                curve = seed_curves(group, lambda r: r.scalars[tag], at_step, x) if group else None
+                if curve is None:
+                    continue
+                xs, mean, std = curve
+                method, sparsity, variant = key
+                label = method + (f" {sparsity:g}" if sparsity is not None else "") + (f" [{variant}]" if variant else "")
+                line, = ax.plot(xs, mean, "--" if method == DENSE else "-", color="k" if method == DENSE else None,
+                                label=label, linewidth=1.0)
+                ax.fill_between(xs, mean - std, mean + std, color=line.get_color(), alpha=0.12)
+            ax.set_title(f"{env} {net}\n{PLASTICITY_NAMES[metric]}", fontsize=8)
+            ax.tick_params(labelsize=7)
+            ax.grid(alpha=0.3)
+        axrow[0].legend(fontsize=6)
+    for ax in axes[-1]:
+        ax.set_xlabel(X_LABELS[x], fontsize=7)
+    save_figure(fig, path)
+    return True
 
 
 def plot_sparsity(cells: Dict[tuple, Cell], path: str):
@@ -587,17 +761,23 @@ def main(argv: Optional[List[str]] = None) -> str:
     no_dense = sorted({c.env for c in cells.values() if not np.all(np.isfinite(c.normalized))})
     if no_dense:
         not_counted += [f"env {env}: no finished dense SAC run to normalize by" for env in no_dense]
+    text.append(plasticity_tables(cells, args.last_evals))
     text.append("### Not counted\n\n" + ("\n".join(f"- {line}" for line in not_counted) if not_counted else "none") + "\n")
     report = "\n".join(text)
     save_atomic(os.path.join(out_dir, "report.md"), report)
     write_csv(os.path.join(out_dir, "report.csv"), cells, paper)
     save_atomic(os.path.join(out_dir, "aggregates.csv"), to_csv(agg_rows))
+    save_atomic(os.path.join(out_dir, "plasticity.csv"), to_csv(plasticity_csv_rows(cells)))
     plots = args.plots and bool(ok)  # (no run to plot: no empty figure)
+    written = []
     if plots:
-        plot_curves(ok, os.path.join(out_dir, "curves.png"), args.at_step)
+        plot_curves(ok, os.path.join(out_dir, "curves.png"), args.at_step, args.x)
         plot_sparsity(cells, os.path.join(out_dir, "sparsity.png"))
+        written = ["curves.png", "sparsity.png"]
+        if plot_plasticity(ok, os.path.join(out_dir, "plasticity.png"), args.at_step, args.x):
+            written.append("plasticity.png")
     print(report)
-    print(f"written to {out_dir}/: report.md, report.csv, aggregates.csv" + (", curves.png, sparsity.png" if plots else "")
+    print(f"written to {out_dir}/: report.md, report.csv, aggregates.csv, plasticity.csv" + "".join(f", {w}" for w in written)
           + ("" if ok else " (no run could be counted: see Not counted)"))
     return out_dir
 

@@ -26,9 +26,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # --- report.py on synthetic runs with known values -------------------------------------------------
 
 
-def write_run(root, name, env, method, seed, evals, total=3000, done=True, **flags):
+def write_run(root, name, env, method, seed, evals, total=3000, done=True, scalars=None, **flags):
     """A run folder as the SAC script writes it: resolved args.json, eval/episodic_return events at
-    steps 750, 1500, ... and done.json if finished."""
+    steps 750, 1500, ..., the events of `scalars` ({tag: {step: value}}), and done.json if finished."""
     args = psac.resolve_args(psac.Args(env_id=env, prune_method=method, seed=seed, total_timesteps=total,
                                        target_sparsity=None if method == "dense" else 0.9, **{"learning_starts": 500, **flags}))
     run_dir = os.path.join(root, name)
@@ -38,6 +38,9 @@ def write_run(root, name, env, method, seed, evals, total=3000, done=True, **fla
     writer = psac.SummaryWriter(run_dir)
     for i, value in enumerate(evals):
         writer.add_scalar("eval/episodic_return", value, 750 * (i + 1))
+    for tag, points in (scalars or {}).items():
+        for step, value in points.items():
+            writer.add_scalar(tag, value, step)
     writer.close()
     if done:
         with open(os.path.join(run_dir, "done.json"), "w") as f:
@@ -399,3 +402,32 @@ def test_sweep_dry_run_knows_every_method(tmp_path, capsys):
     sweep.main(["custom", "--envs", "Hopper-v4", "--methods", *sac_methods, "--sparsities", "0.9", "--seeds", "1",
                 "--sweep-dir", str(tmp_path / "s"), "--dry-run"])
     assert "core-hours" in capsys.readouterr().out
+
+
+def test_report_shows_the_env_data_and_plasticity_of_each_cell_and_plots_against_env_steps_taken(tmp_path):
+    """The reference reading's refills are env steps outside the counter: a plad run that logged
+    charts/extra_env_steps 500 at step 1000 and 1000 at 2000 took 3000 + 1000 env steps, 133.3% of
+    dense SAC's 3000; the plasticity section averages the last --last-evals logged values per run,
+    then shows mean ± std over the seeds; curves.png can be plotted against the env steps taken."""
+    extra = {"charts/extra_env_steps": {1000: 500, 2000: 1000}}
+    dormant = "plasticity/dormant_tau0.025_actor"
+    for seed, last in ((1, (0.1, 0.3)), (2, (0.3, 0.5))):  # last two values: means 0.2 and 0.4 -> 0.300 ± 0.141
+        write_run(tmp_path, f"plad{seed}", H, "plad", seed, [0, 100, 350, 350],
+                  scalars={**extra, dormant: {1000: 0.9, 2000: last[0], 3000: last[1]}})
+        write_run(tmp_path, f"dense{seed}", H, "dense", seed, [0, 100, 350, 350],
+                  scalars={dormant: {1000: 0.0, 2000: 0.0, 3000: 0.0}})
+    report.main([str(tmp_path), "--last-evals", "2", "--x", "env-steps-taken", "--bootstrap-reps", "50"])
+    text = open(tmp_path / "report" / "report.md").read()
+    assert "| HalfCheetah-v4 | plad 0.9 | 3000 | 4000 | 133.3% |" in text
+    assert "| HalfCheetah-v4 | dense | 3000 | 3000 | 100.0% |" in text
+    assert "| HalfCheetah-v4 | plad 0.9 (n=2) | 0.300 ± 0.141 |" in text
+    rows = list(csv.DictReader(open(tmp_path / "report" / "plasticity.csv")))
+    plad = next(r for r in rows if r["method"] == "plad" and r["metric"] == "dormant_tau0.025")
+    assert float(plad["mean"]) == pytest.approx(0.3) and plad["network"] == "actor"
+    assert float(next(r for r in csv.DictReader(open(tmp_path / "report" / "report.csv"))
+                      if r["method"] == "plad")["env_steps_taken"]) == 4000
+    for png in ("curves.png", "plasticity.png"):
+        assert os.path.getsize(tmp_path / "report" / png) > 0
+    runs = report.load_runs((str(tmp_path),))
+    plad_run = next(r for r in runs if r.method == "plad")
+    assert [report.env_steps_taken(plad_run, s) for s in (750, 1500, 2250, 3000)] == [750, 2000, 3250, 4000]
