@@ -150,7 +150,9 @@ class Args:
     training goes on at the next step as if nothing paused (the reference code); unset = the reading's (text: on,
     reference: off)"""
     dwr: tyro.conf.DisallowNone[Optional[bool]] = None
-    """dynamic weight rescaling of the hidden layers in every forward pass; unset = on for plad only"""
+    """dynamic weight rescaling of the hidden layers in every forward pass; unset = on for plad only. Under the
+    reference reading (--dwr-form layernorm) DWR is the LayerNorms: --no-dwr removes them, and --prune-method dense
+    --dwr gives the dense-layernorm control"""
     dwr_form: Optional[Literal["weights", "layernorm"]] = None
     """weights: DWR as Eq. 4 prints it, standardizing each hidden kernel's unpruned weights; layernorm: a LayerNorm
     (learned scale and bias) on each hidden layer's pre-activation, before the activation (the reference code);
