@@ -42,6 +42,7 @@ from tensorboard.summary.writer.record_writer import RecordWriter
 from tensorboard.util import tensor_util
 
 import common_prune as cp
+import sparse_actor
 
 PruneMethod = Literal[  # the choices of --prune-method (and of the SPS benchmark's --methods)
     "dense", "plad", "magnitude", "random", "static", "set", "rigl", "rlx2"]
@@ -761,6 +762,9 @@ def train(args, resumed: Optional[dict], stop) -> str:
     # The networks as they compute (masked weights exactly 0, DWR applied): load with
     # flax.serialization.from_bytes and run with a plain Actor(...).apply
     actor_used, critic_used = agent.used_weights_of(state, masks)
+    if args.save_model:  # and the actor as a small sparse file that numpy alone runs (sparse_actor.py)
+        sparse_actor.save(os.path.join(run.dir, f"{args.exp_name}.sparse.npz"), jax.device_get(actor_used)["params"],
+                          args.activation, agent.actor.layer_norm, args.dwr_eps, action_scale, action_bias)
     run.finish(serialization.to_bytes({"actor": actor_used, "critic": critic_used}) if args.save_model else None)
     env.close()
     eval_envs.close()

@@ -1,0 +1,138 @@
+"""The pruned SAC actor as a small file, and a numpy-only policy that runs it.
+
+`plad_sac_jax.py --save-model` writes `runs/{run_name}/{exp_name}.sparse.npz` beside the
+`.cleanrl_model`: each actor kernel as a bitmask of its nonzero entries (np.packbits) and the
+nonzero values in row-major order, the biases, the LayerNorm parameters of the reference reading,
+the action scale and bias, and the activation. The weights are those the actor computes with:
+Eq. 3's masks applied and, under the text's reading, Eq. 4's standardization folded in (a fixed
+kernel's standardization is a fixed kernel). The reference reading's LayerNorm normalizes each
+input's pre-activation, so it stays an operation (its scale and bias are stored).
+
+Bitmask + values rather than CSR: a bitmask costs 1 bit per entry, CSR's column indices 16 bits
+per nonzero (int16), so the bitmask is smaller at every density above 1/16 (`benchmarks/sparse_actor.py`
+measures both). In memory the loader turns each kernel into CSR over its output units, which is
+what a batch-1 sparse product wants.
+
+    from sparse_actor import SparseActor
+    policy = SparseActor.load("runs/X/plad_sac_jax.sparse.npz")
+    action = policy.act(obs)                 # (obs_dim,) or (batch, obs_dim) -> the deterministic action
+
+Needs numpy only.
+"""
+
+import json
+import os
+from typing import Dict
+
+import numpy as np
+
+FORMAT = 1
+LAYERS = ("fc1", "fc2", "fc_mean", "fc_logstd")
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # (as plad_sac_jax.Actor)
+ACTIVATIONS = {"relu": lambda x: np.maximum(x, 0.0),
+               "leaky_relu": lambda x: np.where(x >= 0, x, 0.01 * x),
+               "sigmoid": lambda x: 1.0 / (1.0 + np.exp(-x))}
+
+
+def save(path: str, params: Dict[str, dict], activation: str, layer_norm: bool, ln_eps: float,
+         action_scale: np.ndarray, action_bias: np.ndarray):
+    """Write an actor's flax params ({"fc1": {"kernel", "bias"}, "ln1": {"scale", "bias"}, ...}, the weights as
+    the network computes with them) to `path` (atomically)."""
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"unknown activation {activation!r}; allowed: {', '.join(ACTIVATIONS)}")
+    arrays = {"meta": np.array(json.dumps({"format": FORMAT, "activation": activation, "layer_norm": bool(layer_norm),
+                                           "ln_eps": float(ln_eps)})),
+              "action_scale": np.asarray(action_scale, np.float32), "action_bias": np.asarray(action_bias, np.float32)}
+    for name in LAYERS:
+        kernel = np.asarray(params[name]["kernel"], np.float32)
+        arrays[f"{name}.shape"] = np.array(kernel.shape, np.int64)
+        arrays[f"{name}.bitmask"] = np.packbits(kernel != 0)
+        arrays[f"{name}.values"] = kernel[kernel != 0]
+        arrays[f"{name}.bias"] = np.asarray(params[name]["bias"], np.float32)
+    if layer_norm:
+        for name in ("ln1", "ln2"):
+            arrays[f"{name}.scale"] = np.asarray(params[name]["scale"], np.float32)
+            arrays[f"{name}.bias"] = np.asarray(params[name]["bias"], np.float32)
+    tmp = f"{path}.tmp.npz"
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def dense_kernel(saved, name: str) -> np.ndarray:
+    """A stored kernel as a dense (in, out) array."""
+    shape = tuple(int(d) for d in saved[f"{name}.shape"])
+    kernel = np.zeros(int(np.prod(shape)), np.float32)
+    kernel[np.unpackbits(saved[f"{name}.bitmask"], count=kernel.size).astype(bool)] = saved[f"{name}.values"]
+    return kernel.reshape(shape)
+
+
+class CSRKernel:
+    """x @ W for a sparse (in, out) kernel W, stored as CSR over its output units (the rows of W^T)."""
+
+    def __init__(self, kernel: np.ndarray):
+        t = np.ascontiguousarray(kernel.T)
+        self.out_dim = t.shape[0]
+        self.rows, self.cols = np.nonzero(t)
+        self.values = t[self.rows, self.cols]
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(self.rows, minlength=self.out_dim))])
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        """x @ W for x of shape (..., in)."""
+        products = x[..., self.cols] * self.values  # (batch, nnz)
+        out = np.zeros(x.shape[:-1] + (self.out_dim,), np.float32)
+        nonempty = self.indptr[:-1] < self.indptr[1:]
+        out[..., nonempty] = np.add.reduceat(products, self.indptr[:-1][nonempty], axis=-1)
+        return out
+
+
+class SparseActor:
+    """The deterministic SAC policy of a `.sparse.npz` file, in numpy: sparse kernels (CSR) by default,
+    or the same weights as dense arrays (`sparse=False`, for comparison)."""
+
+    def __init__(self, saved, sparse: bool = True):
+        meta = json.loads(str(saved["meta"]))
+        if meta.get("format") != FORMAT:
+            raise ValueError(f"sparse actor file format {meta.get('format')!r}; this loader reads format {FORMAT}")
+        self.activation = ACTIVATIONS[meta["activation"]]
+        self.layer_norm, self.ln_eps = meta["layer_norm"], meta["ln_eps"]
+        self.action_scale, self.action_bias = saved["action_scale"], saved["action_bias"]
+        self.kernels = {name: (CSRKernel(dense_kernel(saved, name)) if sparse else dense_kernel(saved, name))
+                        for name in LAYERS}
+        self.sparse = sparse
+        self.biases = {name: saved[f"{name}.bias"] for name in LAYERS}
+        self.ln = {name: (saved[f"{name}.scale"], saved[f"{name}.bias"]) for name in ("ln1", "ln2")} if self.layer_norm else {}
+
+    @classmethod
+    def load(cls, path: str, sparse: bool = True) -> "SparseActor":
+        with np.load(path) as saved:
+            return cls(dict(saved), sparse)
+
+    def dense(self, x: np.ndarray, name: str) -> np.ndarray:
+        kernel = self.kernels[name]
+        return (kernel.apply(x) if self.sparse else x @ kernel) + self.biases[name]
+
+    def hidden(self, x: np.ndarray, i: int) -> np.ndarray:
+        z = self.dense(x, f"fc{i}")
+        if self.layer_norm:  # flax's LayerNorm: over the units, biased variance
+            scale, bias = self.ln[f"ln{i}"]
+            mean = z.mean(-1, keepdims=True)
+            var = np.square(z - mean).mean(-1, keepdims=True)
+            z = (z - mean) / np.sqrt(var + self.ln_eps) * scale + bias
+        return self.activation(z)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """The deterministic action tanh(mean) * scale + bias, for one observation or a batch."""
+        x = np.asarray(obs, np.float32)
+        x = self.hidden(self.hidden(x, 1), 2)
+        return np.tanh(self.dense(x, "fc_mean")) * self.action_scale + self.action_bias
+
+
+def file_sparsity(path: str) -> float:
+    """The fraction of zero entries over the file's kernels."""
+    with np.load(path) as saved:
+        zeros = total = 0
+        for name in LAYERS:
+            size = int(np.prod(saved[f"{name}.shape"]))
+            total += size
+            zeros += size - len(saved[f"{name}.values"])
+    return zeros / total
