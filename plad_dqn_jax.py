@@ -123,6 +123,12 @@ class Args:
     """transitions in the fixed probe batch whose TD-loss gradient gives the gradient shrinkage ratio"""
     checkpoint_freq: int = 0
     """env steps between checkpoints in runs/{run_name}/checkpoints/ (0: off)"""
+    track: bool = False
+    """log the run to Weights & Biases too (CleanRL's --track; needs `wandb login`, or WANDB_MODE=offline)"""
+    wandb_project_name: str = "plad"
+    """the W&B project (--track)"""
+    wandb_entity: Optional[str] = None
+    """the W&B entity (team or user) of the project (--track; None: your default)"""
     save_model: bool = False
     """save the final Q-network, masked and rescaled, to runs/{run_name}/{exp_name}.cleanrl_model"""
     keep_checkpoints: int = 0
@@ -649,7 +655,7 @@ def resolve_args(args: Args) -> Args:
 # --- What a DQN checkpoint holds besides the plumbing's (the memory's rows) --------------------------
 ALGORITHM, CHECKPOINT_FORMAT, ROWS_DIR = "dqn", 3, "memory"  # 3: one loop state (2: counters and loop apart)
 RESUMABLE_FLAGS = ("total_timesteps", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
-                   "keep_checkpoints", "save_model")  # the rest must match the run's
+                   "keep_checkpoints", "save_model", "track", "wandb_project_name", "wandb_entity")  # the rest must match the run's
 OLD_CHECKPOINT_DEFAULTS = {}  # checkpoints from before a flag: the value they ran with
 
 
@@ -766,6 +772,8 @@ class SummaryWriter:
     """TensorBoard events, written in this process (tensorboard's record format, torch's SummaryWriter's
     method names): a full disk is one line and exit 1, never a writer thread's traceback or a hang."""
 
+    wandb_run = None  # --track: a W&B run that gets every scalar too (start_wandb)
+
     def __init__(self, log_dir: str, purge_step: Optional[int] = None):
         self.path = os.path.join(log_dir, f"events.out.tfevents.{time.time():.6f}.{socket.gethostname()}.{os.getpid()}")
         try:
@@ -790,6 +798,8 @@ class SummaryWriter:
     def add_scalar(self, tag: str, value: float, step: int):
         summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag=tag, simple_value=float(value))])
         self._add(event_pb2.Event(step=int(step), summary=summary))
+        if self.wandb_run is not None:  # --track: the same scalar, against global_step as CleanRL's runs plot it
+            self.wandb_run.log({tag: float(value), "global_step": int(step)})
 
     def add_text(self, tag: str, text: str, step: int = 0):
         value = summary_pb2.Summary.Value(
@@ -1021,7 +1031,9 @@ def start_run(args: Args, named: Optional[set] = None):
         if args.total_timesteps < resumed["step"]:
             fail(f"--total-timesteps {args.total_timesteps} is below the step of the checkpoint resumed, "
                  f"{resumed['step']} ({path})")
-    return resolve_args(args), resumed
+    args = resolve_args(args)
+    check_wandb(args)
+    return args, resumed
 
 
 class Run:
@@ -1045,6 +1057,8 @@ class Run:
                     f"|{k}|{v}|" for k, v in vars(args).items()))
             save_atomic(os.path.join(self.dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
             self.writer.flush()
+            if args.track:
+                start_wandb(args, self.dir, self.writer)
         except OSError as e:
             fail(f"the run folder {self.dir} cannot be written ({e.strerror})")
         # buffer files of the newest and of the previous checkpoint (a row file is deleted when neither lists it)
@@ -1112,6 +1126,40 @@ class Run:
             print(f"model saved to {path}")
         save_atomic(os.path.join(self.dir, "done.json"), json.dumps({"total_timesteps": self.args.total_timesteps}).encode())
         self.writer.close()
+        if self.writer.wandb_run is not None:
+            self.writer.wandb_run.finish()
+
+
+def check_wandb(args: Args):
+    """--track needs wandb and, unless WANDB_MODE is offline or disabled, a login: checked before anything is written."""
+    if not args.track:
+        return
+    try:
+        import wandb
+    except ImportError:
+        fail("--track needs wandb (pip install -r requirements.txt)")
+    if os.environ.get("WANDB_MODE") in ("offline", "disabled", "dryrun"):
+        return
+    try:  # (at a terminal, wandb asks for the key, as in CleanRL)
+        logged_in = wandb.login(anonymous="never", verify=False)
+    except wandb.errors.UsageError:
+        logged_in = False
+    if not logged_in:
+        fail("--track: not logged in to Weights & Biases; run `wandb login`, or set WANDB_MODE=offline")
+
+
+def start_wandb(args: Args, run_dir: str, writer: SummaryWriter):
+    """--track: the W&B run of this run folder (its id kept in wandb_id, so --resume continues the same W&B run),
+    with every scalar the writer logs. CleanRL passes sync_tensorboard=True, which mirrors the writers wandb
+    patches (tensorboardX, TensorFlow); this writer is not one of them, so it logs each scalar to W&B itself."""
+    import wandb
+
+    id_path = os.path.join(run_dir, "wandb_id")
+    run_id = open(id_path).read().strip() if os.path.exists(id_path) else wandb.util.generate_id()
+    save_atomic(id_path, run_id.encode())
+    writer.wandb_run = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args),
+                                  name=os.path.basename(run_dir), id=run_id, resume="allow", save_code=True, dir=run_dir)
+    writer.wandb_run.define_metric("*", step_metric="global_step")
 
 
 def main(args: Args, named: Optional[set] = None) -> str:
