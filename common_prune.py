@@ -306,6 +306,11 @@ def sparsity_report(masks: PyTree) -> Dict[str, float]:
     return report
 
 
+def weight_sparsity(params: PyTree) -> float:
+    """Fraction of zero kernel weights in saved weights (a model file: no masks beside it)."""
+    return sparsity_report(jax.tree_util.tree_map(lambda x: np.asarray(x) != 0, params))["total"]
+
+
 # --- Dynamic weight rescaling (Eq. 4) -----------------------------------------------
 
 

@@ -131,6 +131,16 @@ class Args:
     """the W&B entity (team or user) of the project (--track; None: your default)"""
     save_model: bool = False
     """save the final Q-network, masked and rescaled, to runs/{run_name}/{exp_name}.cleanrl_model"""
+    eval_model: Optional[str] = None
+    """evaluate a saved model (runs/X/{exp_name}.cleanrl_model) for --eval-episodes games with epsilon --eval-epsilon,
+    print the mean ± std return and the Q-network's sparsity, and exit; the run folder's args.json gives the rest"""
+    eval_episodes: int = 10
+    """--eval-model: games played (whole games, all lives; returns unclipped)"""
+    eval_epsilon: float = 0.05
+    """--eval-model: epsilon of the evaluation policy (CleanRL's dqn_eval uses 0.05)"""
+    capture_video: bool = False
+    """--eval-model: record the first evaluation game to runs/X/videos/eval-model/ (this script runs no
+    evaluations while training, so a training run refuses it)"""
     keep_checkpoints: int = 0
     """parameter checkpoints kept on disk, newest first (0: all, as wsr_probe.py needs); the memory is kept once"""
     runs_dir: str = "runs"
@@ -184,11 +194,15 @@ class FireReset(gym.Wrapper):
         return obs, info
 
 
-def make_env(env_id: str, seed: int) -> gym.Env:
+def make_env(env_id: str, seed: int, video_dir: Optional[str] = None) -> gym.Env:
     """Standard DQN preprocessing: gymnasium's own wrappers (no-op reset, frame skip 4 with a max
     over the last two frames, 84x84 grayscale, reward sign, 4-frame stack) plus the two it has
-    no wrapper for (episodic life, fire on reset)."""
-    env = gym.make(env_id)
+    no wrapper for (episodic life, fire on reset). With `video_dir`: the first whole game, unprocessed."""
+    if video_dir is None:
+        env = gym.make(env_id)
+    else:
+        env = gym.wrappers.RecordVideo(gym.make(env_id, render_mode="rgb_array"), video_dir, episode_trigger=lambda e: e == 0,
+                                       name_prefix="eval")
     env = gym.wrappers.RecordEpisodeStatistics(env)  # returns of whole games, unclipped
     env = gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84, grayscale_obs=True)
     env = EpisodicLife(env)
@@ -488,6 +502,44 @@ def train(args, resumed: Optional[dict], stop) -> str:
     return run.dir
 
 
+# --- Evaluating a saved model (--eval-model; CleanRL's dqn_eval) --------------------------------------
+def evaluate_saved_model(args) -> str:
+    """--eval-model: the saved Q-network's epsilon-greedy policy for --eval-episodes whole games of the run's env."""
+    path = args.eval_model
+    run_dir = os.path.dirname(os.path.abspath(path))
+    try:
+        with open(os.path.join(run_dir, "args.json")) as f:
+            stored = json.load(f)
+        with open(path, "rb") as f:
+            weights = serialization.msgpack_restore(f.read())
+        known = {f.name for f in dataclasses.fields(Args)}
+        run_args = Args(**{k: v for k, v in stored.items() if k in known})
+        video_dir = os.path.join(run_dir, "videos", "eval-model") if args.capture_video else None
+        env = make_env(run_args.env_id, run_args.seed + 20_000, video_dir)
+        q_network = QNetwork(int(env.action_space.n), run_args.activation)
+        greedy_action = jax.jit(lambda o: jnp.argmax(q_network.apply(weights, o[None])[0]))
+        obs, _ = env.reset(seed=run_args.seed + 20_000)  # games of their own seeds, unlike training's
+        greedy_action(np.asarray(obs))
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        fail(f"--eval-model {path!r}: not a saved model of this script beside its run's args.json ({type(e).__name__}: {e})")
+    rng = np.random.default_rng(run_args.seed + 20_000)
+    returns = []
+    while len(returns) < args.eval_episodes:
+        explore = rng.random() < args.eval_epsilon
+        action = int(rng.integers(env.action_space.n)) if explore else int(greedy_action(np.asarray(obs)))
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:  # a life lost or the game over; "episode" only when the whole game is over
+            if "episode" in info:
+                returns.append(float(info["episode"]["r"]))
+            obs, _ = env.reset()
+    env.close()
+    returns = np.array(returns)
+    print(f"{path}: {run_args.env_id}, {args.eval_episodes} games, epsilon {args.eval_epsilon}: return {returns.mean():.1f} "
+          f"± {returns.std():.1f} (min {returns.min():.1f}, max {returns.max():.1f}); sparsity q_network "
+          f"{cp.weight_sparsity(weights):.3f}" + (f"; video in {video_dir}" if args.capture_video else ""))
+    return run_dir
+
+
 # --- Replay memory: each 84x84 frame stored once, stacks rebuilt at sampling -------------
 class Batch(NamedTuple):
     obs: np.ndarray
@@ -625,6 +677,13 @@ def resolve_args(args: Args) -> Args:
         fail(f"--exploration-steps must be a positive integer, got {args.exploration_steps}")
     if args.keep_checkpoints < 0:
         fail(f"--keep-checkpoints must be >= 0, got {args.keep_checkpoints}")
+    if args.eval_model is not None and not os.path.isfile(args.eval_model):
+        fail(f"--eval-model {args.eval_model!r} is not a file (a run's {args.exp_name}.cleanrl_model, from --save-model)")
+    if args.capture_video and args.eval_model is None:
+        fail("--capture-video records the games of --eval-model; this script runs no evaluation games while training")
+    if args.eval_episodes <= 0 or not 0.0 <= args.eval_epsilon <= 1.0:
+        fail(f"--eval-episodes must be a positive integer and --eval-epsilon in [0, 1], got {args.eval_episodes} and "
+             f"{args.eval_epsilon}")
     try:
         args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
             args.prune_method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end)
@@ -1164,6 +1223,8 @@ def start_wandb(args: Args, run_dir: str, writer: SummaryWriter):
 
 def main(args: Args, named: Optional[set] = None) -> str:
     """Train one run (or continue one with --resume; `named`: the flags on its command line); returns its folder."""
+    if args.eval_model:  # evaluate a saved model instead of training
+        return evaluate_saved_model(resolve_args(args))
     stop = StopRequest()  # from here on, a stop signal ends the run after a step, with a checkpoint
     try:
         return train(*start_run(args, named), stop)

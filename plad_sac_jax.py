@@ -171,6 +171,15 @@ class Args:
     """env steps between evaluations of the deterministic policy (0: off)"""
     eval_episodes: int = 10
     """episodes per evaluation, run in parallel on a separate, separately seeded env"""
+    capture_video: bool = False
+    """record an evaluation episode (the first of each --video-freq-th evaluation, the first evaluation included) to
+    runs/{run_name}/videos/; MuJoCo renders headless with MUJOCO_GL=egl (set when unset)"""
+    video_freq: int = 20
+    """--capture-video: evaluations between recorded ones (a 1M run evaluates 200 times)"""
+    eval_model: Optional[str] = None
+    """evaluate a saved model (runs/X/{exp_name}.cleanrl_model) for --eval-episodes episodes, print the mean ± std
+    return and each network's sparsity, and exit (with --capture-video: videos in runs/X/videos/eval-model/); the
+    model's run folder's args.json gives every other setting"""
     log_freq: int = 1000
     """env steps between TensorBoard loss/SPS scalars (each costs a device sync)"""
     progress_freq: int = 5000
@@ -599,12 +608,15 @@ def train(args, resumed: Optional[dict], stop) -> str:
     random.seed(args.seed)
     np.random.seed(args.seed)
     env = make_env(args.env_id, args.seed)
-    eval_envs = gym.vector.SyncVectorEnv([lambda: gym.make(args.env_id) for _ in range(args.eval_episodes)])
     if not isinstance(env.action_space, gym.spaces.Box):
         fail(f"--env-id {args.env_id!r} has a discrete action space; SAC needs a continuous (Box) one")
     obs_dim, action_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+    if args.capture_video:
+        check_rendering(args.env_id)
     run = Run(args, resumed)
     writer = run.writer
+    video = {"due": False}  # --capture-video: record the next evaluation episode of eval env 0
+    eval_envs = make_eval_envs(args, os.path.join(run.dir, "videos"), video)
     action_scale = (env.action_space.high - env.action_space.low) / 2.0
     action_bias = (env.action_space.high + env.action_space.low) / 2.0
 
@@ -631,6 +643,9 @@ def train(args, resumed: Optional[dict], stop) -> str:
 
     def evaluate(acting_weights) -> float:
         """Mean return of the deterministic policy over --eval-episodes parallel episodes."""
+        video["due"] = args.capture_video and (global_step // args.eval_freq - 1) % args.video_freq == 0
+        if video["due"]:
+            eval_envs.envs[0].name_prefix = f"eval-step{global_step:08d}"  # (RecordVideo's file name)
         obs, _ = eval_envs.reset()
         returns, running = np.zeros(args.eval_episodes), np.ones(args.eval_episodes, bool)
         while running.any():
@@ -775,6 +790,75 @@ def train(args, resumed: Optional[dict], stop) -> str:
     env.close()
     eval_envs.close()
     return run.dir
+
+
+# --- Evaluation envs, videos, and evaluating a saved model (--eval-model) --------------------------
+def check_rendering(env_id: str):
+    """--capture-video: MuJoCo renders headless with EGL here (osmesa fails); one line, before anything is written."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        probe = gym.make(env_id, render_mode="rgb_array")
+        probe.reset(seed=0)
+        probe.render()
+        probe.close()
+    except Exception as e:  # (the GL backends raise many kinds)
+        fail(f"--capture-video: {env_id} cannot render with MUJOCO_GL={os.environ['MUJOCO_GL']} ({type(e).__name__}: {e}); "
+             "try another MUJOCO_GL (egl, osmesa, glfw) or drop --capture-video")
+
+
+def make_eval_envs(args, video_dir: str, video: dict) -> gym.vector.SyncVectorEnv:
+    """--eval-episodes envs stepped in parallel; with --capture-video the first one records its next episode
+    whenever video["due"] is set (gymnasium's RecordVideo; the flag is cleared as the episode starts)."""
+    def due(_episode: int) -> bool:
+        recording, video["due"] = video["due"], False
+        return recording
+
+    def recorded():
+        return gym.wrappers.RecordVideo(gym.make(args.env_id, render_mode="rgb_array"), video_dir, episode_trigger=due,
+                                        name_prefix="eval")
+    fns = [lambda: gym.make(args.env_id) for _ in range(args.eval_episodes)]
+    if args.capture_video:
+        fns[0] = recorded
+    return gym.vector.SyncVectorEnv(fns)
+
+
+def evaluate_saved_model(args) -> str:
+    """--eval-model: the saved actor's deterministic policy for --eval-episodes episodes of the run's env."""
+    path = args.eval_model
+    run_dir = os.path.dirname(os.path.abspath(path))
+    try:
+        with open(os.path.join(run_dir, "args.json")) as f:
+            stored = json.load(f)
+        with open(path, "rb") as f:
+            model = serialization.msgpack_restore(f.read())
+        actor_params = model["actor"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        fail(f"--eval-model {path!r}: not a saved model of this script beside its run's args.json ({type(e).__name__}: {e})")
+    known = {f.name for f in dataclasses.fields(Args)}
+    run_args = Args(**{k: v for k, v in stored.items() if k in known})
+    if args.capture_video:
+        check_rendering(run_args.env_id)
+    probe_env = gym.make(run_args.env_id)
+    space = probe_env.action_space
+    layer_norm = run_args.dwr and run_args.dwr_form == "layernorm"
+    actor = Actor(int(np.prod(space.shape)), run_args.hidden_dim, run_args.activation, layer_norm, run_args.dwr_eps)
+    scale, bias = (space.high - space.low) / 2.0, (space.high + space.low) / 2.0
+    policy = jax.jit(lambda p, o: jnp.tanh(actor.apply(p, o)[0]) * scale + bias)
+    video = {"due": args.capture_video}
+    envs = make_eval_envs(dataclasses.replace(run_args, eval_episodes=args.eval_episodes, capture_video=args.capture_video),
+                          os.path.join(run_dir, "videos", "eval-model"), video)
+    obs, _ = envs.reset(seed=run_args.seed + 20_000)  # episodes of their own seeds, unlike training's evaluations
+    returns, running = np.zeros(args.eval_episodes), np.ones(args.eval_episodes, bool)
+    while running.any():
+        obs, rewards, terminations, truncations, _ = envs.step(np.asarray(policy(actor_params, obs)))
+        returns += rewards * running
+        running &= ~(terminations | truncations)
+    envs.close()
+    sparsity = {net: cp.weight_sparsity(model[net]) for net in ("actor", "critic")}
+    print(f"{path}: {run_args.env_id}, {args.eval_episodes} episodes: return {returns.mean():.1f} ± {returns.std():.1f} "
+          f"(min {returns.min():.1f}, max {returns.max():.1f}); sparsity actor {sparsity['actor']:.3f}, "
+          f"critic {sparsity['critic']:.3f}" + (f"; videos in {os.path.join(run_dir, 'videos', 'eval-model')}" if args.capture_video else ""))
+    return run_dir
 
 
 # --- Diagnostics, logged every --log-freq steps on a batch of their own RNG ------------------------
@@ -1022,6 +1106,12 @@ def resolve_args(args: Args) -> Args:
                  "keep_checkpoints"):
         if getattr(args, name) < 0:
             fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.video_freq < 1:
+        fail(f"--video-freq must be a positive integer (evaluations between videos), got {args.video_freq}")
+    if args.capture_video and not args.eval_freq and not args.eval_model:
+        fail("--capture-video records evaluation episodes; --eval-freq 0 runs none")
+    if args.eval_model is not None and not os.path.isfile(args.eval_model):
+        fail(f"--eval-model {args.eval_model!r} is not a file (a run's {args.exp_name}.cleanrl_model, from --save-model)")
     for name, low, high, value in (("tau", 0.0, 1.0, args.tau), ("drop-fraction", 0.0, 1.0, args.drop_fraction),
                                    ("buffer-drop-fraction", 0.0, 1.0, args.buffer_drop_fraction)):
         if not (low < value < high or (name == "tau" and value == 1.0)):
@@ -1083,7 +1173,8 @@ def resolve_args(args: Args) -> Args:
 # --- What a SAC checkpoint holds besides the plumbing's (the buffer's rows) --------------------------
 ALGORITHM, CHECKPOINT_FORMAT, ROWS_DIR = "sac", 3, "buffer"  # 3: one loop state (2: counters and loop apart)
 RESUMABLE_FLAGS = ("total_timesteps", "eval_freq", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
-                   "keep_checkpoints", "save_model", "track", "wandb_project_name", "wandb_entity")  # the rest must match the run's
+                   "keep_checkpoints", "save_model", "track", "wandb_project_name", "wandb_entity",
+                   "capture_video", "video_freq")  # the rest must match the run's
 OLD_CHECKPOINT_DEFAULTS = {"plad_reading": "text"}  # checkpoints from before a flag: the value they ran with
 
 
@@ -1575,6 +1666,8 @@ def start_wandb(args: Args, run_dir: str, writer: SummaryWriter):
 
 def main(args: Args, named: Optional[set] = None) -> str:
     """Train one run (or continue one with --resume; `named`: the flags on its command line); returns its folder."""
+    if args.eval_model:  # evaluate a saved model instead of training
+        return evaluate_saved_model(resolve_args(args))
     stop = StopRequest()  # from here on, a stop signal ends the run after a step, with a checkpoint
     try:
         return train(*start_run(args, named), stop)
