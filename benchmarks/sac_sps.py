@@ -12,11 +12,29 @@ Two figures per method, measured interleaved in one process (this machine's spee
     python benchmarks/sac_sps.py [--rounds 2] [--learning-steps 3000]
     python benchmarks/sac_sps.py --methods dense plad magnitude static set rigl rlx2 --rounds 1
     python benchmarks/sac_sps.py --methods dense plad plad-text   # the two readings of PlaD
+    python benchmarks/sac_sps.py --methods dense plad dense-layernorm --vs-sbx   # sbx's SAC interleaved (below)
+
+Besides, per method: the update's FLOPs and its kernel count (XLA's cost analysis and the compiled
+HLO's entry computation: fusions, dots, copies), and the FLOP floor measured in the same run: the
+update's FLOPs at the rate of a timed fp32 matmul of the update's largest shape (batch x hidden x
+hidden, chained so that dispatch is amortized).
+
+--vs-sbx: sbx's SAC (the SB3-style JAX SAC people use instead) on the same env and network (256x256,
+batch 256, buffer 1M, one gradient step per env step), its learning-phase SPS between a short and a
+longer run, in a subprocess of the Python given by --sbx-python (sbx is a benchmark-only install,
+kept out of requirements.txt):
+
+    python -m venv .sbx && .sbx/bin/pip install sbx-rl "gymnasium[mujoco]==1.4.0"
+    python benchmarks/sac_sps.py --vs-sbx --sbx-python .sbx/bin/python
+
+If it cannot run, the benchmark says so and carries on.
 """
 
 import dataclasses
 import os
+import re
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -46,9 +64,13 @@ class Bench:
     """env steps with updates per loop measurement (>= 1500; the first 1000 are not timed)"""
     update_iters: int = 300
     """timed jitted updates per method and round, in 5 alternating blocks"""
+    vs_sbx: bool = False
+    """also time sbx's SAC (learning-phase SPS), interleaved with the loop rounds"""
+    sbx_python: str = sys.executable
+    """--vs-sbx: the Python that has sbx installed (a separate virtual environment)"""
 
 
-BENCH_METHODS = typing.get_args(sac.PruneMethod) + ("plad-text",)
+BENCH_METHODS = typing.get_args(sac.PruneMethod) + ("plad-text", "dense-layernorm")
 
 
 def method_args(method: str, env_id: str, total: int, learning_starts: int) -> sac.Args:
@@ -58,6 +80,8 @@ def method_args(method: str, env_id: str, total: int, learning_starts: int) -> s
                   track_wsr_freq=0, log_freq=500, progress_freq=total)
     if method == "dense":
         return sac.Args(prune_method="dense", **common)
+    if method == "dense-layernorm":  # the control: dense SAC with the reference reading's LayerNorms
+        return sac.Args(prune_method="dense", dwr=True, dwr_form="layernorm", **common)
     if method in sac.SPARSE_TO_SPARSE:  # sparse from the start; RLx2 with its 3-step target from the first update
         return sac.Args(prune_method=method, target_sparsity=0.9, **common,
                         **(dict(nstep_delay=0) if method == "rlx2" else {}))
@@ -89,6 +113,11 @@ def update_timer(args: sac.Args):
         state, acting, info = agent.update(state, masks, rb.sample(args.batch_size, args.nstep))
     acting["params"]["fc1"]["kernel"].block_until_ready()
     carry = [state]
+    compiled = agent.update.lower(state, masks, rb.sample(args.batch_size, args.nstep)).compile()
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    entry = compiled.as_text().split("ENTRY", 1)[1]
+    kernels = {op: len(re.findall(rf"= \S+ {op}\(", entry)) for op in ("fusion", "dot", "copy")}
 
     def timed(iters: int) -> float:
         state = carry[0]
@@ -99,7 +128,53 @@ def update_timer(args: sac.Args):
         carry[0] = state
         return iters / (time.perf_counter() - t0)
 
+    timed.flops, timed.kernels = float(cost["flops"]), kernels
     return timed
+
+
+def matmul_gflops(batch: int, hidden: int, rounds: int = 5) -> float:
+    """fp32 GFLOP/s of this machine on the update's largest matmul shape, (batch, hidden) @ (hidden, hidden),
+    50 chained in one jitted call (so dispatch is amortized); the best of `rounds`."""
+    w = jax.random.normal(jax.random.PRNGKey(0), (hidden, hidden)) / hidden ** 0.5
+    x = jax.random.normal(jax.random.PRNGKey(1), (batch, hidden))
+    chain = jax.jit(lambda x, w: jax.lax.fori_loop(0, 50, lambda i, y: y @ w, x))
+    chain(x, w).block_until_ready()
+    best = float("inf")
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(10):
+            out = chain(x, w)
+        out.block_until_ready()
+        best = min(best, (time.perf_counter() - t0) / 500)
+    return 2 * batch * hidden * hidden / best / 1e9
+
+
+SBX_RUN = """
+import sys, time, gymnasium as gym
+from sbx import SAC
+steps, starts = int(sys.argv[1]), int(sys.argv[2])
+model = SAC("MlpPolicy", gym.make(sys.argv[3]), learning_starts=starts, batch_size=256, buffer_size=1_000_000,
+            policy_kwargs=dict(net_arch=[256, 256]), seed=0, verbose=0)
+t0 = time.perf_counter()
+model.learn(total_timesteps=steps)
+print("seconds", time.perf_counter() - t0)
+"""
+
+
+def sbx_sps(bench: "Bench", learning_starts: int) -> typing.Optional[float]:
+    """sbx's learning-phase SPS: (long - short) steps over the time difference of two runs that differ
+    only in length, both past learning_starts (so compilation and the random phase cancel)."""
+    seconds = []
+    for steps in (learning_starts + 1000, learning_starts + bench.learning_steps):
+        done = subprocess.run([bench.sbx_python, "-c", SBX_RUN, str(steps), str(learning_starts), bench.env_id],
+                              capture_output=True, text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+        found = re.search(r"seconds (\S+)", done.stdout)
+        if done.returncode != 0 or not found:
+            print(f"sbx could not run ({bench.sbx_python}): {(done.stderr.strip().splitlines() or ['no output'])[-1]}; "
+                  "carrying on without it", flush=True)
+            return None
+        seconds.append(float(found.group(1)))
+    return (bench.learning_steps - 1000) / (seconds[1] - seconds[0])
 
 
 def loop_sps(args: sac.Args) -> float:
@@ -122,26 +197,48 @@ def main(bench: Bench):
     total = learning_starts + bench.learning_steps
     methods = tuple(dict.fromkeys(bench.methods))
     results = {m: {"update/s": [], "loop SPS": []} for m in methods}
+    model = open("/proc/cpuinfo").read().split("model name")[1].split(":")[1].split("\n")[0].strip() \
+        if os.path.exists("/proc/cpuinfo") else "unknown CPU"
+    print(f"machine: {model}; cores this process may use: {len(os.sched_getaffinity(0))}; {jax.devices()}", flush=True)
     # update-only: both agents built once, then short blocks alternated many times (drift-proof)
     timers = {m: update_timer(method_args(m, bench.env_id, total, learning_starts)) for m in methods}
     block = max(1, bench.update_iters // 5)
+    gflops = []
     for _ in range(5 * bench.rounds):
         for m in methods:
             results[m]["update/s"].append(timers[m](block))
+        gflops.append(matmul_gflops(256, 256, rounds=1))
+    sbx = []
     for r in range(bench.rounds):
         for m in methods:
             results[m]["loop SPS"].append(loop_sps(method_args(m, bench.env_id, total, learning_starts)))
-            print(f"round {r + 1} {m:>9}: loop SPS {results[m]['loop SPS'][-1]:6.1f}", flush=True)
+            print(f"round {r + 1} {m:>15}: loop SPS {results[m]['loop SPS'][-1]:6.1f}", flush=True)
+        if bench.vs_sbx and (r == 0 or sbx):
+            sbx.append(sbx_sps(bench, learning_starts))
+            if sbx[-1] is None:
+                sbx = []
+            else:
+                print(f"round {r + 1} {'sbx':>15}: learning-phase SPS {sbx[-1]:6.1f}", flush=True)
+    rate = statistics.median(gflops)
     print(f"\n{bench.env_id}, batch 256, 256x256 actor and twin critics, interleaved (medians; update-only over "
-          f"{5 * bench.rounds} alternating blocks of {block} updates, loop over {bench.rounds} rounds):")
+          f"{5 * bench.rounds} alternating blocks of {block} updates, loop over {bench.rounds} rounds); "
+          f"fp32 matmul 256x256x256: {rate:.1f} GFLOP/s (median [{min(gflops):.1f}-{max(gflops):.1f}]):")
     for m in methods:
         u, s = (statistics.median(results[m][k]) for k in ("update/s", "loop SPS"))
-        print(f"  {m:>9}: update-only {u:6.1f} updates/s ({1e3 / u:5.2f} ms)   training loop {s:6.1f} SPS   "
-              f"loop/update {s / u:5.1%}")
+        floor_ms = timers[m].flops / rate / 1e6
+        k = timers[m].kernels
+        print(f"  {m:>15}: update-only {u:6.1f} updates/s ({1e3 / u:5.2f} ms; [{min(results[m]['update/s']):.1f}-"
+              f"{max(results[m]['update/s']):.1f}])   training loop {s:6.1f} SPS   loop/update {s / u:5.1%}\n"
+              f"  {'':>15}  {timers[m].flops / 1e9:.3f} GFLOP per update, FLOP floor {floor_ms:.2f} ms, update at "
+              f"{1e3 / u / floor_ms:.2f}x the floor; kernels per update: {k['fusion']} fusions, {k['dot']} dots, "
+              f"{k['copy']} copies")
     base = methods[0]
     for m in methods[1:]:
         ratios = (statistics.median(results[m][k]) / statistics.median(results[base][k]) for k in ("update/s", "loop SPS"))
         print(f"  {m} / {base}: update-only {next(ratios):.1%}, training loop {next(ratios):.1%}")
+    if sbx:
+        print(f"  sbx: learning-phase SPS {statistics.median(sbx):.1f} (rounds {', '.join(f'{x:.1f}' for x in sbx)}); "
+              f"{base} loop SPS / sbx's: {statistics.median(results[base]['loop SPS']) / statistics.median(sbx):.2f}x")
 
 
 if __name__ == "__main__":
