@@ -520,7 +520,7 @@ def evaluate_saved_model(args) -> str:
         greedy_action = jax.jit(lambda o: jnp.argmax(q_network.apply(weights, o[None])[0]))
         obs, _ = env.reset(seed=run_args.seed + 20_000)  # games of their own seeds, unlike training's
         greedy_action(np.asarray(obs))
-    except (OSError, ValueError, KeyError, TypeError) as e:
+    except Exception as e:  # (a file of another script, or damaged: flax and the env raise many kinds)
         fail(f"--eval-model {path!r}: not a saved model of this script beside its run's args.json ({type(e).__name__}: {e})")
     rng = np.random.default_rng(run_args.seed + 20_000)
     returns = []

@@ -832,18 +832,19 @@ def evaluate_saved_model(args) -> str:
         with open(path, "rb") as f:
             model = serialization.msgpack_restore(f.read())
         actor_params = model["actor"]
-    except (OSError, ValueError, KeyError, TypeError) as e:
+        known = {f.name for f in dataclasses.fields(Args)}
+        run_args = Args(**{k: v for k, v in stored.items() if k in known})
+        probe = gym.make(run_args.env_id)
+        space = probe.action_space
+        layer_norm = run_args.dwr and run_args.dwr_form == "layernorm"
+        actor = Actor(int(np.prod(space.shape)), run_args.hidden_dim, run_args.activation, layer_norm, run_args.dwr_eps)
+        scale, bias = (space.high - space.low) / 2.0, (space.high + space.low) / 2.0
+        policy = jax.jit(lambda p, o: jnp.tanh(actor.apply(p, o)[0]) * scale + bias)
+        policy(actor_params, np.zeros((1, *probe.observation_space.shape), np.float32))  # (the model fits the env)
+    except Exception as e:  # (a file of another script, or damaged: flax and the env raise many kinds)
         fail(f"--eval-model {path!r}: not a saved model of this script beside its run's args.json ({type(e).__name__}: {e})")
-    known = {f.name for f in dataclasses.fields(Args)}
-    run_args = Args(**{k: v for k, v in stored.items() if k in known})
     if args.capture_video:
         check_rendering(run_args.env_id)
-    probe_env = gym.make(run_args.env_id)
-    space = probe_env.action_space
-    layer_norm = run_args.dwr and run_args.dwr_form == "layernorm"
-    actor = Actor(int(np.prod(space.shape)), run_args.hidden_dim, run_args.activation, layer_norm, run_args.dwr_eps)
-    scale, bias = (space.high - space.low) / 2.0, (space.high + space.low) / 2.0
-    policy = jax.jit(lambda p, o: jnp.tanh(actor.apply(p, o)[0]) * scale + bias)
     video = {"due": args.capture_video}
     envs = make_eval_envs(dataclasses.replace(run_args, eval_episodes=args.eval_episodes, capture_video=args.capture_video),
                           os.path.join(run_dir, "videos", "eval-model"), video)

@@ -50,8 +50,11 @@ def test_track_without_a_login_is_one_line_before_anything_is_written(tmp_path):
 @pytest.mark.slow
 def test_capture_video_records_every_video_freq_th_evaluation_and_eval_model_reads_the_saved_model(tmp_path):
     """Four evaluations (every 500 of 2000 steps), --video-freq 2: the first and the third are recorded,
-    not all four. --eval-model then reports the saved actor's sparsity, the same as the sparse file's."""
-    result = script(*TINY[:-6], "--total-timesteps", "2000", "--eval-freq", "500", "--eval-episodes", "2", "--capture-video",
+    not all four. --eval-model then reports the saved actor's sparsity (static 0.9: sparse from the start, so
+    one update at the last step is enough; InvertedPendulum's episodes are short, and each
+    frame rendered here takes about 0.3 s), the same as the sparse file's."""
+    result = script("--env-id", "InvertedPendulum-v4", "--hidden-dim", "16", "--prune-method", "static", "--learning-starts", "1999",
+                    "--total-timesteps", "2000", "--eval-freq", "500", "--eval-episodes", "2", "--capture-video",
                     "--video-freq", "2", "--save-model", "--runs-dir", str(tmp_path), "--run-name", "r")
     assert result.returncode == 0, result.stderr[-2000:]
     videos = sorted(os.listdir(tmp_path / "r" / "videos"))
@@ -61,7 +64,7 @@ def test_capture_video_records_every_video_freq_th_evaluation_and_eval_model_rea
     evaluated = script("--eval-model", str(model), "--eval-episodes", "3")
     assert evaluated.returncode == 0, evaluated.stderr[-2000:]
     line = evaluated.stdout.strip().splitlines()[-1]
-    assert "Hopper-v4, 3 episodes: return" in line and " ± " in line
+    assert "InvertedPendulum-v4, 3 episodes: return" in line and " ± " in line and "sparsity actor 0.000" not in line
     import sparse_actor
     assert f"sparsity actor {sparse_actor.file_sparsity(str(tmp_path / 'r' / 'plad_sac_jax.sparse.npz')):.3f}," in line
     missing = script("--eval-model", str(tmp_path / "nope.cleanrl_model"))
@@ -97,6 +100,9 @@ def test_dqn_eval_model_plays_whole_games_records_one_and_reports_the_zeros_of_t
     assert "BreakoutNoFrameskip-v4, 2 games, epsilon 0.05: return" in line
     assert line.split("sparsity q_network ")[1].startswith(f"{expected:.3f}")
     assert os.listdir(tmp_path / "r" / "videos" / "eval-model") == ["eval-episode-0.mp4"]
+    other = subprocess.run([sys.executable, "plad_sac_jax.py", *argv[2:]], cwd=ROOT, capture_output=True, text=True,
+                           timeout=300, stdin=subprocess.DEVNULL)  # a DQN model given to the SAC script
+    assert other.returncode != 0 and other.stderr.strip().splitlines()[-1].startswith("error: --eval-model")
     refused = subprocess.run([sys.executable, "plad_dqn_jax.py", "--capture-video", "--runs-dir", str(tmp_path / "runs")],
                              cwd=ROOT, capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL)
     assert refused.returncode != 0 and refused.stderr.strip().splitlines()[-1].startswith("error: --capture-video")
