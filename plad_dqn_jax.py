@@ -506,14 +506,8 @@ def train(args, resumed: Optional[dict], stop) -> str:
 def evaluate_saved_model(args) -> str:
     """--eval-model: the saved Q-network's epsilon-greedy policy for --eval-episodes whole games of the run's env."""
     path = args.eval_model
-    run_dir = os.path.dirname(os.path.abspath(path))
     try:
-        with open(os.path.join(run_dir, "args.json")) as f:
-            stored = json.load(f)
-        with open(path, "rb") as f:
-            weights = serialization.msgpack_restore(f.read())
-        known = {f.name for f in dataclasses.fields(Args)}
-        run_args = Args(**{k: v for k, v in stored.items() if k in known})
+        run_dir, run_args, weights = read_saved_model(path)
         video_dir = os.path.join(run_dir, "videos", "eval-model") if args.capture_video else None
         env = make_env(run_args.env_id, run_args.seed + 20_000, video_dir)
         q_network = QNetwork(int(env.action_space.n), run_args.activation)
@@ -825,6 +819,17 @@ EXIT_NONFINITE = 3  # a loss or a parameter became NaN or infinite: the last goo
 def fail(msg: str):
     """A user's mistake or a damaged file: one line, exit status 1."""
     raise SystemExit(f"error: {msg}")
+
+
+def read_saved_model(path: str):
+    """--eval-model: (run folder, the run's Args from its args.json, the saved weights); raises what reading raises."""
+    run_dir = os.path.dirname(os.path.abspath(path))
+    with open(os.path.join(run_dir, "args.json")) as f:
+        stored = json.load(f)
+    with open(path, "rb") as f:
+        weights = serialization.msgpack_restore(f.read())
+    known = {f.name for f in dataclasses.fields(Args)}
+    return run_dir, Args(**{k: v for k, v in stored.items() if k in known}), weights
 
 
 class SummaryWriter:

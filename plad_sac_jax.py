@@ -825,15 +825,9 @@ def make_eval_envs(args, video_dir: str, video: dict) -> gym.vector.SyncVectorEn
 def evaluate_saved_model(args) -> str:
     """--eval-model: the saved actor's deterministic policy for --eval-episodes episodes of the run's env."""
     path = args.eval_model
-    run_dir = os.path.dirname(os.path.abspath(path))
     try:
-        with open(os.path.join(run_dir, "args.json")) as f:
-            stored = json.load(f)
-        with open(path, "rb") as f:
-            model = serialization.msgpack_restore(f.read())
+        run_dir, run_args, model = read_saved_model(path)
         actor_params = model["actor"]
-        known = {f.name for f in dataclasses.fields(Args)}
-        run_args = Args(**{k: v for k, v in stored.items() if k in known})
         probe = gym.make(run_args.env_id)
         space = probe.action_space
         layer_norm = run_args.dwr and run_args.dwr_form == "layernorm"
@@ -1269,6 +1263,17 @@ EXIT_NONFINITE = 3  # a loss or a parameter became NaN or infinite: the last goo
 def fail(msg: str):
     """A user's mistake or a damaged file: one line, exit status 1."""
     raise SystemExit(f"error: {msg}")
+
+
+def read_saved_model(path: str):
+    """--eval-model: (run folder, the run's Args from its args.json, the saved weights); raises what reading raises."""
+    run_dir = os.path.dirname(os.path.abspath(path))
+    with open(os.path.join(run_dir, "args.json")) as f:
+        stored = json.load(f)
+    with open(path, "rb") as f:
+        weights = serialization.msgpack_restore(f.read())
+    known = {f.name for f in dataclasses.fields(Args)}
+    return run_dir, Args(**{k: v for k, v in stored.items() if k in known}), weights
 
 
 class SummaryWriter:
