@@ -132,6 +132,12 @@ def is_prune_step(step: int, start: int, end: int, freq: int) -> bool:
     return start <= step <= end and ((step - start) % freq == 0 or step == end)
 
 
+def memory_reset_due(step: int, memory_reset: bool, interval: int, total_timesteps: int) -> bool:
+    """PlaD's periodic memory reset (Section 5): the buffer is emptied every `interval` env steps,
+    never at the run's last step."""
+    return memory_reset and step % interval == 0 and step < total_timesteps
+
+
 def resolve_schedule(prune_method: str, target_sparsity, total_timesteps: int, start, end):
     """The pruning flags both scripts share, with their defaults: target 0.9 (0 for dense),
     schedule from 20% to 80% of the run. Bad values raise ValueError with a one-line message
@@ -226,6 +232,16 @@ def _uniform_scores(key: jax.Array, masks: PyTree) -> PyTree:
 def random_prune(key: jax.Array, masks: PyTree, counts: PyTree) -> PyTree:
     """Random pruning: drop uniformly chosen surviving weights."""
     return _prune_by_scores(_uniform_scores(key, masks), masks, counts)
+
+
+# The dense-to-sparse prune rules of both scripts' --prune-method: PlaD's pruning step (Section 5) and
+# its baselines Magnitude and Random. A rule maps (key, raw weights, masks, kept counts) to new masks;
+# pruned weights stay pruned. A method without an entry here is not dense-to-sparse.
+PRUNE_RULES = {
+    "plad": lambda key, params, masks, counts: magnitude_prune(params, masks, counts),
+    "magnitude": lambda key, params, masks, counts: magnitude_prune(params, masks, counts),
+    "random": lambda key, params, masks, counts: random_prune(key, masks, counts),
+}
 
 
 def random_masks(key: jax.Array, params: PyTree, counts: PyTree) -> PyTree:

@@ -241,30 +241,21 @@ class DQNState(NamedTuple):
     opt_state: optax.OptState
 
 
-# --- PlaD, part 1: periodic memory reset (Section 5) ---------------------------------------
-def memory_reset_due(step: int, args) -> bool:
-    """The replay memory is emptied every --memory-reset-interval env steps (never at the run's last)."""
-    return args.memory_reset and step % args.memory_reset_interval == 0 and step < args.total_timesteps
-
-
+# --- PlaD, part 1: periodic memory reset (Section 5; when: common_prune.memory_reset_due) ---------
 def memory_ready(rb, memory_resets: int, args) -> bool:
     """Gradient steps need --learning-starts transitions at first, --collection-after-reset after a
     memory reset, and at least a batch."""
     return rb.size >= max(args.collection_after_reset if memory_resets else args.learning_starts, args.batch_size)
 
 
-# --- PlaD, part 2: iterative magnitude pruning (Magnitude and Random are its baselines) ----------
-PRUNE_RULES = {  # (key, raw weights, masks, kept counts) -> new masks; pruned weights stay pruned
-    "plad": lambda key, params, masks, counts: cp.magnitude_prune(params, masks, counts),
-    "magnitude": lambda key, params, masks, counts: cp.magnitude_prune(params, masks, counts),
-    "random": lambda key, params, masks, counts: cp.random_prune(key, masks, counts),
-}
-assert set(PRUNE_RULES) | {"dense"} == set(Args.__annotations__["prune_method"].__args__)
+# --- PlaD, part 2: iterative magnitude pruning (Section 5; its rule and the baselines Magnitude and
+# Random are common_prune.PRUNE_RULES) -----------------------------------------------------------
+assert set(cp.PRUNE_RULES) | {"dense"} == set(Args.__annotations__["prune_method"].__args__)
 
 
 def prune(state: DQNState, masks: dict, counts: dict, key: jax.Array, args):
     """One mask update of the polynomial schedule; the pruned weights (also of the target) are zeroed."""
-    new_masks = PRUNE_RULES[args.prune_method](key, state.q_params, masks, counts)
+    new_masks = cp.PRUNE_RULES[args.prune_method](key, state.q_params, masks, counts)
     return DQNState(cp.apply_masks(state.q_params, new_masks), cp.apply_masks(state.target_params, new_masks),
                     state.opt_state), new_masks
 
@@ -415,7 +406,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
             rb.start_episode(obs)
 
         # PlaD, part 1: periodic memory reset
-        if memory_reset_due(global_step, args):
+        if cp.memory_reset_due(global_step, args.memory_reset, args.memory_reset_interval, args.total_timesteps):
             rb.clear()
             loop.memory_resets += 1
             writer.add_scalar("charts/memory_resets", loop.memory_resets, global_step)
@@ -657,10 +648,10 @@ def resolve_args(args: Args) -> Args:
         fail(f"--env-id {args.env_id!r} is not an ale-py Atari id without frame skip; allowed: *NoFrameskip-v4 ids "
              "such as BreakoutNoFrameskip-v4")
     for name in ("total_timesteps", "buffer_size", "batch_size", "prune_freq", "memory_reset_interval", "train_frequency",
-                 "target_network_frequency", "log_freq", "progress_freq", "probe_batch_size"):
+                 "target_network_frequency", "log_freq", "progress_freq", "probe_batch_size", "eval_episodes"):
         if getattr(args, name) <= 0:
             fail(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
-    for name in ("learning_starts", "collection_after_reset", "track_wsr_freq", "checkpoint_freq"):
+    for name in ("learning_starts", "collection_after_reset", "track_wsr_freq", "checkpoint_freq", "keep_checkpoints"):
         if getattr(args, name) < 0:
             fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not 0.0 < args.exploration_fraction <= 1.0:
@@ -669,15 +660,12 @@ def resolve_args(args: Args) -> Args:
         args.exploration_steps = max(1, int(args.exploration_fraction * args.total_timesteps))
     if args.exploration_steps <= 0:
         fail(f"--exploration-steps must be a positive integer, got {args.exploration_steps}")
-    if args.keep_checkpoints < 0:
-        fail(f"--keep-checkpoints must be >= 0, got {args.keep_checkpoints}")
     if args.eval_model is not None and not os.path.isfile(args.eval_model):
         fail(f"--eval-model {args.eval_model!r} is not a file (a run's {args.exp_name}.cleanrl_model, from --save-model)")
     if args.capture_video and args.eval_model is None:
         fail("--capture-video records the games of --eval-model; this script runs no evaluation games while training")
-    if args.eval_episodes <= 0 or not 0.0 <= args.eval_epsilon <= 1.0:
-        fail(f"--eval-episodes must be a positive integer and --eval-epsilon in [0, 1], got {args.eval_episodes} and "
-             f"{args.eval_epsilon}")
+    if not 0.0 <= args.eval_epsilon <= 1.0:
+        fail(f"--eval-epsilon must be in [0, 1], got {args.eval_epsilon}")
     try:
         args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
             args.prune_method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end)
@@ -709,7 +697,6 @@ def resolve_args(args: Args) -> Args:
 ALGORITHM, CHECKPOINT_FORMAT, ROWS_DIR = "dqn", 3, "memory"  # 3: one loop state (2: counters and loop apart)
 RESUMABLE_FLAGS = ("total_timesteps", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
                    "keep_checkpoints", "save_model", "track", "wandb_project_name", "wandb_entity")  # the rest must match the run's
-OLD_CHECKPOINT_DEFAULTS = {}  # checkpoints from before a flag: the value they ran with
 
 
 def run_label(args: Args) -> str:
@@ -1013,7 +1000,7 @@ def resume_args(given: Args, stored: dict, named: Optional[set] = None) -> Args:
     unknown = set(stored) - set(defaults)
     if unknown:
         fail(f"--resume: the checkpoint was written by a version with other flags ({', '.join(sorted(unknown))})")
-    merged = {**OLD_CHECKPOINT_DEFAULTS, **stored}
+    merged = dict(stored)
     for name, value in asdict(given).items():
         if name == "resume" or (name not in named if named is not None else value == defaults[name]):
             continue

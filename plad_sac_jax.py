@@ -305,12 +305,7 @@ class PerNetwork(NamedTuple):
     critic: dict  # one tree for {"qf1", "qf2"}; the target critics share the critics' masks
 
 
-# --- PlaD, part 1: periodic memory reset (Section 5) ---------------------------------------
-def memory_reset_due(step: int, args) -> bool:
-    """The buffer is emptied every --memory-reset-interval env steps (never at the run's last step)."""
-    return args.memory_reset and step % args.memory_reset_interval == 0 and step < args.total_timesteps
-
-
+# --- PlaD, part 1: periodic memory reset (Section 5; when: common_prune.memory_reset_due) ---------
 def buffer_ready(buffer_size: int, memory_resets: int, args) -> bool:
     """Gradient steps need --learning-starts transitions at first, and --collection-after-reset after
     a memory reset: Table 7's counted collection pauses the updates until the buffer holds them."""
@@ -329,18 +324,11 @@ def memory_reset(rb, collect_step, args) -> int:
     return args.collection_after_reset
 
 
-# --- PlaD, part 2: iterative magnitude pruning (Section 5; Magnitude and Random are its baselines) -
-# A rule maps (key, raw weights, masks, kept counts) to new masks; pruned weights stay pruned.
-PRUNE_RULES = {
-    "plad": lambda key, params, masks, counts: cp.magnitude_prune(params, masks, counts),
-    "magnitude": lambda key, params, masks, counts: cp.magnitude_prune(params, masks, counts),
-    "random": lambda key, params, masks, counts: cp.random_prune(key, masks, counts),
-}
-
-
+# --- PlaD, part 2: iterative magnitude pruning (Section 5; its rule and the baselines Magnitude and
+# Random are common_prune.PRUNE_RULES) -----------------------------------------------------------
 def prune(state: SACState, masks: PerNetwork, counts: PerNetwork, key: jax.Array, args):
     """One mask update of the polynomial schedule; the pruned weights (also of the target) are zeroed."""
-    rule = PRUNE_RULES[args.prune_method]
+    rule = cp.PRUNE_RULES[args.prune_method]
     ka, kc = jax.random.split(key)
     new_masks = PerNetwork(rule(ka, state.actor_params, masks.actor, counts.actor),
                            rule(kc, state.critic_params, masks.critic, counts.critic))
@@ -396,8 +384,8 @@ def rigl_drop_and_grow(sac, state, masks, batch, drop_fraction, key):
 
 DROP_AND_GROW = {"set": set_drop_and_grow, "rigl": rigl_drop_and_grow, "rlx2": rigl_drop_and_grow}
 # every method is dense, dense-to-sparse (a prune rule) or sparse-to-sparse (an initial mask); a
-# method without its entries is refused at the start (check_args), never a fall-through
-DENSE_TO_SPARSE, SPARSE_TO_SPARSE = tuple(PRUNE_RULES), tuple(INITIAL_MASKS)
+# method without its entries is refused at the start (resolve_args), never a fall-through
+DENSE_TO_SPARSE, SPARSE_TO_SPARSE = tuple(cp.PRUNE_RULES), tuple(INITIAL_MASKS)
 assert set(PruneMethod.__args__) == {"dense", *DENSE_TO_SPARSE, *SPARSE_TO_SPARSE} and set(DROP_AND_GROW) <= set(INITIAL_MASKS)
 
 
@@ -646,13 +634,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
         video["due"] = args.capture_video and (global_step // args.eval_freq - 1) % args.video_freq == 0
         if video["due"]:
             eval_envs.envs[0].name_prefix = f"eval-step{global_step:08d}"  # (RecordVideo's file name)
-        obs, _ = eval_envs.reset()
-        returns, running = np.zeros(args.eval_episodes), np.ones(args.eval_episodes, bool)
-        while running.any():
-            obs, rewards, terminations, truncations, _ = eval_envs.step(np.asarray(agent.act_deterministic(acting_weights, obs)))
-            returns += rewards * running
-            running &= ~(terminations | truncations)
-        return float(returns.mean())
+        return float(episode_returns(eval_envs, lambda o: agent.act_deterministic(acting_weights, o)).mean())
 
     def env_step(action, policy_action, global_step: int):
         """One step of the training env into the buffer; a finished episode is logged and restarted."""
@@ -688,7 +670,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
         env_step(action, policy_action, global_step)
 
         # PlaD, part 1: periodic memory reset
-        if memory_reset_due(global_step, args):
+        if cp.memory_reset_due(global_step, args.memory_reset, args.memory_reset_interval, args.total_timesteps):
             loop.memory_resets += 1
             writer.add_scalar("charts/memory_resets", loop.memory_resets, global_step)
             if memory_reset(rb, collect_step, args):
@@ -822,6 +804,17 @@ def make_eval_envs(args, video_dir: str, video: dict) -> gym.vector.SyncVectorEn
     return gym.vector.SyncVectorEnv(fns)
 
 
+def episode_returns(envs: gym.vector.SyncVectorEnv, policy, seed: Optional[int] = None) -> np.ndarray:
+    """The return of one episode in each of the envs, run in parallel under `policy` (observations -> actions)."""
+    obs, _ = envs.reset(seed=seed)
+    returns, running = np.zeros(envs.num_envs), np.ones(envs.num_envs, bool)
+    while running.any():
+        obs, rewards, terminations, truncations, _ = envs.step(np.asarray(policy(obs)))
+        returns += rewards * running
+        running &= ~(terminations | truncations)
+    return returns
+
+
 def evaluate_saved_model(args) -> str:
     """--eval-model: the saved actor's deterministic policy for --eval-episodes episodes of the run's env."""
     path = args.eval_model
@@ -842,12 +835,8 @@ def evaluate_saved_model(args) -> str:
     video = {"due": args.capture_video}
     envs = make_eval_envs(dataclasses.replace(run_args, eval_episodes=args.eval_episodes, capture_video=args.capture_video),
                           os.path.join(run_dir, "videos", "eval-model"), video)
-    obs, _ = envs.reset(seed=run_args.seed + 20_000)  # episodes of their own seeds, unlike training's evaluations
-    returns, running = np.zeros(args.eval_episodes), np.ones(args.eval_episodes, bool)
-    while running.any():
-        obs, rewards, terminations, truncations, _ = envs.step(np.asarray(policy(actor_params, obs)))
-        returns += rewards * running
-        running &= ~(terminations | truncations)
+    # episodes of their own seeds, unlike training's evaluations
+    returns = episode_returns(envs, lambda o: policy(actor_params, o), seed=run_args.seed + 20_000)
     envs.close()
     sparsity = {net: cp.weight_sparsity(model[net]) for net in ("actor", "critic")}
     print(f"{path}: {run_args.env_id}, {args.eval_episodes} episodes: return {returns.mean():.1f} ± {returns.std():.1f} "
@@ -1047,11 +1036,11 @@ def adjust_dynamic_buffer(rb: ReplayBuffer, policy_mean_action, action_scale: np
 def gradient_steps_in_run(args) -> int:
     """How many gradient steps a run takes (for the methods without topology updates): one per env
     step after --learning-starts, but none while the buffer refills after a memory reset
-    (memory_reset_due and buffer_ready, the loop's own rules)."""
+    (cp.memory_reset_due and buffer_ready, the loop's own rules)."""
     steps = max(0, args.total_timesteps - args.learning_starts)
     fresh = 0 if args.collection_counts_steps else args.collection_after_reset  # in the buffer at the reset's step
     for reset in range(args.memory_reset_interval, args.total_timesteps + 1, args.memory_reset_interval):
-        if not memory_reset_due(reset, args):
+        if not cp.memory_reset_due(reset, args.memory_reset, args.memory_reset_interval, args.total_timesteps):
             continue
         paused = 0  # the steps from the reset's on until the buffer is ready again, the buffer growing one a step
         while not buffer_ready(fresh + paused, 1, args) and reset + paused <= args.total_timesteps:
@@ -1077,12 +1066,11 @@ def resolve_args(args: Args) -> Args:
         for name, value in plad_reading_defaults(args.plad_reading, args.total_timesteps).items():
             if getattr(args, name) is None:
                 setattr(args, name, value)
-    method_defaults = dict(memory_reset=plad, dwr=plad, mask_update_freq=10_000 if rlx2 else 1000,
-                           mask_update_end=args.total_timesteps - args.learning_starts if rlx2 else int(0.8 * args.total_timesteps),
-                           dynamic_buffer=rlx2)
     if not rlx2 and (args.nstep not in (None, 1) or args.nstep_delay not in (None, 0) or args.dynamic_buffer):
         fail("--nstep, --nstep-delay and --dynamic-buffer are RLx2's; use them with --prune-method rlx2")
-    method_defaults.update(nstep=3 if rlx2 else 1, nstep_delay=300_000 if rlx2 else 0)
+    method_defaults = dict(memory_reset=plad, dwr=plad, mask_update_freq=10_000 if rlx2 else 1000,
+                           mask_update_end=args.total_timesteps - args.learning_starts if rlx2 else int(0.8 * args.total_timesteps),
+                           dynamic_buffer=rlx2, nstep=3 if rlx2 else 1, nstep_delay=300_000 if rlx2 else 0)
     for name, value in method_defaults.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
@@ -1094,15 +1082,14 @@ def resolve_args(args: Args) -> Args:
     if "mujoco" not in str(spec.entry_point):
         fail(f"--env-id {args.env_id!r} is not a MuJoCo env; allowed: gymnasium MuJoCo ids such as Hopper-v4, Ant-v4")
     for name in ("total_timesteps", "buffer_size", "batch_size", "prune_freq", "memory_reset_interval", "hidden_dim",
-                 "eval_episodes", "log_freq", "progress_freq", "mask_update_freq"):
+                 "eval_episodes", "log_freq", "progress_freq", "mask_update_freq", "video_freq", "nstep",
+                 "buffer_adjust_interval", "buffer_min_size"):
         if getattr(args, name) <= 0:
             fail(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
     for name in ("learning_starts", "collection_after_reset", "eval_freq", "track_wsr_freq", "checkpoint_freq",
-                 "keep_checkpoints"):
+                 "keep_checkpoints", "nstep_delay"):
         if getattr(args, name) < 0:
             fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    if args.video_freq < 1:
-        fail(f"--video-freq must be a positive integer (evaluations between videos), got {args.video_freq}")
     if args.capture_video and not args.eval_freq and not args.eval_model:
         fail("--capture-video records evaluation episodes; --eval-freq 0 runs none")
     if args.eval_model is not None and not os.path.isfile(args.eval_model):
@@ -1120,10 +1107,6 @@ def resolve_args(args: Args) -> Args:
         fail(str(e))
     if method in DROP_AND_GROW and not 0 < args.mask_update_end <= args.total_timesteps:
         fail(f"--mask-update-end must be in (0, --total-timesteps={args.total_timesteps}], got {args.mask_update_end}")
-    if args.nstep < 1 or args.nstep_delay < 0:
-        fail(f"--nstep must be >= 1 and --nstep-delay >= 0, got {args.nstep} and {args.nstep_delay}")
-    if args.buffer_adjust_interval <= 0 or args.buffer_min_size <= 0:
-        fail("--buffer-adjust-interval and --buffer-min-size must be positive integers")
     if args.memory_reset and args.memory_reset_interval <= args.collection_after_reset:
         if args.collection_counts_steps:
             fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
@@ -1170,7 +1153,6 @@ ALGORITHM, CHECKPOINT_FORMAT, ROWS_DIR = "sac", 3, "buffer"  # 3: one loop state
 RESUMABLE_FLAGS = ("total_timesteps", "eval_freq", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
                    "keep_checkpoints", "save_model", "track", "wandb_project_name", "wandb_entity",
                    "capture_video", "video_freq")  # the rest must match the run's
-OLD_CHECKPOINT_DEFAULTS = {"plad_reading": "text"}  # checkpoints from before a flag: the value they ran with
 
 
 def run_label(args: Args) -> str:
@@ -1457,7 +1439,7 @@ def resume_args(given: Args, stored: dict, named: Optional[set] = None) -> Args:
     unknown = set(stored) - set(defaults)
     if unknown:
         fail(f"--resume: the checkpoint was written by a version with other flags ({', '.join(sorted(unknown))})")
-    merged = {**OLD_CHECKPOINT_DEFAULTS, **stored}
+    merged = dict(stored)
     for name, value in asdict(given).items():
         if name == "resume" or (name not in named if named is not None else value == defaults[name]):
             continue

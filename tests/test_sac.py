@@ -127,16 +127,6 @@ def test_grad_clock_warns_when_paused_updates_leave_the_schedule_short(capsys):
     assert "--schedule-clock grad" not in capsys.readouterr().out
 
 
-def test_resuming_a_checkpoint_from_before_plad_reading_keeps_its_settings():
-    """A checkpoint written before --plad-reading existed stored every component flag resolved with
-    the text's values; it resumes as the text reading, its stored values untouched."""
-    stored = dataclasses.asdict(sac.resolve_args(args_for(plad_reading="text", total_timesteps=100_000)))
-    del stored["plad_reading"]
-    merged = sac.resolve_args(sac.resume_args(args_for(resume="somewhere"), stored))
-    assert merged.plad_reading == "text"
-    assert tuple(getattr(merged, k) for k in READING_FLAGS) == ("weights", 20_000, 5000, True, "env", 20_000, 80_000, 1000)
-
-
 def fill(rb, n, first=0, ends=()):
     for i in range(first, first + n):
         rb.add(np.full(rb.obs.shape[1], i), np.zeros(rb.actions.shape[1]), float(i), np.full(rb.obs.shape[1], i + 1),

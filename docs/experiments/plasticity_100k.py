@@ -8,6 +8,7 @@
    reading's refills counted), in % of dense SAC's at the same point (the same seed's mean over seeds).
 2. The text's PlaD around its memory resets: Q values, return, and the plasticity metrics just before
    each reset, at the end of its 5k paused collection, and 5k after.
+   Then, over the seeds that ran, the same in % of dense SAC's mean over those seeds (mean ± std).
 3. Sparse from the start (static 0.9) against dense SAC in the first 20k steps: the critic's and the
    actor's dormant ratio and srank.
 """
@@ -28,6 +29,9 @@ def load(sweep: str) -> dict:
     runs = {}
     for d in sorted(glob.glob(os.path.join(sweep, "runs", "*"))):
         if not os.path.exists(os.path.join(d, "args.json")):
+            continue
+        if not os.path.exists(os.path.join(d, "done.json")):  # (a run still going, or stopped: not scored)
+            print(f"(left out, not finished: {os.path.basename(d)})")
             continue
         args = json.load(open(os.path.join(d, "args.json")))
         acc = event_accumulator.EventAccumulator(d, size_guidance={event_accumulator.SCALARS: 0})
@@ -69,6 +73,32 @@ def equal_data(runs, data: int, counted: int):
         d_equal = at(dense["eval/episodic_return"], data, 3)  # dense SAC: counted = taken
         print(f"| {env} | {seed} | {method} | {end:.0f} | {int(taken(s, [counted])[0]) // 1000}k | {100 * end / d_end:.1f}% "
               f"| {equal:.0f} ({last // 1000}k) | {100 * equal / d_equal:.1f}% |")
+
+
+def summary(runs, data: int, counted: int):
+    """Per env and method, over the seeds that ran: the score at the counted step and at equal data, each in %
+    of dense SAC's mean score over the same seeds (as the paper normalizes), mean ± std over seeds."""
+    print(f"\n## Over seeds: % of dense SAC's mean over the same seeds, at {counted // 1000}k counted and at "
+          f"{data // 1000}k env steps taken (mean ± std over seeds)\n")
+    print("| env | method | seeds | at counted | at equal data |")
+    print("|---|---|---|---|---|")
+    for env in sorted({k[0] for k in runs}):
+        for method in sorted({k[1] for k in runs if k[0] == env}):
+            seeds = sorted(k[2] for k in runs if k[:2] == (env, method) and (env, "dense", k[2]) in runs)
+            if not seeds:
+                continue
+            ends, equals, d_ends, d_equals = [], [], [], []
+            for seed in seeds:
+                s, dense = runs[(env, method, seed)], runs[(env, "dense", seed)]["eval/episodic_return"]
+                ev = s["eval/episodic_return"]
+                by_data = ev[0][taken(s, ev[0]) <= data]
+                ends.append(at(ev, counted, 3))
+                equals.append(at(ev, int(by_data[-1]) if len(by_data) else 0, 3))
+                d_ends.append(at(dense, counted, 3))
+                d_equals.append(at(dense, data, 3))
+            end, equal = 100 * np.array(ends) / np.mean(d_ends), 100 * np.array(equals) / np.mean(d_equals)
+            print(f"| {env} | {method} | {', '.join(map(str, seeds))} | {end.mean():.1f} ± {end.std():.1f}% "
+                  f"| {equal.mean():.1f} ± {equal.std():.1f}% |")
 
 
 METRICS = ("losses/qf1_values", "eval/episodic_return", "plasticity/dormant_tau0.025_critic", "plasticity/dormant_tau0_critic",
@@ -120,5 +150,6 @@ def early(runs, method="static", until=20_000):
 if __name__ == "__main__":
     runs = load(sys.argv[1])
     equal_data(runs, data=100_000, counted=100_000)
+    summary(runs, data=100_000, counted=100_000)
     around_resets(runs)
     early(runs)
