@@ -96,9 +96,9 @@ def summary(runs, data: int, counted: int):
                 equals.append(at(ev, int(by_data[-1]) if len(by_data) else 0, 3))
                 d_ends.append(at(dense, counted, 3))
                 d_equals.append(at(dense, data, 3))
-            end, equal = 100 * np.array(ends) / np.mean(d_ends), 100 * np.array(equals) / np.mean(d_equals)
-            print(f"| {env} | {method} | {', '.join(map(str, seeds))} | {end.mean():.1f} ± {end.std():.1f}% "
-                  f"| {equal.mean():.1f} ± {equal.std():.1f}% |")
+            cell = lambda v: f"{v.mean():.1f}%" + (f" ± {v.std(ddof=1):.1f}" if len(v) > 1 else "")  # noqa: E731 (report.py's std)
+            print(f"| {env} | {method} | {', '.join(map(str, seeds))} | {cell(100 * np.array(ends) / np.mean(d_ends))} "
+                  f"| {cell(100 * np.array(equals) / np.mean(d_equals))} |")
 
 
 METRICS = ("losses/qf1_values", "eval/episodic_return", "plasticity/dormant_tau0.025_critic", "plasticity/dormant_tau0_critic",
