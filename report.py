@@ -38,9 +38,11 @@ PLASTICITY_METRICS = (cp.dormant_tag(0.025), cp.dormant_tag(0.0), "srank", "effe
 DENSE = "dense"
 PAPER_ROW = {"plad-text": "plad", "plad-reference": "plad"}  # every reading of PlaD sits beside the paper's one PlaD row
 # Flags that never make two runs different experiments (seeds, bookkeeping, logging, output).
+# A run written before one of these flags existed lacks it in its args.json, and is still the same experiment.
 NOT_A_SETTING = {"seed", "exp_name", "run_name", "runs_dir", "resume", "eval_freq", "eval_episodes", "log_freq",
                  "progress_freq", "track_wsr_freq", "checkpoint_freq", "keep_checkpoints", "save_model",
-                 "total_timesteps", "env_id", "prune_method", "target_sparsity"}
+                 "total_timesteps", "env_id", "prune_method", "target_sparsity", "capture_video", "video_freq",
+                 "eval_model", "eval_epsilon", "track", "wandb_project_name", "wandb_entity"}
 FRACTIONS_OF_RUN = ("prune_start", "prune_end", "mask_update_end")  # their defaults scale with --total-timesteps
 FRACTIONS_OF_REFERENCE_RUN = ("memory_reset_interval", "prune_freq")  # ... and these, in --plad-reading reference
 

@@ -127,6 +127,25 @@ def test_report_keeps_other_settings_apart_and_refuses_mixed_steps(tmp_path):
     assert not (tmp_path / "b").exists()  # refused before anything is written
 
 
+def test_report_pools_runs_from_before_an_output_flag_with_newer_ones(tmp_path):
+    """Seed 1 from a version before --capture-video and --track (their args.json lack the keys), seed 2
+    recorded videos and logged to W&B: the same experiment, one dense cell of two seeds. Caught: these
+    flags made two "dense SAC settings" and the report refused to normalize (a 100k sweep pooled
+    across sessions did)."""
+    runs = tmp_path / "runs"
+    old = write_run(runs, "dense_s1", H, "dense", 1, [0, 100, 200, 400])
+    stored = json.load(open(os.path.join(old, "args.json")))
+    for k in ("capture_video", "video_freq", "track", "wandb_project_name", "wandb_entity", "eval_model"):
+        del stored[k]
+    json.dump(stored, open(os.path.join(old, "args.json"), "w"))
+    write_run(runs, "dense_s2", H, "dense", 2, [0, 100, 300, 500], capture_video=True, video_freq=5, track=True)
+    write_run(runs, "plad_s1", H, "plad", 1, [0, 100, 350, 350])
+    out = report.main([str(tmp_path), "--last-evals", "2", "--out", str(tmp_path / "r"), "--no-plots", "--bootstrap-reps", "50"])
+    cells = {r["method"]: r for r in read_csv(os.path.join(out, "report.csv"))}
+    assert cells["dense"]["n"] == "2" and cells["dense"]["variant"] == ""
+    assert float(cells["plad"]["normalized_mean"]) == pytest.approx(100.0)  # 350 / mean(300, 400)
+
+
 def test_report_names_each_reading_of_plad(tmp_path):
     """Plain runs (no sweep.json) get the sweep's method name from their arguments: the default
     (reference) reading is plad, the text's is plad-text; a run from before --plad-reading (no such
