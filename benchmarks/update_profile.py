@@ -23,6 +23,7 @@ import sys
 import tempfile
 import time
 
+import gymnasium as gym
 import jax
 import numpy as np
 import tyro
@@ -71,7 +72,6 @@ def computations(text: str) -> dict:
 def build(method: str, env_id: str):
     """(update function with its arguments bound, its compiled HLO text) for one method."""
     args = sac.resolve_args(sac_sps.method_args(method, env_id, 6000, 1000))
-    import gymnasium as gym
     env = gym.make(args.env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     agent = sac.make_sac(args, obs_dim, act_dim, np.ones(act_dim), np.zeros(act_dim))
@@ -154,7 +154,7 @@ def main(p: Profile):
               f"{inside * 1e3:.2f} ms inside them under the profiler")
         for kind, t in kinds.most_common():
             print(f"  {kind:17s} {t * 1e3:6.2f} ms  {t / inside:6.1%}")
-        print(f"  slowest kernels:")
+        print("  slowest kernels:")
         for n, t in sorted(per.items(), key=lambda x: -x[1])[:p.top]:
             print(f"    {n:40s} {t * 1e6:7.1f} us  {kernel_kind(n, hlo.get(n, ''))}")
 

@@ -95,15 +95,15 @@ def test_prune_steps_every_freq_and_at_end():
     assert steps == [100, 600, 1100, 1600, 2100, 2550]
 
 
-# --- Mask rules -----------------------------------------------------------------------
-
-
 def test_memory_reset_every_interval_but_never_at_the_last_step():
     """Catches a reset at the run's last step (an emptied buffer nobody trains on, which the SAC
     script's count of gradient steps would also get wrong) and a reset when --no-memory-reset."""
     due = [s for s in range(1, 1001) if cp.memory_reset_due(s, True, 250, 1000)]
     assert due == [250, 500, 750]
     assert not any(cp.memory_reset_due(s, False, 250, 1000) for s in range(1, 1001))
+
+
+# --- Mask rules -----------------------------------------------------------------------
 
 
 def test_topk_mask_exact_count_with_ties():
