@@ -92,9 +92,9 @@ def method_args(method: str, env_id: str, total: int, learning_starts: int) -> s
                     **reading, **common)
 
 
-def update_timer(args: sac.Args):
-    """A function that times `iters` jitted updates of one configured agent (built, filled and
-    compiled once), on batches from a filled buffer; returns updates per second."""
+def pruned_agent_and_buffer(args: sac.Args):
+    """(resolved args, agent, state, masks, buffer): one configured agent, a dense-to-sparse one pruned to
+    its target sparsity, and a buffer of 10k random transitions of the env's sizes (update-only timing)."""
     args = sac.resolve_args(args)
     env = gym.make(args.env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -109,6 +109,13 @@ def update_timer(args: sac.Args):
     for _ in range(10_000):
         rb.add(rng.standard_normal(obs_dim), rng.uniform(-1, 1, act_dim), rng.standard_normal(),
                rng.standard_normal(obs_dim), False, False, np.zeros(act_dim))
+    return args, agent, state, masks, rb
+
+
+def update_timer(args: sac.Args):
+    """A function that times `iters` jitted updates of one configured agent (built, filled and
+    compiled once), on batches from a filled buffer; returns updates per second."""
+    args, agent, state, masks, rb = pruned_agent_and_buffer(args)
     for _ in range(20):  # compile and warm up
         state, acting, info = agent.update(state, masks, rb.sample(args.batch_size, args.nstep))
     acting["params"]["fc1"]["kernel"].block_until_ready()

@@ -23,15 +23,12 @@ import sys
 import tempfile
 import time
 
-import gymnasium as gym
 import jax
-import numpy as np
 import tyro
 from jax.profiler import ProfileData
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sac_sps  # noqa: E402  (benchmarks/ is on sys.path when this file runs)
-import common_prune as cp  # noqa: E402
 import plad_sac_jax as sac  # noqa: E402
 
 
@@ -71,20 +68,7 @@ def computations(text: str) -> dict:
 
 def build(method: str, env_id: str):
     """(update function with its arguments bound, its compiled HLO text) for one method."""
-    args = sac.resolve_args(sac_sps.method_args(method, env_id, 6000, 1000))
-    env = gym.make(args.env_id)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    agent = sac.make_sac(args, obs_dim, act_dim, np.ones(act_dim), np.zeros(act_dim))
-    state, masks = agent.state, agent.masks
-    if args.prune_method in sac.DENSE_TO_SPARSE:
-        counts = sac.PerNetwork(*(cp.target_counts(d, m, args.prune_end, args.prune_start, args.prune_end)
-                                  for d, m in zip(agent.target_density, masks)))
-        state, masks = agent.prune(state, masks, counts, jax.random.PRNGKey(0))
-    rb = sac.ReplayBuffer(10_000, obs_dim, act_dim, seed=0)
-    rng = np.random.default_rng(0)
-    for _ in range(10_000):
-        rb.add(rng.standard_normal(obs_dim), rng.uniform(-1, 1, act_dim), rng.standard_normal(),
-               rng.standard_normal(obs_dim), False, False, np.zeros(act_dim))
+    args, agent, state, masks, rb = sac_sps.pruned_agent_and_buffer(sac_sps.method_args(method, env_id, 6000, 1000))
     carry = [state]
 
     def run(iters: int):
