@@ -54,6 +54,15 @@ def taken(scalars, steps):
     return np.array([s + (at(extra, s) if extra is not None and at(extra, s) == at(extra, s) else 0) for s in steps])
 
 
+def scores(s, data: int, counted: int) -> tuple:
+    """(score at `counted`, score at equal data, the counted step of that evaluation): scores are the mean of
+    the last 3 evaluations; equal data = the last evaluation by which the run had taken at most `data` env steps."""
+    ev = s["eval/episodic_return"]
+    by_data = ev[0][taken(s, ev[0]) <= data]
+    last = int(by_data[-1]) if len(by_data) else 0
+    return at(ev, counted, 3), at(ev, last, 3), last
+
+
 def equal_data(runs, data: int, counted: int):
     print(f"\n## Returns at {counted // 1000}k counted steps and at {data // 1000}k env steps taken "
           "(mean of the last 3 evaluations; % of dense SAC's at the same point, same seed)\n")
@@ -64,11 +73,7 @@ def equal_data(runs, data: int, counted: int):
         dense = runs.get((env, "dense", seed))
         if ev is None or dense is None:
             continue
-        steps_taken = taken(s, ev[0])
-        end = at(ev, counted, 3)
-        by_data = ev[0][steps_taken <= data]
-        last = int(by_data[-1]) if len(by_data) else 0
-        equal = at(ev, last, 3)
+        end, equal, last = scores(s, data, counted)
         d_end = at(dense["eval/episodic_return"], counted, 3)
         d_equal = at(dense["eval/episodic_return"], data, 3)  # dense SAC: counted = taken
         print(f"| {env} | {seed} | {method} | {end:.0f} | {int(taken(s, [counted])[0]) // 1000}k | {100 * end / d_end:.1f}% "
@@ -89,11 +94,10 @@ def summary(runs, data: int, counted: int):
                 continue
             ends, equals, d_ends, d_equals = [], [], [], []
             for seed in seeds:
-                s, dense = runs[(env, method, seed)], runs[(env, "dense", seed)]["eval/episodic_return"]
-                ev = s["eval/episodic_return"]
-                by_data = ev[0][taken(s, ev[0]) <= data]
-                ends.append(at(ev, counted, 3))
-                equals.append(at(ev, int(by_data[-1]) if len(by_data) else 0, 3))
+                end, equal, _ = scores(runs[(env, method, seed)], data, counted)
+                dense = runs[(env, "dense", seed)]["eval/episodic_return"]
+                ends.append(end)
+                equals.append(equal)
                 d_ends.append(at(dense, counted, 3))
                 d_equals.append(at(dense, data, 3))
             cell = lambda v: f"{v.mean():.1f}%" + (f" ± {v.std(ddof=1):.1f}" if len(v) > 1 else "")  # noqa: E731 (report.py's std)
