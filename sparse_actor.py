@@ -72,16 +72,22 @@ class CSRKernel:
     def __init__(self, kernel: np.ndarray):
         t = np.ascontiguousarray(kernel.T)
         self.out_dim = t.shape[0]
-        self.rows, self.cols = np.nonzero(t)
-        self.values = t[self.rows, self.cols]
-        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(self.rows, minlength=self.out_dim))])
+        rows, self.cols = np.nonzero(t)
+        self.values = t[rows, self.cols]
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=self.out_dim))])
+        # np.add.reduceat sums products[starts[k]:starts[k + 1]]; an output unit without a nonzero has no
+        # segment, so it is left out of the starts and stays 0 (the usual case, every unit reached, needs no mask)
+        self.nonempty = indptr[:-1] < indptr[1:]
+        self.starts = indptr[:-1][self.nonempty]
+        self.every_unit_reached = bool(self.nonempty.all())
 
     def apply(self, x: np.ndarray) -> np.ndarray:
         """x @ W for x of shape (..., in)."""
-        products = x[..., self.cols] * self.values  # (batch, nnz)
+        products = np.take(x, self.cols, axis=-1) * self.values  # (batch, nnz)
+        if self.every_unit_reached:
+            return np.add.reduceat(products, self.starts, axis=-1)
         out = np.zeros(x.shape[:-1] + (self.out_dim,), np.float32)
-        nonempty = self.indptr[:-1] < self.indptr[1:]
-        out[..., nonempty] = np.add.reduceat(products, self.indptr[:-1][nonempty], axis=-1)
+        out[..., self.nonempty] = np.add.reduceat(products, self.starts, axis=-1)
         return out
 
 
@@ -114,10 +120,10 @@ class SparseActor:
     def hidden(self, x: np.ndarray, i: int) -> np.ndarray:
         z = self.dense(x, f"fc{i}")
         if self.layer_norm:  # flax's LayerNorm: over the units, biased variance
-            scale, bias = self.ln[f"ln{i}"]
-            mean = z.mean(-1, keepdims=True)
-            var = np.square(z - mean).mean(-1, keepdims=True)
-            z = (z - mean) / np.sqrt(var + self.ln_eps) * scale + bias
+            scale, bias = self.ln[f"ln{i}"]  # (sums, not np.mean: at batch 1 numpy's mean costs more than the product)
+            centred = z - z.sum(-1, keepdims=True) * (1.0 / z.shape[-1])
+            var = np.square(centred).sum(-1, keepdims=True) * (1.0 / z.shape[-1])
+            z = centred * (scale / np.sqrt(var + self.ln_eps)) + bias
         return self.activation(z)
 
     def act(self, obs: np.ndarray) -> np.ndarray:

@@ -55,3 +55,16 @@ def test_the_file_is_small_and_refuses_another_format(tmp_path):
     saved["meta"] = np.array('{"format": 99}')
     with pytest.raises(ValueError, match="format 99"):
         sparse_actor.SparseActor(saved)
+
+
+def test_csr_product_leaves_an_unreached_unit_at_zero():
+    """An output unit whose column of the kernel is all pruned (first, middle, last) and a kernel pruned
+    entirely: np.add.reduceat would give such a unit its neighbour's product, or index past the end."""
+    rng = np.random.default_rng(0)
+    kernel = rng.standard_normal((6, 5)).astype(np.float32) * (rng.random((6, 5)) < 0.5)
+    kernel[:, [0, 2, 4]] = 0
+    kernel[0, 1] = kernel[0, 3] = 1.0  # units 1 and 3 keep at least one weight
+    x = rng.standard_normal((3, 6)).astype(np.float32)
+    for k in (kernel, np.zeros_like(kernel)):
+        np.testing.assert_allclose(sparse_actor.CSRKernel(k).apply(x), x @ k, atol=1e-6)
+        np.testing.assert_allclose(sparse_actor.CSRKernel(k).apply(x[0]), x[0] @ k, atol=1e-6)
