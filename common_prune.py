@@ -16,7 +16,7 @@ Contents, each the one definition the project uses:
 - dynamic sparse training (SET, RigL, RLx2; only the SAC script uses them): `cosine_drop_fraction`,
   `drop_and_grow`, `set_update`, `rigl_update`, `restart_multipliers`, and `restart_moments`,
   which zeroes an optax optimizer's per-weight moments;
-- `apply_masks`; `sparsity_report` (host floats, for logging);
+- `apply_masks`; `sparsity_report` (host floats, for logging); `forward_flops` (the FLOPs count);
 - dynamic weight rescaling, Eq. 4 of the PlaD paper: `dwr_kernel`, `dwr`, `used_weights`;
 - the plasticity metrics of Section 4 (host floats, measured every k steps): `weight_shrinkage_ratio`
   (Eq. 2), `layer_wsr`, `model_wsr`, `shrinking_set`, `overlap_coefficient`.
@@ -325,6 +325,21 @@ def sparsity_report(masks: PyTree) -> Dict[str, float]:
 def weight_sparsity(params: PyTree) -> float:
     """Fraction of zero kernel weights in saved weights (a model file: no masks beside it)."""
     return sparsity_report(jax.tree_util.tree_map(lambda x: np.asarray(x) != 0, params))["total"]
+
+
+
+def forward_flops(params: PyTree, masks: PyTree = None) -> int:
+    """FLOPs of one input's forward pass through a network's dense kernels: a multiply and an add for
+    each weight it computes with, pruned weights skipped, as the sparse-training papers count them
+    (RigL, Evci et al. 2020, App. H; RLx2): biases, activations and normalizations are left out. Dense
+    (fully connected) kernels only: a conv kernel's weight is used once per output position."""
+    kept = named_kernels(masks)
+    total = 0
+    for name, kernel in named_kernels(params).items():
+        if kernel.ndim != 2:
+            raise ValueError(f"forward_flops counts dense kernels; {name} has shape {tuple(kernel.shape)}")
+        total += int(np.asarray(kept[name]).sum()) if name in kept else int(kernel.size)
+    return 2 * total
 
 
 # --- Dynamic weight rescaling (Eq. 4) -----------------------------------------------

@@ -383,10 +383,12 @@ def rigl_drop_and_grow(sac, state, masks, batch, drop_fraction, key):
 
 
 DROP_AND_GROW = {"set": set_drop_and_grow, "rigl": rigl_drop_and_grow, "rlx2": rigl_drop_and_grow}
+GROWS_BY_GRADIENT = ("rigl", "rlx2")  # their topology update costs a dense gradient (update_flops)
 # every method is dense, dense-to-sparse (a prune rule) or sparse-to-sparse (an initial mask); a
 # method without its entries is refused at the start (resolve_args), never a fall-through
 DENSE_TO_SPARSE, SPARSE_TO_SPARSE = tuple(cp.PRUNE_RULES), tuple(INITIAL_MASKS)
 assert set(PruneMethod.__args__) == {"dense", *DENSE_TO_SPARSE, *SPARSE_TO_SPARSE} and set(DROP_AND_GROW) <= set(INITIAL_MASKS)
+assert set(GROWS_BY_GRADIENT) <= set(DROP_AND_GROW)
 
 
 def topology_update(sac, state: SACState, masks: PerNetwork, batch, drop_fraction: jax.Array, key: jax.Array):
@@ -539,6 +541,19 @@ def used_weights_of(sac: SAC, state: SACState, masks: PerNetwork):
             used_weights(state.critic_params, masks.critic, CRITIC_HEADS, sac.args))
 
 
+# Training FLOPs as the sparse-training papers count them (RigL App. H, RLx2): forward passes of each
+# network at its density (common_prune.forward_flops), a backward pass as two (the inputs' gradient
+# and the weights'). Per input, one update: the actor nstep (soft_td_target) + 3 (actor_loss); each
+# critic 1 (target) + 3 (critic_loss) + 2 (actor_loss: no weight gradient). RigL's and RLx2's
+# topology update computes the same losses' gradients w.r.t. the dense weights (`weight_grads`).
+def network_flops(state: SACState, masks: PerNetwork) -> PerNetwork:
+    return PerNetwork(cp.forward_flops(state.actor_params, masks.actor), cp.forward_flops(state.critic_params, masks.critic))
+
+
+def update_flops(args, flops: PerNetwork, weight_grads: PerNetwork, nstep: int) -> float:
+    return args.batch_size * ((nstep + 2) * flops.actor + weight_grads.actor + 5 * flops.critic + weight_grads.critic)
+
+
 def make_sac(args, obs_dim: int, action_dim: int, action_scale: np.ndarray, action_bias: np.ndarray) -> SAC:
     """Networks, optimizers, the initial state and masks, and the jitted SAC functions for `args` (resolved)."""
     key = jax.random.PRNGKey(args.seed)
@@ -586,6 +601,7 @@ class LoopState:
     memory_resets: int = 0
     mask_updates: int = 0
     extra_env_steps: int = 0  # the uncounted refills' env steps (--no-collection-counts-steps)
+    train_flops: float = 0.0  # update_flops summed over the run
     prune_due: bool = False  # a mask update of the schedule waits for the next gradient step
     last_return: float = float("nan")
     last_eval: float = float("nan")
@@ -628,6 +644,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
     if resumed is not None:  # put everything back as it was after step N
         state, masks, acting_weights, wsr_reference, obs, info = restore_checkpoint(
             resumed, agent, acting_weights, wsr_reference, loop, rb, diagnostics_rng, env, eval_envs, run)
+    flops, dense_flops = network_flops(state, masks), network_flops(state, PerNetwork(None, None))  # (per input)
 
     def evaluate(acting_weights) -> float:
         """Mean return of the deterministic policy over --eval-episodes parallel episodes."""
@@ -682,12 +699,16 @@ def train(args, resumed: Optional[dict], stop) -> str:
                 and global_step <= args.mask_update_end:
             # Baselines SET / RigL / RLx2: a topology update takes the place of this step's gradient step
             drop_fraction = cp.cosine_drop_fraction(global_step, args.drop_fraction, args.mask_update_end)
+            if args.prune_method in GROWS_BY_GRADIENT:
+                loop.train_flops += update_flops(args, flops, dense_flops, nstep=1)
             state, masks, acting_weights = agent.topology_update(
                 state, masks, rb.sample(args.batch_size), jnp.float32(drop_fraction), jax.random.fold_in(prune_key, global_step))
+            flops = network_flops(state, masks)
             loop.mask_updates += 1
         elif learning:
             nstep = args.nstep if loop.grad_steps >= args.nstep_delay else 1  # RLx2's delayed multi-step target
             state, acting_weights, info = agent.update(state, masks, rb.sample(args.batch_size, nstep))
+            loop.train_flops += update_flops(args, flops, flops, nstep)
             loop.grad_steps += 1
 
         # Baseline RLx2's dynamic buffer: forget the oldest data while it is far from the current policy
@@ -709,6 +730,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
                                   for d, m in zip(agent.target_density, masks)))
             state, masks = agent.prune(state, masks, counts, jax.random.fold_in(prune_key, global_step))
             acting_weights = agent.used_weights_of(state, masks)[0]
+            flops = network_flops(state, masks)
             loop.mask_updates += 1
             loop.prune_due = False
 
@@ -719,6 +741,8 @@ def train(args, resumed: Optional[dict], stop) -> str:
             window_time, window_step = now, global_step
             writer.add_scalar("charts/buffer_size", rb.size, global_step)
             writer.add_scalar("charts/mask_updates", loop.mask_updates, global_step)
+            if np.isfinite(loop.train_flops):  # (unknown for a run resumed from before the count)
+                writer.add_scalar("charts/train_flops", loop.train_flops, global_step)
             if info is not None:  # losses of the last update, if one happened since the last log
                 if rb.size:  # (not right after a memory reset)
                     info.update(agent.diagnostics(state, masks, rb.sample(args.batch_size, rng=diagnostics_rng)))
@@ -1219,6 +1243,8 @@ def restore_checkpoint(ckpt, agent, acting_weights, wsr_reference, loop, rb, dia
     if wsr_reference is not None and ckpt["wsr_reference"] is not None:
         wsr_reference = serialization.from_state_dict(wsr_reference, ckpt["wsr_reference"])
     vars(loop).update(ckpt["loop"])
+    if "train_flops" not in ckpt["loop"]:  # a checkpoint from before the FLOPs count
+        loop.train_flops = float("nan")
     info = None if ckpt["pending_info"] is None else {k: jnp.asarray(v) for k, v in ckpt["pending_info"].items()}
     set_rng_state(rb.rng, ckpt["numpy_rng"])
     set_rng_state(diagnostics_rng, ckpt["diagnostics_rng"])

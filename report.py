@@ -33,6 +33,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 PAPER_RESULTS = os.path.join(HERE, "paper_results.csv")
 EVAL_TAG = "eval/episodic_return"
 EXTRA_TAG = "charts/extra_env_steps"  # env steps taken outside the step counter (cumulative)
+FLOPS_TAG = "charts/train_flops"  # the SAC script's training FLOPs so far (update_flops)
 PLASTICITY_METRICS = (cp.dormant_tag(0.025), cp.dormant_tag(0.0), "srank", "effective_rank", "feature_norm",
                       "param_norm", "grad_norm", "grown")  # the report's plasticity section, in this order
 DENSE = "dense"
@@ -95,7 +96,7 @@ def fail(msg: str):
 
 def read_scalars(run_dir: str) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
     """(steps, values) of every scalar the report uses (the evaluations, the uncounted env steps, the
-    plasticity metrics), through TensorBoard's own reader (which drops the events a resumed run
+    training FLOPs, the plasticity metrics), through TensorBoard's own reader (which drops the events a resumed run
     purged, as TensorBoard does); a tag the run never logged is absent."""
     from tensorboard.backend.event_processing import event_accumulator
 
@@ -103,7 +104,7 @@ def read_scalars(run_dir: str) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
     acc.Reload()
     out = {}
     for tag in acc.Tags()["scalars"]:
-        if tag in (EVAL_TAG, EXTRA_TAG) or plasticity_metric(tag):
+        if tag in (EVAL_TAG, EXTRA_TAG, FLOPS_TAG) or plasticity_metric(tag):
             events = acc.Scalars(tag)
             out[tag] = (np.array([e.step for e in events], dtype=np.int64), np.array([e.value for e in events], dtype=np.float64))
     return out
@@ -128,6 +129,12 @@ def env_steps_taken(r: "RunRecord", step: int) -> int:
     """The env steps a run had taken by counted step `step`: the counter plus the steps taken outside it
     (the reference reading's refills after each memory reset, charts/extra_env_steps)."""
     return int(step + value_at(r.scalars.get(EXTRA_TAG, (np.zeros(0), np.zeros(0))), step))
+
+
+def train_flops(r: "RunRecord", step: int) -> float:
+    """The training FLOPs a run had spent by counted step `step` (NaN where it did not log them: DQN, or a
+    run from before the count)."""
+    return value_at(r.scalars[FLOPS_TAG], step) if FLOPS_TAG in r.scalars else float("nan")
 
 
 def method_label(args: dict) -> str:
@@ -266,6 +273,7 @@ class Cell:
     finals: np.ndarray  # per seed
     normalized: np.ndarray  # per seed, % of dense SAC on the env
     env_steps: np.ndarray  # per seed, env steps taken by `steps` (env_steps_taken)
+    flops: np.ndarray  # per seed, training FLOPs spent by `steps` (train_flops)
     plasticity: Dict[Tuple[str, str], np.ndarray]  # (metric, network) -> per seed, final_plasticity
 
     @property
@@ -300,7 +308,7 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
     groups = defaultdict(list)
     for r in records:
         groups[(r.env, r.method, r.sparsity, r.variant)].append(r)
-    finals, taken, plasticity = {}, {}, {}
+    finals, taken, flops, plasticity = {}, {}, {}, {}
     for key, group in groups.items():
         steps = sorted({at_step or r.total_timesteps for r in group})
         if len(steps) > 1:
@@ -310,6 +318,7 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
         finals[key] = (steps[0], [r.seed for r in group],
                        np.array([final_performance(r.steps, r.returns, last_evals, at_step) for r in group]))
         taken[key] = np.array([env_steps_taken(r, steps[0]) for r in group])
+        flops[key] = np.array([train_flops(r, steps[0]) for r in group])
         metrics = sorted({m for r in group for m in map(plasticity_metric, r.scalars) if m})
         plasticity[key] = {m: np.array([final_plasticity(r, m, last_evals, steps[0]) for r in group]) for m in metrics}
     dense = {}
@@ -323,7 +332,8 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
         env = key[0]
         reference = dense.get(env)
         normalized = values / reference * 100.0 if reference else np.full(len(values), np.nan)
-        cells[key] = Cell(env, key[1], key[2], key[3], steps, seeds, values, normalized, taken[key], plasticity[key])
+        cells[key] = Cell(env, key[1], key[2], key[3], steps, seeds, values, normalized, taken[key], flops[key],
+                          plasticity[key])
     return cells
 
 
@@ -433,16 +443,24 @@ def sorted_cells(cells: Dict[tuple, Cell]) -> List[Cell]:
 
 def env_data_table(cells: Dict[tuple, Cell]) -> str:
     """Per cell, the env steps its runs took: a "% of dense SAC" compares equal data only where they match
-    (the reference reading's refills after each memory reset are taken outside the step counter)."""
-    dense = {c.env: float(np.mean(c.env_steps)) for c in cells.values() if c.method == DENSE}
-    out = ["### Environment data per cell\n",
+    (the reference reading's refills after each memory reset are taken outside the step counter); and the
+    training FLOPs they spent."""
+    dense = {c.env: c for c in cells.values() if c.method == DENSE}
+    out = ["### Environment data and training compute per cell\n",
            "Env steps each run took by the step scored: the counted steps plus those taken outside the counter "
            "(charts/extra_env_steps: the reference reading's refill after every memory reset). A \"% of dense SAC\" "
-           "compares equal data only where the last column is 100%.\n",
-           "| env | method | counted steps | env steps taken (mean) | % of dense SAC's |", "|---|---|---|---|---|"]
+           "compares equal data only where that column is 100%. Training FLOPs: charts/train_flops by the step "
+           "scored, the sparse-training papers' count (docs/implementation-notes.md, \"Training FLOPs\"); - where a "
+           "run did not log them (DQN, runs from before the count).\n",
+           "| env | method | counted steps | env steps taken (mean) | % of dense SAC's | training FLOPs (mean) | % of dense SAC's |",
+           "|---|---|---|---|---|---|---|"]
+    percent = lambda x, ref: f"{100.0 * x / ref:.1f}%" if np.isfinite(x) and np.isfinite(ref) else "-"  # noqa: E731
     for c in sorted_cells(cells):
-        ratio = f"{100.0 * np.mean(c.env_steps) / dense[c.env]:.1f}%" if c.env in dense else "-"
-        out.append(f"| {c.env} | {cell_label(c)} | {c.steps} | {np.mean(c.env_steps):.0f} | {ratio} |")
+        ref = dense.get(c.env)
+        taken, flops = float(np.mean(c.env_steps)), float(np.mean(c.flops))
+        out.append(f"| {c.env} | {cell_label(c)} | {c.steps} | {taken:.0f} | "
+                   f"{percent(taken, np.mean(ref.env_steps)) if ref else '-'} | {f'{flops:.3g}' if np.isfinite(flops) else '-'} | "
+                   f"{percent(flops, np.mean(ref.flops)) if ref else '-'} |")
     return "\n".join(out) + "\n"
 
 
@@ -499,6 +517,7 @@ def write_csv(path: str, cells: Dict[tuple, Cell], paper: dict):
                      "variant": c.variant, "steps": c.steps, "seeds": " ".join(map(str, c.seeds)), "n": len(c.seeds),
                      "final_mean": float(np.mean(c.finals)), "normalized_mean": c.mean, "normalized_std": c.std,
                      "env_steps_taken": float(np.mean(c.env_steps)),
+                     "train_flops": float(np.mean(c.flops)) if np.isfinite(c.flops).all() else "",
                      "paper_table": p[0] if p else "", "paper_mean": p[1] if p else "", "paper_std": p[2] if p else ""})
     save_atomic(path, to_csv(rows))
 

@@ -106,6 +106,21 @@ def test_memory_reset_every_interval_but_never_at_the_last_step():
 # --- Mask rules -----------------------------------------------------------------------
 
 
+def test_forward_flops_count_two_per_unpruned_kernel_weight_and_refuse_a_conv():
+    """Biases and LayerNorm scales are not counted, pruned weights are skipped, a kernel without a mask
+    counts whole; a conv kernel, whose weights are used once per output position, is refused."""
+    params = {"fc1": {"kernel": jnp.ones((3, 4)), "bias": jnp.ones(4)}, "ln1": {"scale": jnp.ones(4)},
+              "fc2": {"kernel": jnp.ones((4, 2)), "bias": jnp.ones(2)}}
+    assert cp.forward_flops(params) == 2 * (12 + 8)
+    masks = cp.init_masks(params)
+    masks["fc1"]["kernel"] = masks["fc1"]["kernel"].at[0].set(0.0)  # 4 of 12 pruned
+    assert cp.forward_flops(params, masks) == 2 * (8 + 8)
+    masks["fc2"]["kernel"] = None
+    assert cp.forward_flops(params, masks) == 2 * (8 + 8)
+    with pytest.raises(ValueError, match="counts dense kernels"):
+        cp.forward_flops({"conv": {"kernel": jnp.ones((8, 8, 4, 32))}})
+
+
 def test_topk_mask_exact_count_with_ties():
     scores = jnp.array([[1.0, 1.0, 1.0], [1.0, 0.0, 2.0]])
     for k in range(7):

@@ -132,6 +132,25 @@ def test_truncated_newest_checkpoint_falls_back_to_the_previous_one(tmp_path, st
     assert_same_run(straight, run)
 
 
+@pytest.mark.slow
+def test_a_checkpoint_from_before_the_flops_count_resumes_without_inventing_it(tmp_path, straight):
+    """A run checkpointed before charts/train_flops existed resumes as before and logs no training FLOPs
+    after the resume (counted from 0 they would be silently wrong)."""
+    run = tmp_path / "run"
+    shutil.copytree(straight, run)
+    for path in glob.glob(str(run / "checkpoints" / "step_00001200.msgpack")):
+        os.remove(path)
+    older = run / "checkpoints" / "step_00000600.msgpack"
+    payload = plad_sac_jax.read_checkpoint(str(older))
+    del payload["loop"]["train_flops"]
+    older.write_bytes(plad_sac_jax.checkpoint_bytes(payload))
+    out = resume(run)
+    assert out.returncode == 0, out.stderr[-2000:]
+    la, lb = logged(straight), logged(run)
+    assert lb["charts/train_flops"] == [(s, v) for s, v in la["charts/train_flops"] if s <= 600]
+    assert {t: v for t, v in la.items() if t != "charts/train_flops"} == {t: v for t, v in lb.items() if t != "charts/train_flops"}
+
+
 def test_resume_refuses_a_changed_flag_and_a_run_without_checkpoint(tmp_path, straight):
     before = sorted(os.listdir(straight))
     out = resume(straight, "--batch-size", "64")

@@ -307,6 +307,12 @@ def test_end_to_end_plad_on_hopper(tmp_path):
     # the first gradient step, at 1000
     sparsity = dict(s["sparsity/actor"])
     assert sparsity[800] == sparsity[900] < sparsity[1000]
+    # training FLOPs at the final masks (pruning ended at 1500): 100 updates in (2000, 2100], each per input
+    # 4 actor and 6 critic forward passes (a backward counted as two), 2 FLOPs per unpruned weight
+    final = {net: sum(int(m.sum()) for m in cp.named_kernels(sac.read_checkpoint(
+        os.path.join(run_dir, "checkpoints", "step_00002500.msgpack"))["masks"][net]).values()) for net in ("actor", "critic")}
+    flops = dict(s["charts/train_flops"])
+    assert flops[2100] - flops[2000] == pytest.approx(100 * 64 * (4 * 2 * final["actor"] + 6 * 2 * final["critic"]), rel=1e-6)
     for tag in ("charts/episodic_return", "charts/SPS", "eval/episodic_return", "losses/actor_loss",
                 "losses/alpha", "plasticity/wsr_actor", "plasticity/wsr_critic", "plasticity/policy_distance"):
         assert tag in s, tag
@@ -335,6 +341,16 @@ def test_end_to_end_rigl_updates_topology_on_schedule(tmp_path):
     assert updates[300] == 0 and updates[400] == 1 and updates[900] == 2  # at 400 and 600: after learning starts, up to 700
     assert all(v == pytest.approx(0.9, abs=0.01) for _, v in s["sparsity/critic"])
     assert "plasticity/policy_distance" in s
+    # training FLOPs (update_flops): per input, 2 per unpruned weight and forward pass; an update is
+    # 4 actor + 6 critic passes, RigL's topology update (at 400, in place of that step's update)
+    # 3 actor + 5 critic passes and one of each at the dense weights (Hopper: 11 obs, 3 actions)
+    nnz = {net: round((1 - s[f"sparsity/{net}"][-1][1]) * dense) for net, dense in
+           (("actor", 11 * 32 + 32 * 32 + 2 * 32 * 3), ("critic", 2 * (14 * 32 + 32 * 32 + 32)))}
+    actor, critic = 2 * nnz["actor"], 2 * nnz["critic"]
+    update, growth = 32 * (4 * actor + 6 * critic), 32 * (3 * actor + 5 * critic + 2 * 1568 + 2 * 3008)
+    flops = dict(s["charts/train_flops"])
+    assert flops[200] == 0 and flops[300] == pytest.approx(100 * update, rel=1e-6)
+    assert flops[400] - flops[300] == pytest.approx(99 * update + growth, rel=1e-6)
 
 
 def test_layernorm_dwr_normalizes_every_hidden_preactivation_and_keeps_the_masks():
