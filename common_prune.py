@@ -327,7 +327,6 @@ def weight_sparsity(params: PyTree) -> float:
     return sparsity_report(jax.tree_util.tree_map(lambda x: np.asarray(x) != 0, params))["total"]
 
 
-
 def forward_flops(params: PyTree, masks: PyTree = None) -> int:
     """FLOPs of one input's forward pass through a network's dense kernels: a multiply and an add for
     each weight it computes with, pruned weights skipped, as the sparse-training papers count them

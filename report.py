@@ -441,6 +441,12 @@ def sorted_cells(cells: Dict[tuple, Cell]) -> List[Cell]:
     return sorted(cells.values(), key=lambda c: (c.env, method_rank(c.method), c.sparsity or 0.0, c.variant))
 
 
+def logged_mean(values: np.ndarray) -> float:
+    """The mean of the finite values (NaN if none)."""
+    finite = values[np.isfinite(values)]
+    return float(finite.mean()) if len(finite) else float("nan")
+
+
 def env_data_table(cells: Dict[tuple, Cell]) -> str:
     """Per cell, the env steps its runs took: a "% of dense SAC" compares equal data only where they match
     (the reference reading's refills after each memory reset are taken outside the step counter); and the
@@ -450,17 +456,20 @@ def env_data_table(cells: Dict[tuple, Cell]) -> str:
            "Env steps each run took by the step scored: the counted steps plus those taken outside the counter "
            "(charts/extra_env_steps: the reference reading's refill after every memory reset). A \"% of dense SAC\" "
            "compares equal data only where that column is 100%. Training FLOPs: charts/train_flops by the step "
-           "scored, the sparse-training papers' count (docs/implementation-notes.md, \"Training FLOPs\"); - where a "
-           "run did not log them (DQN, runs from before the count).\n",
+           "scored, the sparse-training papers' count (docs/implementation-notes.md, \"Training FLOPs\"), the mean "
+           "over the runs that logged it (it does not depend on the seed); - where none did (DQN, runs from before "
+           "the count).\n",
            "| env | method | counted steps | env steps taken (mean) | % of dense SAC's | training FLOPs (mean) | % of dense SAC's |",
            "|---|---|---|---|---|---|---|"]
     percent = lambda x, ref: f"{100.0 * x / ref:.1f}%" if np.isfinite(x) and np.isfinite(ref) else "-"  # noqa: E731
     for c in sorted_cells(cells):
         ref = dense.get(c.env)
-        taken, flops = float(np.mean(c.env_steps)), float(np.mean(c.flops))
+        taken, flops = float(np.mean(c.env_steps)), logged_mean(c.flops)
+        counted = np.isfinite(c.flops).sum()  # (the count does not depend on the seed: the runs that logged it suffice)
+        shown = "-" if not counted else f"{flops:.3g}" + (f" ({counted} of {len(c.flops)} runs)" if counted < len(c.flops) else "")
         out.append(f"| {c.env} | {cell_label(c)} | {c.steps} | {taken:.0f} | "
-                   f"{percent(taken, np.mean(ref.env_steps)) if ref else '-'} | {f'{flops:.3g}' if np.isfinite(flops) else '-'} | "
-                   f"{percent(flops, np.mean(ref.flops)) if ref else '-'} |")
+                   f"{percent(taken, np.mean(ref.env_steps)) if ref else '-'} | {shown} | "
+                   f"{percent(flops, logged_mean(ref.flops)) if ref else '-'} |")
     return "\n".join(out) + "\n"
 
 
@@ -517,7 +526,7 @@ def write_csv(path: str, cells: Dict[tuple, Cell], paper: dict):
                      "variant": c.variant, "steps": c.steps, "seeds": " ".join(map(str, c.seeds)), "n": len(c.seeds),
                      "final_mean": float(np.mean(c.finals)), "normalized_mean": c.mean, "normalized_std": c.std,
                      "env_steps_taken": float(np.mean(c.env_steps)),
-                     "train_flops": float(np.mean(c.flops)) if np.isfinite(c.flops).all() else "",
+                     "train_flops": logged_mean(c.flops) if np.isfinite(c.flops).any() else "",
                      "paper_table": p[0] if p else "", "paper_mean": p[1] if p else "", "paper_std": p[2] if p else ""})
     save_atomic(path, to_csv(rows))
 

@@ -428,7 +428,8 @@ def test_report_shows_the_env_data_and_plasticity_of_each_cell_and_plots_against
     charts/extra_env_steps 500 at step 1000 and 1000 at 2000 took 3000 + 1000 env steps, 133.3% of
     dense SAC's 3000; the plasticity section averages the last --last-evals logged values per run,
     then shows mean ± std over the seeds; curves.png can be plotted against the env steps taken. Training
-    FLOPs (charts/train_flops at the step scored) in % of dense SAC's seed mean; - for a run without them."""
+    FLOPs (charts/train_flops at the step scored) in % of dense SAC's, each the mean over the runs that logged
+    them; - for a cell without them."""
     extra = {"charts/extra_env_steps": {1000: 500, 2000: 1000}, "charts/train_flops": {2000: 1e14, 3000: 3e14}}
     dormant = "plasticity/dormant_tau0.025_actor"
     for seed, last in ((1, (0.1, 0.3)), (2, (0.3, 0.5))):  # last two values: means 0.2 and 0.4 -> 0.300 ± 0.141
@@ -437,10 +438,11 @@ def test_report_shows_the_env_data_and_plasticity_of_each_cell_and_plots_against
         write_run(tmp_path, f"dense{seed}", H, "dense", seed, [0, 100, 350, 350],
                   scalars={dormant: {1000: 0.0, 2000: 0.0, 3000: 0.0}, "charts/train_flops": {3000: 1e15 * seed}})
     write_run(tmp_path, "magnitude1", H, "magnitude", 1, [0, 100, 350, 350])  # (no train_flops: a run from before them)
+    write_run(tmp_path, "dense3", H, "dense", 3, [0, 100, 350, 350])  # (nor this one: the cell's mean is over two)
     report.main([str(tmp_path), "--last-evals", "2", "--x", "env-steps-taken", "--bootstrap-reps", "50"])
     text = open(tmp_path / "report" / "report.md").read()
     assert "| HalfCheetah-v4 | plad 0.9 | 3000 | 4000 | 133.3% | 3e+14 | 20.0% |" in text  # of dense's mean 1.5e15
-    assert "| HalfCheetah-v4 | dense | 3000 | 3000 | 100.0% | 1.5e+15 | 100.0% |" in text
+    assert "| HalfCheetah-v4 | dense | 3000 | 3000 | 100.0% | 1.5e+15 (2 of 3 runs) | 100.0% |" in text
     assert "| HalfCheetah-v4 | magnitude 0.9 | 3000 | 3000 | 100.0% | - | - |" in text
     assert "| HalfCheetah-v4 | plad 0.9 (n=2) | 0.300 ± 0.141 |" in text
     rows = list(csv.DictReader(open(tmp_path / "report" / "plasticity.csv")))
