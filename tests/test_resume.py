@@ -138,8 +138,7 @@ def test_a_checkpoint_from_before_the_flops_count_resumes_without_inventing_it(t
     after the resume (counted from 0 they would be silently wrong)."""
     run = tmp_path / "run"
     shutil.copytree(straight, run)
-    for path in glob.glob(str(run / "checkpoints" / "step_00001200.msgpack")):
-        os.remove(path)
+    (run / "checkpoints" / "step_00001200.msgpack").unlink()  # the resume starts from 600
     older = run / "checkpoints" / "step_00000600.msgpack"
     payload = plad_sac_jax.read_checkpoint(str(older))
     del payload["loop"]["train_flops"]
