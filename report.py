@@ -96,8 +96,8 @@ def fail(msg: str):
 
 def read_scalars(run_dir: str) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
     """(steps, values) of every scalar the report uses (the evaluations, the uncounted env steps, the
-    training FLOPs, the plasticity metrics), through TensorBoard's own reader (which drops the events a resumed run
-    purged, as TensorBoard does); a tag the run never logged is absent."""
+    training FLOPs, the plasticity metrics), through TensorBoard's own reader (which drops the events a
+    resumed run purged, as TensorBoard does); a tag the run never logged is absent."""
     from tensorboard.backend.event_processing import event_accumulator
 
     acc = event_accumulator.EventAccumulator(run_dir, size_guidance={event_accumulator.SCALARS: 0})

@@ -344,10 +344,11 @@ def test_end_to_end_rigl_updates_topology_on_schedule(tmp_path):
     # training FLOPs (update_flops): per input, 2 per unpruned weight and forward pass; an update is
     # 4 actor + 6 critic passes, RigL's topology update (at 400, in place of that step's update)
     # 3 actor + 5 critic passes and one of each at the dense weights (Hopper: 11 obs, 3 actions)
-    nnz = {net: round((1 - s[f"sparsity/{net}"][-1][1]) * dense) for net, dense in
-           (("actor", 11 * 32 + 32 * 32 + 2 * 32 * 3), ("critic", 2 * (14 * 32 + 32 * 32 + 32)))}
+    dense = {"actor": 11 * 32 + 32 * 32 + 2 * 32 * 3, "critic": 2 * (14 * 32 + 32 * 32 + 32)}
+    nnz = {net: round((1 - s[f"sparsity/{net}"][-1][1]) * n) for net, n in dense.items()}
     actor, critic = 2 * nnz["actor"], 2 * nnz["critic"]
-    update, growth = 32 * (4 * actor + 6 * critic), 32 * (3 * actor + 5 * critic + 2 * 1568 + 2 * 3008)
+    update = 32 * (4 * actor + 6 * critic)
+    growth = 32 * (3 * actor + 5 * critic + 2 * dense["actor"] + 2 * dense["critic"])
     flops = dict(s["charts/train_flops"])
     assert flops[200] == 0 and flops[300] == pytest.approx(100 * update, rel=1e-6)
     assert flops[400] - flops[300] == pytest.approx(99 * update + growth, rel=1e-6)
