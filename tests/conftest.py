@@ -1,5 +1,17 @@
+import atexit
 import os
+import shutil
 import sys
+import tempfile
 
 # the scripts are single files at the repository root, imported by the tests
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+# One JAX compilation cache for this test session, shared by its xdist workers and by every script
+# they start (the variable is inherited): the many short runs of the same configuration (straight,
+# killed, resumed) compile each large jit once instead of once per process. An executable comes
+# back from the cache only for the same program, so no value changes; it is a fresh, empty folder
+# for every session and removed at its end, so a session's timing never rests on an earlier one.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="plad-tests-jax-cache-")
+    atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)

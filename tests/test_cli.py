@@ -74,7 +74,8 @@ def test_sac_command_line_spelled_as_the_readme_spells_it(tmp_path):
 def test_sac_ablation_flags_reach_args(tmp_path):
     out = run("plad_sac_jax.py", "--env-id", "Hopper-v4", "--prune-method", "plad", "--no-dwr", "--dwr-gain", "none",
               "--total-timesteps", "400", "--learning-starts", "300", "--hidden-dim", "16", "--eval-freq", "0",
-              "--track-wsr-freq", "0", "--progress-freq", "300", "--runs-dir", str(tmp_path))
+              "--batch-size", "32", "--collection-after-reset", "50", "--track-wsr-freq", "0", "--progress-freq", "300",
+              "--runs-dir", str(tmp_path))
     assert out.returncode == 0, out.stderr[-2000:]
     args = resolved_args(tmp_path)
     assert (args["prune_method"], args["dwr"], args["dwr_gain"], args["memory_reset"]) == ("plad", False, "none", True)

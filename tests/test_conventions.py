@@ -8,7 +8,7 @@ import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--env-id", "Hopper-v4", "--learning-starts", "500", "--hidden-dim", "16", "--batch-size", "16",
-        "--eval-freq", "0", "--log-freq", "300", "--checkpoint-freq", "600"]
+        "--eval-freq", "0", "--log-freq", "300", "--checkpoint-freq", "600", "--collection-after-reset", "100"]
 
 
 def script(*argv, env=None, timeout=600):
