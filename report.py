@@ -19,6 +19,7 @@ import functools
 import json
 import os
 import sys
+import tempfile
 from collections import defaultdict
 from dataclasses import dataclass
 from typing import Dict, List, Literal, Optional, Tuple
@@ -766,6 +767,8 @@ def main(argv: Optional[List[str]] = None) -> str:
         fail(f"--last-evals must be a positive integer, got {args.last_evals}")
     if args.at_step is not None and args.at_step <= 0:
         fail(f"--at-step must be a positive integer, got {args.at_step}")
+    if args.bootstrap_reps <= 0:
+        fail(f"--bootstrap-reps must be a positive integer, got {args.bootstrap_reps}")
     sweep_methods.cache_clear()  # a sweep.json may have changed since an earlier call in this process
     unreadable = []
     records = load_runs(args.folders, unreadable)
@@ -777,7 +780,7 @@ def main(argv: Optional[List[str]] = None) -> str:
     out_dir = args.out or os.path.join(args.folders[0], "report")
     try:
         os.makedirs(out_dir, exist_ok=True)
-        save_atomic(os.path.join(out_dir, "report.md"), "")  # (written again below; here: can it be written at all)
+        tempfile.TemporaryFile(dir=out_dir).close()  # can it be written at all (an earlier report stays as it is)
     except OSError as e:
         fail(f"--out {out_dir!r} is not a writable folder ({e.strerror})")
     paper = paper_values()
@@ -794,18 +797,20 @@ def main(argv: Optional[List[str]] = None) -> str:
     text.append(plasticity_tables(cells, args.last_evals))
     text.append("### Not counted\n\n" + ("\n".join(f"- {line}" for line in not_counted) if not_counted else "none") + "\n")
     report = "\n".join(text)
-    save_atomic(os.path.join(out_dir, "report.md"), report)
-    write_csv(os.path.join(out_dir, "report.csv"), cells, paper)
-    save_atomic(os.path.join(out_dir, "aggregates.csv"), to_csv(agg_rows))
-    save_atomic(os.path.join(out_dir, "plasticity.csv"), to_csv(plasticity_csv_rows(cells)))
-    plots = args.plots and bool(ok)  # (no run to plot: no empty figure)
     written = []
-    if plots:
-        plot_curves(ok, os.path.join(out_dir, "curves.png"), args.at_step, args.x)
-        plot_sparsity(cells, os.path.join(out_dir, "sparsity.png"))
-        written = ["curves.png", "sparsity.png"]
-        if plot_plasticity(ok, os.path.join(out_dir, "plasticity.png"), args.at_step, args.x):
-            written.append("plasticity.png")
+    try:  # each file whole or not at all (save_atomic); a full disk is one line, not a traceback
+        save_atomic(os.path.join(out_dir, "report.md"), report)
+        write_csv(os.path.join(out_dir, "report.csv"), cells, paper)
+        save_atomic(os.path.join(out_dir, "aggregates.csv"), to_csv(agg_rows))
+        save_atomic(os.path.join(out_dir, "plasticity.csv"), to_csv(plasticity_csv_rows(cells)))
+        if args.plots and ok:  # (no run to plot: no empty figure)
+            plot_curves(ok, os.path.join(out_dir, "curves.png"), args.at_step, args.x)
+            plot_sparsity(cells, os.path.join(out_dir, "sparsity.png"))
+            written = ["curves.png", "sparsity.png"]
+            if plot_plasticity(ok, os.path.join(out_dir, "plasticity.png"), args.at_step, args.x):
+                written.append("plasticity.png")
+    except OSError as e:
+        fail(f"--out {out_dir!r}: the report cannot be written ({e.strerror})")
     print(report)
     print(f"written to {out_dir}/: report.md, report.csv, aggregates.csv, plasticity.csv" + "".join(f", {w}" for w in written)
           + ("" if ok else " (no run could be counted: see Not counted)"))

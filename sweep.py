@@ -277,13 +277,19 @@ def move_aside(run_dir: str):
 
 def save_atomic(path: str, data):
     """Write `data` (text, or a function that writes to a binary file) to a temporary file beside
-    `path`, fsync, then rename: a reader never sees a half-written file."""
+    `path`, fsync, then rename: a reader never sees a half-written file. On failure (a full disk) the
+    temporary file is removed and whatever `path` held before is left as it was."""
     tmp = f"{path}.tmp"
-    with open(tmp, "wb") as f:
-        data(f) if callable(data) else f.write(data.encode())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            data(f) if callable(data) else f.write(data.encode())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def last_step(log_path: str) -> int:

@@ -195,6 +195,29 @@ def test_report_refuses_an_out_that_is_not_a_folder(tmp_path):
             report.main([str(tmp_path), "--out", out, "--no-plots"])
 
 
+def test_a_failed_report_keeps_the_previous_one_and_says_why_in_one_line(tmp_path, monkeypatch):
+    """Before: --bootstrap-reps 0 was rliable's IndexError traceback, after the check of --out had
+    already emptied the previous report.md; a file that cannot be written was a traceback too."""
+    write_run(tmp_path / "runs", "d", H, "dense", 1, [0, 100])
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "report.md").write_text("the previous report")
+    with pytest.raises(SystemExit, match="--bootstrap-reps must be a positive integer, got 0"):
+        report.main([str(tmp_path), "--out", str(out), "--no-plots", "--bootstrap-reps", "0"])
+
+    def broken(*args):
+        raise RuntimeError("a fault while the tables are made")
+    monkeypatch.setattr(report, "aggregates", broken)
+    with pytest.raises(RuntimeError):
+        report.main([str(tmp_path), "--out", str(out), "--no-plots"])
+    assert (out / "report.md").read_text() == "the previous report"
+    monkeypatch.undo()
+    (out / "report.csv").mkdir()  # a path that cannot be written as a file, as a full disk cannot
+    with pytest.raises(SystemExit, match="--out .*: the report cannot be written"):
+        report.main([str(tmp_path), "--out", str(out), "--no-plots", "--bootstrap-reps", "50"])
+    assert not (out / "report.csv.tmp").exists()  # (save_atomic cleans up after itself)
+
+
 def test_report_shows_one_seed_without_a_spread(tmp_path):
     """A one-seed cell printed "351.1 ± 0.0 (n=1)" and its rliable CI [242.9, 242.9]."""
     runs = tmp_path / "runs"
