@@ -1077,6 +1077,7 @@ def gradient_steps_in_run(args) -> int:
 def resolve_args(args: Args) -> Args:
     """Fill the method's and the reading's defaults, then refuse bad input with one line naming the flag."""
     args = dataclasses.replace(args)  # the caller's object is left as it was
+    warnings = []  # printed once every check has passed: a refused run prints only its error
     method, rlx2, plad = args.prune_method, args.prune_method == "rlx2", args.prune_method == "plad"
     if method not in ("dense", *DENSE_TO_SPARSE, *SPARSE_TO_SPARSE):
         fail(f"--prune-method must be one of dense, {', '.join(DENSE_TO_SPARSE + SPARSE_TO_SPARSE)}; got {method!r}")
@@ -1135,10 +1136,10 @@ def resolve_args(args: Args) -> Args:
         if args.collection_counts_steps:
             fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
                  f"({args.collection_after_reset})")
-        print(f"warning: --collection-after-reset ({args.collection_after_reset}) is not below --memory-reset-interval "
-              f"({args.memory_reset_interval}): every reset refills more transitions than the run takes between resets "
-              f"(the reference reading's interval is 20% of --total-timesteps; give a smaller --collection-after-reset "
-              f"or a longer run)")
+        warnings.append(f"warning: --collection-after-reset ({args.collection_after_reset}) is not below "
+                        f"--memory-reset-interval ({args.memory_reset_interval}): every reset refills more transitions "
+                        f"than the run takes between resets (the reference reading's interval is 20% of "
+                        f"--total-timesteps; give a smaller --collection-after-reset or a longer run)")
     if args.memory_reset and args.collection_after_reset < max(args.batch_size, args.nstep):
         fail(f"--collection-after-reset ({args.collection_after_reset}) must be at least --batch-size ({args.batch_size})"
              f"{f' and --nstep ({args.nstep})' if args.nstep > 1 else ''}: updates resume after a memory reset once the "
@@ -1155,20 +1156,21 @@ def resolve_args(args: Args) -> Args:
         reached = cp.polynomial_sparsity(min(most, args.prune_end), args.target_sparsity, args.prune_start, args.prune_end)
         if reached < args.target_sparsity - 5e-4:  # (the reference reading at 1M: 0.9 to four decimals, no warning)
             paused = most < args.total_timesteps - args.learning_starts
-            print(f"warning: --schedule-clock grad: {most} gradient steps happen"
-                  f"{' (updates pause after each memory reset while the buffer refills)' if paused else ''}, before "
-                  f"--prune-end ({args.prune_end}); the schedule reaches sparsity {reached:.4f} of the target "
-                  f"{args.target_sparsity}")
+            warnings.append(f"warning: --schedule-clock grad: {most} gradient steps happen"
+                            f"{' (updates pause after each memory reset while the buffer refills)' if paused else ''}, "
+                            f"before --prune-end ({args.prune_end}); the schedule reaches sparsity {reached:.4f} of the "
+                            f"target {args.target_sparsity}")
     if args.batch_size > args.buffer_size:
         fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
     positive = {"policy-lr": args.policy_lr, "q-lr": args.q_lr, "dwr-eps": args.dwr_eps, "alpha": args.alpha}
     periodic = {"eval-freq": args.eval_freq, "checkpoint-freq": args.checkpoint_freq, "track-wsr-freq": args.track_wsr_freq}
     try:
-        for warning in cp.check_run_flags(args.total_timesteps, args.learning_starts, args.buffer_size, args.memory_reset,
-                                          args.collection_after_reset, positive, periodic):
-            print(warning)
+        warnings += cp.check_run_flags(args.total_timesteps, args.learning_starts, args.buffer_size, args.memory_reset,
+                                       args.collection_after_reset, positive, periodic)
     except ValueError as e:
         fail(str(e))
+    for warning in warnings:
+        print(warning)
     return args
 
 

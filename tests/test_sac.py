@@ -107,11 +107,15 @@ def test_plad_readings_fill_the_flags_left_unset():
 def test_a_short_run_in_the_reference_reading_is_warned_of_its_refills(capsys):
     """At 20k steps the reference reading resets every 4000 steps and refills 10000 uncounted
     transitions each time: a run of 20k env steps would take 60k. Said at the start; a run long
-    enough (the interval above the refill) is not warned."""
+    enough (the interval above the refill) is not warned, nor a run refused for another flag
+    (the warning was printed before the refusal)."""
     sac.resolve_args(args_for(total_timesteps=20_000))
     assert "--collection-after-reset (10000) is not below --memory-reset-interval (4000)" in capsys.readouterr().out
     sac.resolve_args(args_for(total_timesteps=60_000))
     assert "--collection-after-reset" not in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="--batch-size"):  # refused: its error alone, no warning before it
+        sac.resolve_args(args_for(total_timesteps=20_000, buffer_size=100))
+    assert capsys.readouterr().out == ""
 
 
 def test_grad_clock_warns_when_paused_updates_leave_the_schedule_short(capsys):
