@@ -167,11 +167,18 @@ def sweep_methods(folder: str) -> Dict[str, str]:
 
 
 def find_run_dirs(folders: Tuple[str, ...]) -> List[str]:
-    found = []
+    """The run folders (with an args.json) under `folders`. Links to folders are followed (a folder of
+    links to the runs of several sweeps is read as they are), each real folder once: a run reached
+    twice counts once, and a link back up does not loop."""
+    found, seen = [], set()
     for folder in folders:
         if not os.path.isdir(folder):
             fail(f"{folder!r} is not a folder")
-        for root, dirs, files in os.walk(folder):
+        for root, dirs, files in os.walk(folder, followlinks=True):
+            if os.path.realpath(root) in seen:
+                dirs[:] = []
+                continue
+            seen.add(os.path.realpath(root))
             dirs[:] = sorted(d for d in dirs if ".incomplete-" not in d and d not in ("checkpoints", "report"))
             if "args.json" in files:
                 found.append(root)
@@ -207,7 +214,8 @@ def load_runs(folders: Tuple[str, ...], unreadable: Optional[list] = None) -> Li
                 raise
             unreadable.append((run_dir, str(e)))
             continue
-        method = sweep_methods(os.path.dirname(run_dir)).get(os.path.basename(run_dir)) or method_label(args)
+        real = os.path.realpath(run_dir)  # (a linked run: its own sweep's name for it)
+        method = sweep_methods(os.path.dirname(real)).get(os.path.basename(real)) or method_label(args)
         if method == "plad" and "plad_reading" not in args:  # a sweep from before --plad-reading: "plad" was the text's
             method = method_label(args)
         sparsity = None if method.startswith(DENSE) or method == "dqn-dense" else float(args["target_sparsity"])

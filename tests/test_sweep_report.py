@@ -187,6 +187,24 @@ def test_report_lists_runs_it_cannot_read_or_count_and_never_crashes(tmp_path):
         assert out_dir == str(tmp_path / "out") and not (tmp_path / "out" / "curves.png").exists()
 
 
+def test_report_reads_a_folder_of_links_to_runs_each_run_once(tmp_path):
+    """Runs of two sweeps gathered as links in one folder: before, os.walk did not follow them and the
+    report said there were no runs. A run linked twice (or reached by a link and by its own path) counts
+    once, and a link back up to the folder does not loop; the sweep's own name of a linked run is kept."""
+    write_run(tmp_path / "a" / "runs", "Hopper-v4__dense__s1", P, "dense", 1, [0, 100])
+    write_run(tmp_path / "b" / "runs", "Hopper-v4__dense-layernorm__s1", P, "dense", 1, [0, 50], dwr=True)
+    (tmp_path / "b" / "sweep.json").write_text(json.dumps({"runs": {"Hopper-v4__dense-layernorm__s1": {
+        "status": "done", "method": "dense-layernorm"}}}))
+    links = tmp_path / "all"
+    links.mkdir()
+    os.symlink(tmp_path / "a" / "runs" / "Hopper-v4__dense__s1", links / "one")
+    os.symlink(tmp_path / "a" / "runs" / "Hopper-v4__dense__s1", links / "one_again")
+    os.symlink(tmp_path / "b" / "runs" / "Hopper-v4__dense-layernorm__s1", links / "two")
+    os.symlink(links, links / "loop")
+    records = report.load_runs((str(links), str(tmp_path / "a")))
+    assert sorted(r.method for r in records) == ["dense", "dense-layernorm"]
+
+
 def test_report_refuses_an_out_that_is_not_a_folder(tmp_path):
     write_run(tmp_path / "runs", "d", H, "dense", 1, [0, 100])
     (tmp_path / "afile").write_text("")
