@@ -63,6 +63,13 @@ def checkpoint_paths(run_dir: str) -> List[str]:
     return paths
 
 
+def check_checkpoints(paths: List[str]):
+    """Every checkpoint reads and has a format this probe knows: one line before any work, not a
+    failure after the checkpoints before a damaged one were evaluated."""
+    for path in paths:
+        load_checkpoint(path)
+
+
 def read_raw(path: str) -> dict:
     try:
         return sac.read_checkpoint(path)  # (the two scripts' readers are one text: either reads both)
@@ -185,9 +192,13 @@ def output_dir(runs: List[str], out: Optional[str]) -> str:
 
 
 def check_one_configuration(runs: List[str]):
-    """Several runs are seeds of one configuration: one script, env, method and sparsity."""
+    """Several runs are seeds of one configuration: one script, env, method and sparsity, each run once."""
     if len(runs) < 2:
         return
+    real = [os.path.realpath(r) for r in runs]
+    twice = sorted({r for r, rp in zip(runs, real) if real.count(rp) > 1})
+    if twice:
+        fail(f"the runs of one curve must be different seeds; given more than once: {', '.join(twice)}")
     kinds = {}
     for r in runs:
         ckpt = load_checkpoint(checkpoint_paths(r)[-1])
@@ -337,6 +348,8 @@ def plasticity(runs: Positional[List[str]], batch_size: int = 256, seed: int = 0
     if batch_size < 2:
         fail(f"--batch-size must be at least 2, got {batch_size}")
     check_one_configuration(runs)
+    for r in runs:
+        check_checkpoints(checkpoint_paths(r))
     all_rows = [run_plasticity(r, batch_size, seed) for r in runs]  # everything is read before anything is written
     for run_dir, rows in zip(runs, all_rows):
         write_csv(os.path.join(run_dir, "plasticity.csv"), rows, ["step", "network", "layer", "metric", "value"])
@@ -455,6 +468,7 @@ def feasible(run: Positional[str], ratios: Tuple[float, ...] = (0.0, 0.1, 0.2, 0
         if missing:
             fail(f"--checkpoints {missing} not in {run!r}; it has steps {sorted(steps)}")
         steps = {s: steps[s] for s in checkpoints}
+    check_checkpoints(list(steps.values()))
     rows, summary, start = [], [], time.time()
     for i, (step, path) in enumerate(sorted(steps.items())):
         returns = evaluate_ratios(load_checkpoint(path), grid, eval_episodes, max_eval_steps)

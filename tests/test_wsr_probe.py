@@ -88,6 +88,29 @@ def test_feasible_writes_csv_and_plot(tiny_run):
     assert os.path.getsize(os.path.join(tiny_run, "feasible.png")) > 0
 
 
+@pytest.mark.slow
+def test_a_damaged_checkpoint_or_a_run_given_twice_is_refused_before_any_work(tiny_run, tmp_path, monkeypatch):
+    """Before: feasible and plasticity evaluated the checkpoints before a truncated one and then stopped on
+    it (feasible's error on the end of its progress line); curves took a run given twice as two seeds."""
+    import shutil
+    run = str(tmp_path / "copy")
+    shutil.copytree(tiny_run, run, ignore=shutil.ignore_patterns("*.png", "*.csv", "probe"))
+    with open(os.path.join(run, "checkpoints", "step_00000600.msgpack"), "r+b") as f:
+        f.truncate(100)
+
+    def work(*args):
+        raise AssertionError("a checkpoint was evaluated before every checkpoint was found readable")
+    monkeypatch.setattr(wsr_probe, "evaluate_ratios", work)
+    monkeypatch.setattr(wsr_probe, "run_plasticity", work)
+    for probe in (lambda: wsr_probe.feasible(run, ratios=(0.5,), eval_episodes=1),
+                  lambda: wsr_probe.plasticity([run], batch_size=8)):
+        with pytest.raises(SystemExit, match="step_00000600.msgpack cannot be read"):
+            probe()
+    with pytest.raises(SystemExit, match="given more than once: " + tiny_run):
+        wsr_probe.curves([tiny_run, tiny_run + "/"], out=str(tmp_path / "out"))
+    assert not (tmp_path / "out").exists()
+
+
 def test_feasible_ratio_is_the_largest_that_keeps_the_return():
     assert wsr_probe.feasible_ratio([0.0, 0.5, 0.8, 0.9], np.array([100.0, 99.0, 96.0, 50.0]), 0.95) == 0.8
     assert wsr_probe.feasible_ratio([0.0, 0.5], np.array([-100.0, -104.0]), 0.95) == 0.5  # within 5% of |return|
