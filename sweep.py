@@ -571,6 +571,7 @@ def main(argv: List[str]) -> int:
     sweep_dir = os.path.abspath(args.sweep_dir or os.path.join("sweeps", args.grid))
     if os.path.exists(sweep_dir) and not os.path.isdir(sweep_dir):
         fail(f"--sweep-dir {sweep_dir} is a file, not a folder")
+    check_run_flags(runs, sweep_dir, args)  # (the dry run and the printed commands too: none that would fail)
     if args.launcher == "print":
         for run in runs:
             action, cmd = plan(run, sweep_dir, args)
@@ -589,7 +590,6 @@ def main(argv: List[str]) -> int:
           f"(~{hours / max(1, args.workers or len(os.sched_getaffinity(0))):.1f} h on this machine's pool)", flush=True)
     if args.dry_run:
         return 0
-    check_run_flags(runs, sweep_dir, args)
     os.makedirs(os.path.join(sweep_dir, "logs"), exist_ok=True)
     os.makedirs(os.path.join(sweep_dir, "runs"), exist_ok=True)
     lock = hold_lock(sweep_dir)  # noqa: F841 - held until this process ends
@@ -639,23 +639,30 @@ def read_status(sweep_dir: str, keep_bad: bool = False) -> dict:
 
 
 def check_run_flags(runs: List[Run], sweep_dir: str, args: Args):
-    """Each script's own argument check on the first command line of its runs to start, once, before
-    any run starts: a bad flag after `--`, an unknown env or a bad --checkpoint-freq is one line here,
-    not a failure of every run. Nothing is written."""
-    checked = set()
+    """Each script's own argument check on the command line of every run to start (one per setting: a
+    command that differs from another only in its seed and name is checked once), in one process per
+    script, before any run starts: a bad flag after `--`, an unknown env among --envs or a bad
+    --checkpoint-freq is one line here, not a failure of those runs. Nothing is written."""
+    distinct: Dict[str, Dict[str, List[str]]] = {}  # script -> {the setting: its command line}
     for run in runs:
         action, cmd = plan(run, sweep_dir, args)
-        if action != "start" or run.script in checked:
-            continue
-        checked.add(run.script)
-        code = (f"import sys, tyro; sys.path.insert(0, {HERE!r}); import {run.script[:-3]} as s; "
-                f"s.resolve_args(tyro.cli(s.Args, args=sys.argv[1:]))")
-        out = subprocess.run([sys.executable, "-c", code, *cmd[2:]], capture_output=True, text=True)
+        if action == "start":
+            argv = cmd[2:]
+            setting = [a for i, a in enumerate(argv) if a not in ("--seed", "--run-name")
+                       and (i == 0 or argv[i - 1] not in ("--seed", "--run-name"))]
+            distinct.setdefault(run.script, {}).setdefault(shlex.join(setting), argv)
+    for script, commands in distinct.items():
+        code = (f"import json, sys, tyro; sys.path.insert(0, {HERE!r}); import {script[:-3]} as s\n"
+                "for i, argv in enumerate(json.loads(sys.argv[1])):\n"
+                "    print(i, flush=True)  # (the last number printed names the command that failed)\n"
+                "    s.resolve_args(tyro.cli(s.Args, args=argv))")
+        out = subprocess.run([sys.executable, "-c", code, json.dumps(list(commands.values()))], capture_output=True, text=True)
         if out.returncode != 0:
             lines = [line.strip("│╭╮╰╯─ ") for line in out.stderr.strip().splitlines()]  # (tyro draws a box)
             lines = [line for line in lines if line and not line.startswith("For full helptext")]
             why = next((line for line in lines if line.startswith("error:")), lines[1 if len(lines) > 1 else 0] if lines else "")
-            fail(f"the runs of {run.script} would fail: {why.removeprefix('error: ')} (command: {shlex.join(cmd[2:])})")
+            argv = list(commands.values())[int(out.stdout.split()[-1])] if out.stdout.split() else []
+            fail(f"the runs of {script} would fail: {why.removeprefix('error: ')} (command: {shlex.join(argv)})")
 
 
 if __name__ == "__main__":

@@ -335,9 +335,14 @@ def test_sweep_refuses_a_file_as_its_folder_and_bad_run_flags_before_starting(tm
     with pytest.raises(SystemExit, match="is a file, not a folder"):
         sweep.main(["repro", "--sweep-dir", str(a_file), "--dry-run"])
     for extra, message in ((["--", "--bogus-flag"], "Unrecognized options: --bogus-flag"),
-                           (["--envs", "Hopper-v9"], "'Hopper-v9' is not a registered")):
+                           (["--envs", "Hopper-v9"], "'Hopper-v9' is not a registered"),
+                           # only the first run's command was checked: a bad second env failed its runs
+                           (["--envs", "Hopper-v4", "Hopper-v9"], "'Hopper-v9' is not a registered"),
+                           # the dry run and the printed commands were not checked at all
+                           (["--envs", "Hopper-v9", "--dry-run"], "'Hopper-v9' is not a registered"),
+                           (["--envs", "Hopper-v9", "--launcher", "print"], "'Hopper-v9' is not a registered")):
         with pytest.raises(SystemExit, match=message):
-            sweep.main(["custom", "--methods", "dense", "--seeds", "1", "--total-timesteps", "2000",
+            sweep.main(["custom", "--methods", "dense", "--seeds", "1", "--total-timesteps", "20000",
                         "--sweep-dir", str(tmp_path / "sw"), *(["--envs", "Hopper-v4"] if "--envs" not in extra else []), *extra])
     assert not (tmp_path / "sw").exists()  # refused before anything was written
 
