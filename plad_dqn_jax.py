@@ -640,6 +640,9 @@ class FrameReplayMemory:
 def resolve_args(args: Args) -> Args:
     """Fill method-dependent defaults and reject bad input with one line naming the flag."""
     args = dataclasses.replace(args)
+    given = [f"--{name.replace('_', '-')}" for name in ("prune_start", "prune_end") if getattr(args, name) is not None]
+    if given and args.prune_method == "dense" and not args.resume:  # (a resumed run's stored flags are its own)
+        fail(f"{', '.join(given)} set the pruning schedule of --prune-method {', '.join(cp.PRUNE_RULES)}; dense has none")
     try:
         spec = gym.spec(args.env_id)
     except gym.error.Error:

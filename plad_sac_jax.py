@@ -1086,6 +1086,13 @@ def resolve_args(args: Args) -> Args:
     if args.plad_reading == "reference" and method not in DENSE_TO_SPARSE + ("dense",):
         fail(f"--plad-reading reference sets a pruning schedule and PlaD's components, for --prune-method "
              f"{', '.join(DENSE_TO_SPARSE)} or dense, not {method}")
+    # a flag of another kind of method, given, would change nothing: refused (a resumed run's stored flags are its own)
+    uses = {"pruning schedule": (("prune_start", "prune_end", "prune_freq", "schedule_clock"), DENSE_TO_SPARSE),
+            "topology updates": (("mask_update_freq", "mask_update_end"), tuple(DROP_AND_GROW))}
+    for what, (flags, methods) in uses.items():
+        unused = [f"--{name.replace('_', '-')}" for name in flags if getattr(args, name) is not None]
+        if unused and method not in methods and not args.resume:
+            fail(f"{', '.join(unused)} set the {what} of --prune-method {', '.join(methods)}; {method} has none")
     args.plad_reading = args.plad_reading or (DEFAULT_PLAD_READING if plad else "text")
     if args.total_timesteps > 0:  # (a bad value is refused below)
         for name, value in plad_reading_defaults(args.plad_reading, args.total_timesteps).items():
@@ -1148,9 +1155,6 @@ def resolve_args(args: Args) -> Args:
         fail(f"--target-entropy-scale must be a finite number >= 0, got {args.target_entropy_scale}")
     if args.dwr_heads and args.dwr_form != "weights":
         fail("--dwr-heads rescales output kernels, which only --dwr-form weights does; drop it with --dwr-form layernorm")
-    if args.schedule_clock == "grad" and method not in DENSE_TO_SPARSE + ("dense",):
-        fail(f"--schedule-clock grad applies to the pruning schedule of {', '.join(DENSE_TO_SPARSE)}, "
-             f"not to --prune-method {method}")
     if args.schedule_clock == "grad" and method in DENSE_TO_SPARSE:
         most = gradient_steps_in_run(args)
         reached = cp.polynomial_sparsity(min(most, args.prune_end), args.target_sparsity, args.prune_start, args.prune_end)

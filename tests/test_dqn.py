@@ -82,6 +82,7 @@ def test_replay_memory_takes_at_most_8kb_per_transition():
     (dict(env_id="ALE/Breakout-v5"), "--env-id"),
     (dict(target_sparsity=1.5, prune_method="plad"), "--target-sparsity"),
     (dict(prune_method="dense", target_sparsity=0.5), "--prune-method dense"),
+    (dict(prune_method="dense", prune_start=100), "--prune-start set the pruning schedule"),  # was taken, did nothing
     (dict(memory_reset=True, memory_reset_interval=100, collection_after_reset=100), "--memory-reset-interval"),
     (dict(buffer_size=2000, learning_starts=4000), "--learning-starts"),
     (dict(learning_rate=float("nan")), "--learning-rate"),

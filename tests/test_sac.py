@@ -56,6 +56,13 @@ def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> sac.Batch:
         (dict(target_entropy_scale=float("inf")), "--target-entropy-scale"),
         (dict(dwr_form="layernorm", dwr_heads=True), "--dwr-heads"),
         (dict(prune_method="rigl", schedule_clock="grad"), "--schedule-clock"),
+        # a flag of another kind of method was taken and did nothing
+        (dict(prune_method="dense", prune_freq=7),
+         "--prune-freq set the pruning schedule of --prune-method plad, magnitude, random; dense has none"),
+        (dict(prune_method="static", prune_start=0, prune_end=10), "--prune-start, --prune-end set the pruning"),
+        (dict(prune_method="plad", mask_update_freq=5),
+         "--mask-update-freq set the topology updates of --prune-method set, rigl, rlx2; plad"),
+        (dict(prune_method="magnitude", mask_update_end=5), "--mask-update-end set the topology updates"),
         (dict(prune_method="rigl", plad_reading="reference"), "--plad-reading"),
         (dict(runs_dir="/proc/nope"), "--runs-dir"),
     ],
