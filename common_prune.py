@@ -156,12 +156,18 @@ def resolve_schedule(prune_method: str, target_sparsity, total_timesteps: int, s
     return target, start, end
 
 
-def check_run_flags(total_timesteps: int, learning_starts: int, buffer_size: int, memory_reset: bool,
+SEED_RANGE = 2**31  # --seed in [0, 2**31): numpy's global seed takes [0, 2**32), and the eval envs add 20000 at most
+
+
+def check_run_flags(seed: int, total_timesteps: int, learning_starts: int, buffer_size: int, memory_reset: bool,
                     collection_after_reset: int, positive: Dict[str, float], periodic: Dict[str, int]) -> list:
     """The two scripts' shared check that a run can train at all (plain Python). Raises ValueError,
-    one line naming the flags, for a run that would never take a gradient step or a coefficient that
-    cannot work (`positive`: flag name -> value that must be finite and > 0); returns warnings for
-    periodic outputs (`periodic`: flag name -> frequency) that the run would never reach."""
+    one line naming the flags, for a seed that numpy refuses, a run that would never take a gradient
+    step or a coefficient that cannot work (`positive`: flag name -> value that must be finite and
+    > 0); returns warnings for periodic outputs (`periodic`: flag name -> frequency) that the run
+    would never reach."""
+    if not 0 <= seed < SEED_RANGE:
+        raise ValueError(f"--seed must be in [0, {SEED_RANGE - 1}], got {seed}")
     for flag, value in positive.items():
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"--{flag} must be a finite number > 0, got {value}")

@@ -688,8 +688,8 @@ def resolve_args(args: Args) -> Args:
     positive = {"learning-rate": args.learning_rate, "dwr-eps": args.dwr_eps}
     periodic = {"checkpoint-freq": args.checkpoint_freq, "track-wsr-freq": args.track_wsr_freq}
     try:
-        for warning in cp.check_run_flags(args.total_timesteps, args.learning_starts, args.buffer_size, args.memory_reset,
-                                          args.collection_after_reset, positive, periodic):
+        for warning in cp.check_run_flags(args.seed, args.total_timesteps, args.learning_starts, args.buffer_size,
+                                          args.memory_reset, args.collection_after_reset, positive, periodic):
             print(warning)
     except ValueError as e:
         fail(str(e))

@@ -1169,8 +1169,8 @@ def resolve_args(args: Args) -> Args:
     positive = {"policy-lr": args.policy_lr, "q-lr": args.q_lr, "dwr-eps": args.dwr_eps, "alpha": args.alpha}
     periodic = {"eval-freq": args.eval_freq, "checkpoint-freq": args.checkpoint_freq, "track-wsr-freq": args.track_wsr_freq}
     try:
-        warnings += cp.check_run_flags(args.total_timesteps, args.learning_starts, args.buffer_size, args.memory_reset,
-                                       args.collection_after_reset, positive, periodic)
+        warnings += cp.check_run_flags(args.seed, args.total_timesteps, args.learning_starts, args.buffer_size,
+                                       args.memory_reset, args.collection_after_reset, positive, periodic)
     except ValueError as e:
         fail(str(e))
     for warning in warnings:

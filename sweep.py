@@ -562,8 +562,14 @@ def main(argv: List[str]) -> int:
         fail(f"--retries must be >= 0, got {args.retries}")
     if args.workers is not None and args.workers <= 0:
         fail(f"--workers must be a positive integer, got {args.workers}")
-    if args.gpus < 0:
-        fail(f"--gpus must be >= 0, got {args.gpus}")
+    if args.gpus < 0 or args.gpus_per_task < 0:
+        fail(f"--gpus and --gpus-per-task must be >= 0, got {args.gpus} and {args.gpus_per_task}")
+    for flag, value in (("--status-freq", args.status_freq), ("--cpus-per-task", args.cpus_per_task),
+                        ("--mem-gb", args.mem_gb), ("--timeout-min", args.timeout_min), ("--max-parallel", args.max_parallel)):
+        if not value > 0:  # (0 printed the table at every poll, or gave SLURM a job it kills at once)
+            fail(f"{flag} must be a positive number, got {value}")
+    if not 0 <= args.signal_delay_s < 60 * args.timeout_min:
+        fail(f"--signal-delay-s must be in [0, --timeout-min x 60 = {60 * args.timeout_min}), got {args.signal_delay_s}")
     for flag, value in (("--sps", args.sps), ("--checkpoint-freq", args.checkpoint_freq)):
         if value is not None and not value > 0:
             fail(f"{flag} must be a positive number, got {value}")
@@ -587,7 +593,8 @@ def main(argv: List[str]) -> int:
     print(f"grid {args.grid}: {len(runs)} runs ({counts['start']} to start, {counts['resume']} to resume, "
           f"{counts['skip']} done); compute left ~{hours:.1f} CPU-core-hours at "
           f"{'--sps ' + str(args.sps) if args.sps else 'the SPS measured here'} per run "
-          f"(~{hours / max(1, args.workers or len(os.sched_getaffinity(0))):.1f} h on this machine's pool)", flush=True)
+          f"(~{hours / min(pool_size(args), max(1, counts['start'] + counts['resume'])):.1f} h on this machine's pool)",
+          flush=True)
     if args.dry_run:
         return 0
     os.makedirs(os.path.join(sweep_dir, "logs"), exist_ok=True)
@@ -636,6 +643,13 @@ def read_status(sweep_dir: str, keep_bad: bool = False) -> dict:
             os.rename(path, aside)
             say(f"warning: {path} cannot be read ({type(e).__name__}); kept as {aside}, the attempt counts start at 0")
         return {}
+
+
+def pool_size(args: Args) -> int:
+    """Runs at a time on this machine, for the estimate: --workers, but no more than its cores on a CPU
+    (two pinned workers on one core share it)."""
+    cores = len(os.sched_getaffinity(0))
+    return max(1, min(args.workers or cores, cores) if not args.gpus else (args.workers or cores))
 
 
 def check_run_flags(runs: List[Run], sweep_dir: str, args: Args):

@@ -88,6 +88,7 @@ def test_replay_memory_takes_at_most_8kb_per_transition():
     (dict(learning_rate=float("nan")), "--learning-rate"),
     (dict(learning_rate=-1e-4), "--learning-rate"),
     (dict(runs_dir="/proc/nope"), "--runs-dir"),
+    (dict(seed=-1), "--seed must be in [0, 2147483647], got -1"),  # was numpy's traceback at the start of training
 ])
 def test_bad_input_is_one_clear_line_and_writes_nothing(tmp_path, overrides, flag):
     with pytest.raises(SystemExit) as exc:

@@ -65,6 +65,8 @@ def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> sac.Batch:
         (dict(prune_method="magnitude", mask_update_end=5), "--mask-update-end set the topology updates"),
         (dict(prune_method="rigl", plad_reading="reference"), "--plad-reading"),
         (dict(runs_dir="/proc/nope"), "--runs-dir"),
+        (dict(seed=-1), "--seed must be in [0, 2147483647], got -1"),  # was numpy's traceback at the start of training
+        (dict(seed=2**32), "--seed must be in"),
     ],
 )
 def test_bad_input_is_one_clear_line_and_writes_nothing(tmp_path, overrides, flag):

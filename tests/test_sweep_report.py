@@ -316,7 +316,11 @@ def test_sweep_refuses_bad_input():
                           (["repro", "--retries", "-1"], "--retries must be >= 0"),
                           (["repro", "--total-timesteps", "0"], "--total-timesteps must be a positive"),  # was the 1M default
                           (["fig5", "--sps", "-5"], "--sps must be a positive"),  # printed negative core-hours
-                          (["repro", "--checkpoint-freq", "0"], "--checkpoint-freq must be a positive")):
+                          (["repro", "--checkpoint-freq", "0"], "--checkpoint-freq must be a positive"),
+                          (["repro", "--status-freq", "0"], "--status-freq must be a positive"),  # a table every poll
+                          (["repro", "--launcher", "slurm", "--timeout-min", "0"], "--timeout-min must be a positive"),
+                          (["repro", "--launcher", "slurm", "--signal-delay-s", "50000"], "--signal-delay-s must be in"),
+                          (["repro", "--seeds", "-1"], r"--seed must be in \[0, 2147483647\], got -1")):  # numpy's traceback in every run
         with pytest.raises(SystemExit, match=message):
             sweep.main(argv + ["--dry-run"])
 
@@ -458,6 +462,17 @@ def test_worker_messages_stay_whole_lines(monkeypatch):
     for t in threads:
         t.join()
     assert sorted("".join(writes).splitlines()) == sorted(messages)
+
+
+def test_the_estimate_counts_no_more_workers_than_cores_or_runs(tmp_path, capsys, monkeypatch):
+    """On 2 cores, --workers 5 divided the core-hours by 5, and one run's by 2: 5 pinned workers share
+    the 2 cores, and one run uses one."""
+    monkeypatch.setattr(sweep.os, "sched_getaffinity", lambda pid: {0, 1})
+    for seeds, core_hours, hours in ((["1", "2", "3"], "3.0", "1.5"), (["1"], "1.0", "1.0")):
+        sweep.main(["custom", "--envs", "Hopper-v4", "--methods", "dense", "--seeds", *seeds, "--workers", "5",
+                    "--sps", "100", "--total-timesteps", "360000", "--sweep-dir", str(tmp_path / "s"), "--dry-run"])
+        out = capsys.readouterr().out
+        assert f"~{core_hours} CPU-core-hours" in out and f"(~{hours} h on this machine's pool)" in out, out
 
 
 def test_sweep_dry_run_knows_every_method(tmp_path, capsys):
