@@ -23,7 +23,7 @@ Contents, each the one definition the project uses:
 """
 
 import math
-from typing import Any, Dict, Sequence
+from typing import Any, Dict, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -333,17 +333,21 @@ def weight_sparsity(params: PyTree) -> float:
     return sparsity_report(jax.tree_util.tree_map(lambda x: np.asarray(x) != 0, params))["total"]
 
 
-def forward_flops(params: PyTree, masks: PyTree = None) -> int:
-    """FLOPs of one input's forward pass through a network's dense kernels: a multiply and an add for
-    each weight it computes with, pruned weights skipped, as the sparse-training papers count them
-    (RigL, Evci et al. 2020, App. H; RLx2): biases, activations and normalizations are left out. Dense
-    (fully connected) kernels only: a conv kernel's weight is used once per output position."""
-    kept = named_kernels(masks)
+def forward_flops(params: PyTree, masks: PyTree = None, positions: Optional[Dict[str, int]] = None) -> int:
+    """FLOPs of one input's forward pass through a network's kernels: a multiply and an add for each
+    weight it computes with, pruned weights skipped, as the sparse-training papers count them (RigL,
+    Evci et al. 2020, App. H; RLx2): biases, activations and normalizations are left out. A dense
+    kernel's weight is used once per input; a conv kernel's once per output position, which
+    `positions` gives (kernel name, as `named_kernels` has it -> output height x width); a conv
+    kernel without it is refused."""
+    kept, positions = named_kernels(masks), positions or {}
     total = 0
     for name, kernel in named_kernels(params).items():
-        if kernel.ndim != 2:
-            raise ValueError(f"forward_flops counts dense kernels; {name} has shape {tuple(kernel.shape)}")
-        total += int(np.asarray(kept[name]).sum()) if name in kept else int(kernel.size)
+        uses = 1 if kernel.ndim == 2 else positions.get(name)
+        if uses is None:
+            raise ValueError(f"forward_flops: {name} has shape {tuple(kernel.shape)}, a conv kernel: give its output "
+                             "positions")
+        total += uses * (int(np.asarray(kept[name]).sum()) if name in kept else int(kernel.size))
     return 2 * total
 
 

@@ -277,6 +277,7 @@ class DQN(NamedTuple):
     state: DQNState
     masks: dict
     target_density: dict
+    conv_positions: dict  # conv kernel name -> its output height x width (a conv weight's uses per input)
     update: callable = None
     probe_gradient: callable = None
     diagnostics: callable = None
@@ -299,6 +300,13 @@ def update(dqn: DQN, state: DQNState, masks: dict, batch):
     updates, opt_state = dqn.tx.update(grads, state.opt_state)
     q_params = cp.apply_masks(optax.apply_updates(state.q_params, updates), masks)
     return state._replace(q_params=q_params, opt_state=opt_state), used_weights(q_params, masks, dqn.args), loss, q_mean
+
+
+# Training FLOPs as plad_sac_jax.py counts them (common_prune.forward_flops, a conv weight once per output
+# position): per input, one update is the online network's forward and backward (3 passes) and the
+# target network's forward (1); acting, the probe gradient and the diagnostics are not counted.
+def update_flops(args, dqn: DQN, masks: dict) -> float:
+    return args.batch_size * 4 * cp.forward_flops(dqn.state.q_params, masks, dqn.conv_positions)  # (shapes: any params)
 
 
 def probe_gradient(dqn: DQN, state: DQNState, masks: dict, batch):
@@ -332,7 +340,10 @@ def make_dqn(args, n_actions: int, obs: np.ndarray) -> DQN:
     tx = optax.adam(args.learning_rate)
     masks = cp.init_masks(q_params) if args.prune_method != "dense" or args.dwr else jax.tree_util.tree_map(lambda _: None, q_params)
     target_density = cp.SPARSITY_DISTRIBUTIONS[args.sparsity_distribution](q_params, args.target_sparsity)
-    dqn = DQN(args, q_network, tx, DQNState(q_params, q_params, tx.init(q_params)), masks, target_density)
+    _, layers = q_network.apply(q_params, obs[None], capture_intermediates=True, mutable=["intermediates"])
+    conv_positions = {f"{name}/kernel": int(np.prod(out["__call__"][0].shape[1:-1]))
+                      for name, out in layers["intermediates"].items() if name.startswith("conv")}
+    dqn = DQN(args, q_network, tx, DQNState(q_params, q_params, tx.init(q_params)), masks, target_density, conv_positions)
     bind = lambda fn: jax.jit(lambda *a: fn(dqn, *a))  # noqa: E731
     return dqn._replace(update=bind(update), probe_gradient=bind(probe_gradient), diagnostics=bind(diagnostics),
                         greedy=bind(greedy),
@@ -353,6 +364,7 @@ class LoopState:
     mask_updates: int = 0
     prune_due: bool = False  # a mask update of the schedule waits for the next gradient step
     last_return: float = float("nan")
+    train_flops: float = 0.0  # update_flops summed over the run
 
 
 def train(args, resumed: Optional[dict], stop) -> str:
@@ -384,6 +396,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
         state, masks, acting_weights, probe_batch, wsr_reference, obs, pending = restore_checkpoint(
             resumed, agent, acting_weights, loop, rb, diagnostics_rng, env, run)
 
+    flops = update_flops(args, agent, masks)  # (one update's, at the current masks)
     start_step = loop.global_step
     start_time = window_time = time.time()
     window_step = start_step
@@ -417,6 +430,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
         if trained:
             state, acting_weights, *pending = agent.update(state, masks, rb.sample(args.batch_size))
             loop.grad_steps += 1
+            loop.train_flops += flops
         if global_step > args.learning_starts and global_step % args.target_network_frequency == 0:
             state = state._replace(target_params=state.q_params)
 
@@ -428,6 +442,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
             counts = cp.target_counts(agent.target_density, masks, global_step, args.prune_start, args.prune_end)
             state, masks = agent.prune(state, masks, counts, jax.random.fold_in(prune_key, global_step))
             acting_weights = used_weights(state.q_params, masks, args)
+            flops = update_flops(args, agent, masks)
             loop.mask_updates += 1
             loop.prune_due = False
 
@@ -461,6 +476,8 @@ def train(args, resumed: Optional[dict], stop) -> str:
             window_time, window_step = now, global_step
             writer.add_scalar("charts/epsilon", epsilon, global_step)
             writer.add_scalar("charts/buffer_size", rb.size, global_step)
+            if np.isfinite(loop.train_flops):  # (unknown for a run resumed from before the count)
+                writer.add_scalar("charts/train_flops", loop.train_flops, global_step)
             if pending is not None:
                 loss, q_mean = (float(x) for x in pending)
                 if not np.isfinite(loss):
@@ -777,6 +794,8 @@ def restore_checkpoint(ckpt, agent, acting_weights, loop, rb, diagnostics_rng, e
     masks = serialization.from_state_dict(agent.masks, ckpt["masks"]["q_network"])
     acting_weights = serialization.from_state_dict(acting_weights, ckpt["acting_weights"])
     vars(loop).update(ckpt["loop"])
+    if "train_flops" not in ckpt["loop"]:  # a checkpoint from before the FLOPs count
+        loop.train_flops = float("nan")
     pending = None if ckpt["pending"] is None else [jnp.asarray(ckpt["pending"]["loss"]), jnp.asarray(ckpt["pending"]["q_mean"])]
     probe_batch = None if ckpt["probe_batch"] is None else Batch(**{k: np.asarray(v) for k, v in ckpt["probe_batch"].items()})
     wsr_reference = None

@@ -34,7 +34,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 PAPER_RESULTS = os.path.join(HERE, "paper_results.csv")
 EVAL_TAG = "eval/episodic_return"
 EXTRA_TAG = "charts/extra_env_steps"  # env steps taken outside the step counter (cumulative)
-FLOPS_TAG = "charts/train_flops"  # the SAC script's training FLOPs so far (update_flops)
+FLOPS_TAG = "charts/train_flops"  # the training scripts' training FLOPs so far (their update_flops)
 PLASTICITY_METRICS = (cp.dormant_tag(0.025), cp.dormant_tag(0.0), "srank", "effective_rank", "feature_norm",
                       "param_norm", "grad_norm", "grown")  # the report's plasticity section, in this order
 DENSE = "dense"
@@ -133,8 +133,8 @@ def env_steps_taken(r: "RunRecord", step: int) -> int:
 
 
 def train_flops(r: "RunRecord", step: int) -> float:
-    """The training FLOPs a run had spent by counted step `step` (NaN where it did not log them: DQN, or a
-    run from before the count)."""
+    """The training FLOPs a run had spent by counted step `step` (NaN where it did not log them: a run from
+    before the count)."""
     return value_at(r.scalars[FLOPS_TAG], step) if FLOPS_TAG in r.scalars else float("nan")
 
 

@@ -106,9 +106,10 @@ def test_memory_reset_every_interval_but_never_at_the_last_step():
 # --- Mask rules -----------------------------------------------------------------------
 
 
-def test_forward_flops_count_two_per_unpruned_kernel_weight_and_refuse_a_conv():
+def test_forward_flops_count_two_per_unpruned_kernel_weight_and_a_conv_weight_per_output_position():
     """Biases and LayerNorm scales are not counted, pruned weights are skipped, a kernel without a mask
-    counts whole; a conv kernel, whose weights are used once per output position, is refused."""
+    counts whole; a conv kernel's weights are used once per output position, and without its positions
+    it is refused."""
     params = {"fc1": {"kernel": jnp.ones((3, 4)), "bias": jnp.ones(4)}, "ln1": {"scale": jnp.ones(4)},
               "fc2": {"kernel": jnp.ones((4, 2)), "bias": jnp.ones(2)}}
     assert cp.forward_flops(params) == 2 * (12 + 8)
@@ -117,8 +118,12 @@ def test_forward_flops_count_two_per_unpruned_kernel_weight_and_refuse_a_conv():
     assert cp.forward_flops(params, masks) == 2 * (8 + 8)
     masks["fc2"]["kernel"] = None
     assert cp.forward_flops(params, masks) == 2 * (8 + 8)
-    with pytest.raises(ValueError, match="counts dense kernels"):
-        cp.forward_flops({"conv": {"kernel": jnp.ones((8, 8, 4, 32))}})
+    conv = {"conv": {"kernel": jnp.ones((8, 8, 4, 32))}, "fc": {"kernel": jnp.ones((6, 2))}}
+    with pytest.raises(ValueError, match="conv/kernel has shape .8, 8, 4, 32., a conv kernel: give its output positions"):
+        cp.forward_flops(conv)
+    conv_masks = cp.init_masks(conv)
+    conv_masks["conv"]["kernel"] = conv_masks["conv"]["kernel"].at[0].set(0.0)  # 1024 of 8192 pruned
+    assert cp.forward_flops(conv, conv_masks, {"conv/kernel": 400}) == 2 * (7168 * 400 + 12)
 
 
 def test_topk_mask_exact_count_with_ties():

@@ -130,3 +130,10 @@ def test_end_to_end_trains_prunes_and_logs_plasticity(tmp_path):
     assert ea.Scalars("plasticity/wsr_mean")[-1].step == 700
     assert ea.Scalars("plasticity/wsr_mean")[-1].value == pytest.approx(np.mean(per_layer), abs=1e-6)
     assert ea.Scalars("plasticity/wsr")[-1].value == pytest.approx(np.sum(per_layer), abs=1e-5)
+    # Training FLOPs from 600 to 700, after the last mask update (at 500): 25 updates (every 4th step) of
+    # 8 inputs x 4 forward passes, each conv weight kept used once per output position of the Nature CNN
+    # on 84x84 frames (20x20, 9x9, 7x7), each dense weight once
+    flops = {e.step: e.value for e in ea.Scalars("charts/train_flops")}
+    kept = {name: int(np.sum(m["kernel"])) for name, m in ckpt["masks"]["q_network"]["params"].items()}
+    forward = 2 * (400 * kept["conv1"] + 81 * kept["conv2"] + 49 * kept["conv3"] + kept["fc1"] + kept["q_head"])
+    assert flops[700] - flops[600] == pytest.approx(25 * 8 * 4 * forward, rel=1e-6)
