@@ -1238,6 +1238,13 @@ def start_wandb(args: Args, run_dir: str, writer: SummaryWriter):
 def main(args: Args, named: Optional[set] = None) -> str:
     """Train one run (or continue one with --resume; `named`: the flags on its command line); returns its folder."""
     if args.eval_model:  # evaluate a saved model instead of training
+        fields = {f.name for f in dataclasses.fields(Args)}
+        allowed = [f for f in ("eval_episodes", "capture_video", "eval_epsilon") if f in fields]
+        ignored = sorted((named or set()) - {"eval_model", *allowed})
+        if ignored:  # (the model's run gives every other setting: given, they would do nothing)
+            fail(f"--eval-model takes the settings of the model's run (its args.json); drop "
+                 f"{', '.join('--' + n.replace('_', '-') for n in ignored)} (allowed with it: "
+                 f"{', '.join('--' + n.replace('_', '-') for n in allowed)})")
         return evaluate_saved_model(resolve_args(args))
     stop = StopRequest()  # from here on, a stop signal ends the run after a step, with a checkpoint
     try:

@@ -154,3 +154,15 @@ def test_a_checkpoint_the_disk_refuses_says_whether_an_earlier_one_exists(tmp_pa
         run.checkpoint(100, {"buffer": {}}, Empty(), finite=())
     assert str(exc.value).endswith("the previous checkpoint is intact")
     run.writer.close()
+
+
+@pytest.mark.parametrize("script", [sac, dqn], ids=["sac", "dqn"])
+def test_eval_model_refuses_the_flags_it_would_ignore(tmp_path, script, monkeypatch):
+    """--eval-model takes every setting from the model's run: `--eval-model M --env-id X --seed 3` evaluated
+    on the run's env and seeds and said nothing of X or 3. Refused in one line, before the model is read."""
+    import dataclasses
+    monkeypatch.setattr(script, "evaluate_saved_model", lambda args: pytest.fail("the model was read"))
+    args = dataclasses.replace(script.Args(), eval_model=str(tmp_path / "m.cleanrl_model"), seed=3)
+    with pytest.raises(SystemExit, match=r"--eval-model takes the settings of the model's run .*; drop --env-id, --seed "
+                                         r"\(allowed with it: --eval-episodes, --capture-video"):
+        script.main(args, named={"eval_model", "env_id", "seed", "eval_episodes"})
