@@ -19,9 +19,7 @@ import subprocess
 import sys
 import time
 
-import gymnasium as gym
 import jax
-import numpy as np
 import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -109,8 +107,10 @@ def cases(s: Step) -> dict:
 
 def main(bench: Bench):
     unknown = [m for m in bench.methods if m not in sac_sps.BENCH_METHODS]
-    if unknown or bench.rounds < 1 or bench.calls < 1:
-        raise SystemExit(f"error: --methods from {', '.join(sac_sps.BENCH_METHODS)}; --rounds, --calls >= 1")
+    if unknown:
+        raise SystemExit(f"error: --methods {' '.join(unknown)}: not one of {', '.join(sac_sps.BENCH_METHODS)}")
+    if bench.rounds < 1 or bench.calls < 1:
+        raise SystemExit(f"error: --rounds and --calls must be >= 1, got {bench.rounds} and {bench.calls}")
     lscpu = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
     model = next((line.split(":", 1)[1].strip() for line in lscpu.splitlines() if line.startswith("Model name")), "?")
     print(f"machine: {model}, {os.cpu_count()} cores, cores usable here {sorted(os.sched_getaffinity(0))}; "
