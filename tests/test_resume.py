@@ -176,17 +176,26 @@ def dqn_final(run_dir):
     return plad_sac_jax.read_checkpoint(os.path.join(run_dir, "checkpoints", "step_00000400.msgpack"))
 
 
-@pytest.mark.slow
-def test_dqn_sigkill_after_a_checkpoint_then_resume_is_bit_exact(tmp_path):
-    """DQN: the frame memory, ALE's state and RNG, the wrappers' frame stack and lives, Python's
-    epsilon-greedy RNG, the probe batch and the WSR reference all come back."""
-    def start_dqn(name):
-        return subprocess.Popen([sys.executable, "plad_dqn_jax.py", *DQN_FLAGS, "--runs-dir", str(tmp_path), "--run-name", name],
-                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    straight = start_dqn("straight")
+def start_dqn(runs, name):
+    return subprocess.Popen([sys.executable, "plad_dqn_jax.py", *DQN_FLAGS, "--runs-dir", str(runs), "--run-name", name],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+@pytest.fixture(scope="module")
+def dqn_straight(tmp_path_factory):
+    """A DQN run never stopped, checkpoints at 200 and 400."""
+    runs = tmp_path_factory.mktemp("dqn")
+    straight = start_dqn(runs, "straight")
     _, err = straight.communicate(timeout=600)
     assert straight.returncode == 0, err[-2000:]
-    killed = start_dqn("killed")
+    return runs / "straight"
+
+
+@pytest.mark.slow
+def test_dqn_sigkill_after_a_checkpoint_then_resume_is_bit_exact(tmp_path, dqn_straight):
+    """DQN: the frame memory, ALE's state and RNG, the wrappers' frame stack and lives, Python's
+    epsilon-greedy RNG, the probe batch and the WSR reference all come back."""
+    killed = start_dqn(tmp_path, "killed")
     wait_for(tmp_path / "killed" / "checkpoints" / "step_00000200.msgpack", killed)
     time.sleep(0.5)
     killed.send_signal(signal.SIGKILL)
@@ -195,15 +204,35 @@ def test_dqn_sigkill_after_a_checkpoint_then_resume_is_bit_exact(tmp_path):
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "at step 200" in out.stdout
-    a, b = dqn_final(tmp_path / "straight"), dqn_final(tmp_path / "killed")
+    a, b = dqn_final(dqn_straight), dqn_final(tmp_path / "killed")
     for part in ("state", "masks", "acting_weights"):
         for x, y in zip(jax_leaves(a[part]), jax_leaves(b[part])):
             np.testing.assert_array_equal(x, y)
     assert a["loop"] == b["loop"] and a["loop"]["memory_resets"] == 1
-    la, lb = logged(tmp_path / "straight"), logged(tmp_path / "killed")
+    la, lb = logged(dqn_straight), logged(tmp_path / "killed")
     assert la.keys() == lb.keys() and "plasticity/overlap" in la
     for tag in la:
         assert la[tag] == lb[tag], tag
+
+
+@pytest.mark.slow
+def test_dqn_checkpoint_from_before_the_flops_count_resumes_without_inventing_it(tmp_path, dqn_straight):
+    """As for SAC: a DQN run checkpointed before charts/train_flops existed logs no training FLOPs after
+    its resume (counted from 0 they would be silently wrong), and every other scalar as before."""
+    run = tmp_path / "run"
+    shutil.copytree(dqn_straight, run)
+    (run / "checkpoints" / "step_00000400.msgpack").unlink()  # the resume starts from 200
+    older = run / "checkpoints" / "step_00000200.msgpack"
+    payload = plad_sac_jax.read_checkpoint(str(older))  # (the plumbing is the same text in both scripts)
+    del payload["loop"]["train_flops"]
+    older.write_bytes(plad_sac_jax.checkpoint_bytes(payload))
+    out = subprocess.run([sys.executable, "plad_dqn_jax.py", "--resume", str(run)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    la, lb = logged(dqn_straight), logged(run)
+    assert any(s > 200 for s, _ in la["charts/train_flops"])
+    assert lb["charts/train_flops"] == [(s, v) for s, v in la["charts/train_flops"] if s <= 200]
+    assert {t: v for t, v in la.items() if t != "charts/train_flops"} == {t: v for t, v in lb.items() if t != "charts/train_flops"}
 
 
 @pytest.mark.slow
