@@ -19,6 +19,7 @@ import json
 import os
 import pickle
 import random
+import shlex
 import signal
 import socket
 import sys
@@ -1057,7 +1058,7 @@ def make_run_dir(args: Args) -> str:
             try:
                 os.mkdir(run_dir)
             except FileExistsError:
-                fail(f"--run-name {args.run_name!r}: {run_dir} exists; continue it with --resume {run_dir}")
+                fail(f"--run-name {args.run_name!r}: {run_dir} exists; continue it with --resume {shlex.quote(run_dir)}")
             return run_dir
         for i in range(1, 10_000):
             run_dir = base if i == 1 else f"{base}-{i}"
@@ -1179,7 +1180,7 @@ class Run:
     def stop_nonfinite(self, what: str, step: int):
         self.writer.close()
         print(f"error: step {step}: {what} is not finite (NaN or inf); stopping. The last good "
-              f"checkpoint is kept: resume from it with --resume {self.dir}", file=sys.stderr, flush=True)
+              f"checkpoint is kept: resume from it with --resume {shlex.quote(self.dir)}", file=sys.stderr, flush=True)
         raise SystemExit(EXIT_NONFINITE)
 
     def stop_if_asked(self, stop: StopRequest, step: int):
@@ -1187,7 +1188,7 @@ class Run:
         if stop.signum is not None:
             self.writer.close()
             print(f"stopped by {signal.Signals(stop.signum).name} after step {step}; checkpoint written. "
-                  f"Continue with: python {os.path.basename(__file__)} --resume {self.dir}", flush=True)
+                  f"Continue with: python {os.path.basename(__file__)} --resume {shlex.quote(self.dir)}", flush=True)
             raise SystemExit(EXIT_STOPPED)
 
     def finish(self, model: Optional[bytes]):

@@ -6,6 +6,7 @@ of the checkpoint or put back wrong; TensorBoard points duplicated after a resum
 
 import glob
 import os
+import shlex
 import shutil
 import signal
 import subprocess
@@ -103,20 +104,22 @@ def test_sigkill_after_a_checkpoint_then_resume_is_bit_exact(tmp_path, straight)
 
 @pytest.mark.slow
 def test_sigterm_stops_with_a_checkpoint_and_resume_is_bit_exact(tmp_path, straight):
-    proc = start(tmp_path, "stopped", "--checkpoint-freq", "0")
+    run = tmp_path / "stopped run"  # (a space: the printed command must still name the folder)
+    proc = start(tmp_path, run.name, "--checkpoint-freq", "0")
     for line in proc.stdout:  # somewhere inside the run
         if line.startswith("step      300/1200"):
             break
     proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=600)
     assert proc.returncode == 75, out[-2000:]
-    assert "--resume" in out
-    (ckpt,) = glob.glob(str(tmp_path / "stopped" / "checkpoints" / "step_*.msgpack"))
+    (command,) = [line.split("Continue with: ", 1)[1] for line in out.splitlines() if "Continue with: " in line]
+    assert shlex.split(command) == ["python", "plad_sac_jax.py", "--resume", str(run)]
+    (ckpt,) = glob.glob(str(run / "checkpoints" / "step_*.msgpack"))
     step = int(os.path.basename(ckpt)[5:13])
     assert 0 < step < 1200
-    out = resume(tmp_path / "stopped", "--checkpoint-freq", "600")
+    out = resume(run, "--checkpoint-freq", "600")
     assert out.returncode == 0, out.stderr[-2000:]
-    assert_same_run(straight, tmp_path / "stopped")
+    assert_same_run(straight, run)
 
 
 @pytest.mark.slow
