@@ -18,6 +18,7 @@ import hashlib
 import json
 import os
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -522,7 +523,7 @@ def run_slurm(runs: List[Run], sweep_dir: str, args: Args, status: Status, previ
             status.set(name, status="running", job_id=previous[name]["job_id"])
             print(f"still queued or running: {name} (job {previous[name]['job_id']}); not submitted again", flush=True)
         todo = [r for r in todo if r.name not in alive]
-    cluster = None if args.slurm_executor == "slurm" else args.slurm_executor
+    cluster = args.slurm_executor  # named: AutoExecutor left to choose runs the jobs here where there is no SLURM
     executor = submitit.AutoExecutor(folder=os.path.join(sweep_dir, "submitit", "%j"), cluster=cluster)
     params = dict(timeout_min=args.timeout_min, cpus_per_task=args.cpus_per_task, mem_gb=args.mem_gb,
                   slurm_array_parallelism=args.max_parallel, name=f"sweep-{args.grid}",
@@ -597,6 +598,10 @@ def main(argv: List[str]) -> int:
           flush=True)
     if args.dry_run:
         return 0
+    if args.launcher == "slurm" and args.slurm_executor == "slurm" and shutil.which("sbatch") is None:
+        # (submitit would fall back to running every job on this machine, one after another, silently)
+        fail("--launcher slurm: no sbatch on this machine's PATH; submit from a SLURM login node, "
+             "or use --launcher local (or --slurm-executor local to try the SLURM path here)")
     os.makedirs(os.path.join(sweep_dir, "logs"), exist_ok=True)
     os.makedirs(os.path.join(sweep_dir, "runs"), exist_ok=True)
     lock = hold_lock(sweep_dir)  # noqa: F841 - held until this process ends

@@ -325,6 +325,17 @@ def test_sweep_refuses_bad_input():
             sweep.main(argv + ["--dry-run"])
 
 
+def test_sweep_refuses_slurm_without_sbatch(tmp_path, monkeypatch):
+    """Without SLURM, submitit's AutoExecutor quietly ran every job of `--launcher slurm` on this machine,
+    one after another (a 1M-step run started where a submission was asked for)."""
+    monkeypatch.setenv("PATH", str(tmp_path))  # (no sbatch on it)
+    sweep_dir = tmp_path / "sweep"
+    with pytest.raises(SystemExit, match="--launcher slurm: no sbatch on this machine's PATH"):
+        sweep.main(["custom", "--envs", "Hopper-v4", "--methods", "dense", "--seeds", "1", "--launcher", "slurm",
+                    "--sweep-dir", str(sweep_dir)])
+    assert not sweep_dir.exists()
+
+
 def test_sweep_schedules_a_repeated_seed_once():
     """`--seeds 1 1 --workers 2` scheduled one run twice: two processes wrote one run folder."""
     args = sweep.tyro.cli(sweep.Args, args=["custom", "--envs", "Hopper-v4", "Hopper-v4", "--methods", "dense", "plad",
