@@ -16,6 +16,7 @@ import json
 import math
 import os
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, fields
 from typing import Dict, List, Optional, Tuple
@@ -106,13 +107,18 @@ def load_checkpoint(path: str) -> Checkpoint:
 # --- curves -------------------------------------------------------------------------
 
 
+def check_enough_checkpoints(run_dir: str, k: int):
+    n = len(checkpoint_paths(run_dir))
+    if n <= k:
+        fail(f"run folder {run_dir!r} has {n} checkpoints; --k {k} needs at least {k + 1}")
+
+
 def run_curves(run_dir: str, k: int) -> List[dict]:
     """Rows (step, network, layer, metric, value) of one run: per layer WSR, the model WSR
     (sum over layers, and the mean), and the overlap of each checkpoint's shrinking set with
     the final checkpoint's (App. A, footnote 1)."""
+    check_enough_checkpoints(run_dir, k)
     ckpts = [load_checkpoint(p) for p in checkpoint_paths(run_dir)]
-    if len(ckpts) <= k:
-        fail(f"run folder {run_dir!r} has {len(ckpts)} checkpoints; --k {k} needs at least {k + 1}")
     rows = []
     final = {net: cp.shrinking_set(ckpts[-1].networks[net], ckpts[-1 - k].networks[net]) for net in ckpts[-1].networks}
     for i in range(k, len(ckpts)):
@@ -191,6 +197,20 @@ def output_dir(runs: List[str], out: Optional[str]) -> str:
     return os.path.join(os.path.commonpath([os.path.abspath(r) for r in runs]), "probe")
 
 
+def writable_outputs(runs: List[str], out: Optional[str]) -> str:
+    """The plots' folder (made if need be), after checking that it and every run folder (which gets the CSV
+    and the probe/ scalars) take a file: one line before any work, not a traceback after it."""
+    out_dir = output_dir(runs, out)
+    for folder, what in [(out_dir, f"--out {out!r}" if out else f"the plots' folder {out_dir!r}")] + \
+            [(r, f"run folder {r!r}") for r in runs]:
+        try:
+            os.makedirs(folder, exist_ok=True)
+            tempfile.TemporaryFile(dir=folder).close()
+        except OSError as e:
+            fail(f"{what} is not a writable folder ({e.strerror})")
+    return out_dir
+
+
 def check_one_configuration(runs: List[str]):
     """Several runs are seeds of one configuration: one script, env, method and sparsity, each run once."""
     if len(runs) < 2:
@@ -222,6 +242,9 @@ def curves(runs: Positional[List[str]], k: int = 1, out: Optional[str] = None):
     if k < 1:
         fail(f"--k must be a positive integer, got {k}")
     check_one_configuration(runs)
+    for r in runs:
+        check_enough_checkpoints(r, k)
+    out_dir = writable_outputs(runs, out)
     all_rows = [run_curves(r, k) for r in runs]  # everything is read before anything is written
     for run_dir, rows in zip(runs, all_rows):
         write_csv(os.path.join(run_dir, "curves.csv"), rows, ["step", "network", "layer", "metric", "value"])
@@ -231,8 +254,6 @@ def curves(runs: Positional[List[str]], k: int = 1, out: Optional[str] = None):
             tag = "wsr" if r["metric"] == "wsr_sum" else r["metric"]
             writer.add_scalar(f"probe/{tag}_{r['network']}{suffix}", r["value"], r["step"])
         writer.close()
-    out_dir = output_dir(runs, out)
-    os.makedirs(out_dir, exist_ok=True)
     plot_panels(os.path.join(out_dir, "wsr.png"), all_rows, [
         ("wsr_sum", "Model WSR (Eq. 2 summed over layers, the paper's)", "WSR, sum over layers"),
         ("wsr_mean", "WSR per layer (Eq. 2 averaged over layers)", "fraction of weights shrinking")])
@@ -350,6 +371,7 @@ def plasticity(runs: Positional[List[str]], batch_size: int = 256, seed: int = 0
     check_one_configuration(runs)
     for r in runs:
         check_checkpoints(checkpoint_paths(r))
+    out_dir = writable_outputs(runs, out)
     all_rows = [run_plasticity(r, batch_size, seed) for r in runs]  # everything is read before anything is written
     for run_dir, rows in zip(runs, all_rows):
         write_csv(os.path.join(run_dir, "plasticity.csv"), rows, ["step", "network", "layer", "metric", "value"])
@@ -358,8 +380,6 @@ def plasticity(runs: Positional[List[str]], batch_size: int = 256, seed: int = 0
             writer.add_scalar("probe/" + cp.plasticity_tag(r["metric"], r["network"], "" if r["layer"] == "model"
                                                            else r["layer"])[len("plasticity/"):], r["value"], r["step"])
         writer.close()
-    out_dir = output_dir(runs, out)
-    os.makedirs(out_dir, exist_ok=True)
     model_rows = [[r for r in rows if r["layer"] == "model"] for rows in all_rows]
     plot_panels(os.path.join(out_dir, "plasticity.png"), model_rows, PLASTICITY_PANELS, columns=4)
     for run_dir, rows in zip(runs, all_rows):
@@ -469,6 +489,7 @@ def feasible(run: Positional[str], ratios: Tuple[float, ...] = (0.0, 0.1, 0.2, 0
             fail(f"--checkpoints {missing} not in {run!r}; it has steps {sorted(steps)}")
         steps = {s: steps[s] for s in checkpoints}
     check_checkpoints(list(steps.values()))
+    writable_outputs([run], None)
     rows, summary, start = [], [], time.time()
     for i, (step, path) in enumerate(sorted(steps.items())):
         returns = evaluate_ratios(load_checkpoint(path), grid, eval_episodes, max_eval_steps)

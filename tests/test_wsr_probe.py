@@ -193,6 +193,27 @@ def test_bad_runs_get_one_line_and_nothing_is_written(tmp_path):
     assert os.listdir(empty) == []
 
 
+def test_an_unwritable_output_is_one_line_before_any_work(tmp_path, monkeypatch):
+    """--out where no folder can be made gave makedirs' traceback after the work (plasticity's: after every
+    checkpoint was evaluated); too large a --k made the --out folder before refusing."""
+    run = str(tmp_path / "run")
+    for step in (100, 200):
+        write_checkpoint(run, step, np.ones((1, 2)) * step, np.ones((2, 1)))
+    (tmp_path / "file").write_text("")
+    bad_out = str(tmp_path / "file" / "plots")  # (under a file: no folder can be made there, not even by root)
+
+    def work(*args):
+        raise AssertionError("work done before the outputs were checked")
+    monkeypatch.setattr(wsr_probe, "run_plasticity", work)
+    monkeypatch.setattr(wsr_probe, "run_curves", work)
+    for probe in (lambda: wsr_probe.curves([run], out=bad_out), lambda: wsr_probe.plasticity([run], out=bad_out)):
+        with pytest.raises(SystemExit, match=f"--out '{bad_out}' is not a writable folder"):
+            probe()
+    with pytest.raises(SystemExit, match="--k 2 needs at least 3"):
+        wsr_probe.curves([run], k=2, out=str(tmp_path / "new"))
+    assert not (tmp_path / "new").exists() and sorted(os.listdir(run)) == ["checkpoints"]
+
+
 @pytest.mark.slow
 def test_curves_and_feasible_read_dqn_checkpoints_with_gradient_shrinkage(tmp_path):
     args = dataclasses.replace(dqn.Args(), total_timesteps=600, learning_starts=100, buffer_size=1000, batch_size=8,
