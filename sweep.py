@@ -602,8 +602,11 @@ def main(argv: List[str]) -> int:
         # (submitit would fall back to running every job on this machine, one after another, silently)
         fail("--launcher slurm: no sbatch on this machine's PATH; submit from a SLURM login node, "
              "or use --launcher local (or --slurm-executor local to try the SLURM path here)")
-    os.makedirs(os.path.join(sweep_dir, "logs"), exist_ok=True)
-    os.makedirs(os.path.join(sweep_dir, "runs"), exist_ok=True)
+    try:
+        os.makedirs(os.path.join(sweep_dir, "logs"), exist_ok=True)
+        os.makedirs(os.path.join(sweep_dir, "runs"), exist_ok=True)
+    except OSError as e:
+        fail(f"--sweep-dir {sweep_dir!r} is not a writable folder ({e.strerror})")
     lock = hold_lock(sweep_dir)  # noqa: F841 - held until this process ends
     previous = read_status(sweep_dir, keep_bad=True)
     status = Status(sweep_dir, runs, args, [sys.executable] + sys.argv)

@@ -325,6 +325,14 @@ def test_sweep_refuses_bad_input():
             sweep.main(argv + ["--dry-run"])
 
 
+def test_sweep_refuses_a_sweep_dir_it_cannot_make(tmp_path):
+    """--sweep-dir under a file (or on a read-only disk) gave makedirs' traceback."""
+    (tmp_path / "file").write_text("")
+    with pytest.raises(SystemExit, match="--sweep-dir '.*/file/sweep' is not a writable folder"):
+        sweep.main(["custom", "--envs", "Hopper-v4", "--methods", "dense", "--seeds", "1",
+                    "--sweep-dir", str(tmp_path / "file" / "sweep")])
+
+
 def test_sweep_refuses_slurm_without_sbatch(tmp_path, monkeypatch):
     """Without SLURM, submitit's AutoExecutor quietly ran every job of `--launcher slurm` on this machine,
     one after another (a 1M-step run started where a submission was asked for)."""
