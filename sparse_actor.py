@@ -22,6 +22,7 @@ Needs numpy only.
 
 import json
 import os
+import zipfile
 from typing import Dict
 
 import numpy as np
@@ -110,8 +111,18 @@ class SparseActor:
 
     @classmethod
     def load(cls, path: str, sparse: bool = True) -> "SparseActor":
-        with np.load(path) as saved:
-            return cls(dict(saved), sparse)
+        """The actor of a `{exp_name}.sparse.npz`; a file that is not one raises ValueError naming it."""
+        try:
+            with np.load(path) as saved:
+                arrays = dict(saved)
+        except FileNotFoundError:
+            raise
+        except (OSError, EOFError, ValueError, zipfile.BadZipFile) as e:  # (a damaged or truncated file)
+            raise ValueError(f"{path!r} is not a sparse actor file ({type(e).__name__}: {e})") from None
+        try:
+            return cls(arrays, sparse)
+        except KeyError as e:  # (another npz)
+            raise ValueError(f"{path!r} is not a sparse actor file (no {e} in it)") from None
 
     def dense(self, x: np.ndarray, name: str) -> np.ndarray:
         kernel = self.kernels[name]

@@ -55,6 +55,12 @@ def test_the_file_is_small_and_refuses_another_format(tmp_path):
     saved["meta"] = np.array('{"format": 99}')
     with pytest.raises(ValueError, match="format 99"):
         sparse_actor.SparseActor(saved)
+    truncated, other = tmp_path / "truncated.npz", tmp_path / "other.npz"
+    truncated.write_bytes(open(path, "rb").read()[:300])  # (numpy's EOFError or zipfile's BadZipFile before)
+    np.savez(other, x=np.zeros(3))  # (a KeyError before)
+    for bad in (truncated, other):
+        with pytest.raises(ValueError, match=f"'{bad}' is not a sparse actor file"):
+            sparse_actor.SparseActor.load(str(bad))
 
 
 def test_csr_product_leaves_an_unreached_unit_at_zero():
