@@ -1,0 +1,87 @@
+"""The table and figure of halfcheetah-1m.md from the sweep folder of `sweep.py custom --envs HalfCheetah-v4
+--methods dense plad --sparsities 0.9 --seeds 1 --total-timesteps 1000000` (finished or still running).
+
+    python docs/experiments/halfcheetah_1m.py /work/sweeps/hc-1m
+
+Per run: the evaluation return every 100k counted steps, the sparsity and the env steps taken (the
+reference reading's uncounted refills added) at each, the newest evaluation, and its score (mean of
+the last 3 evaluations) in % of dense SAC's at the same counted step and at the same env steps taken.
+Writes docs/halfcheetah_1m.png (return against counted steps and against env steps taken).
+"""
+import glob
+import os
+import sys
+
+import numpy as np
+from tensorboard.backend.event_processing import event_accumulator
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def scalars(run_dir: str) -> dict:
+    acc = event_accumulator.EventAccumulator(run_dir, size_guidance={event_accumulator.SCALARS: 0})
+    acc.Reload()
+    return {t: (np.array([e.step for e in acc.Scalars(t)]), np.array([e.value for e in acc.Scalars(t)]))
+            for t in acc.Tags()["scalars"]}
+
+
+def at(series, step, last_k=1) -> float:
+    """Mean of the last `last_k` values logged at or before `step` (NaN if none)."""
+    steps, values = series
+    kept = values[steps <= step]
+    return float(kept[-last_k:].mean()) if len(kept) else float("nan")
+
+
+def taken(s: dict) -> np.ndarray:
+    """Env steps taken by each evaluation's step: counted steps plus the uncounted refills so far."""
+    steps = s["eval/episodic_return"][0]
+    extra = s.get("charts/extra_env_steps", (np.array([0]), np.array([0.0])))
+    return steps + np.array([at(extra, t) if (extra[0] <= t).any() else 0.0 for t in steps])
+
+
+def main(sweep: str):
+    runs = {os.path.basename(d).split("__")[1]: scalars(d) for d in sorted(glob.glob(os.path.join(sweep, "runs", "*")))}
+    marks = list(range(100_000, 1_000_001, 100_000))
+    print("| HalfCheetah-v4, seed 1 | " + " | ".join(f"{m // 1000}k" for m in marks) + " | newest |")
+    print("|---" * (len(marks) + 2) + "|")
+    for name, s in runs.items():
+        ev = s["eval/episodic_return"]
+        cells = [f"{at(ev, m):.0f}" if ev[0][-1] >= m else "" for m in marks]
+        print(f"| {name} | " + " | ".join(cells) + f" | {ev[1][-1]:.0f} at {ev[0][-1] // 1000}k |")
+    if "plad" in runs and "dense" in runs:
+        dense, plad = runs["dense"]["eval/episodic_return"], runs["plad"]["eval/episodic_return"]
+        plad_taken = taken(runs["plad"])
+        print("\nPlaD in % of dense SAC (scores: mean of the last 3 evaluations), sparsity, env steps taken:")
+        for m in [m for m in marks if m <= min(dense[0][-1], plad[0][-1])]:
+            equal_data = plad[0][plad_taken <= m][-1]  # the last evaluation by which PlaD had taken <= m env steps
+            print(f"- {m // 1000}k counted: {100 * at(plad, m, 3) / at(dense, m, 3):.1f}%; at {m // 1000}k env steps "
+                  f"taken (PlaD's {equal_data // 1000}k counted): {100 * at(plad, equal_data, 3) / at(dense, m, 3):.1f}%; "
+                  f"sparsity actor {at(runs['plad']['sparsity/actor'], m):.3f} critic "
+                  f"{at(runs['plad']['sparsity/critic'], m):.3f}; taken {plad_taken[plad[0] <= m][-1] / 1000:.0f}k")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
+    for name, s in runs.items():
+        ev = s["eval/episodic_return"]
+        axes[0].plot(ev[0] / 1e3, ev[1], label=name)
+        axes[1].plot(taken(s) / 1e3, ev[1], label=name)
+    for ax, xlabel in zip(axes, ("counted env steps (k)", "env steps taken, refills included (k)")):
+        ax.set_xlabel(xlabel)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("evaluation return (10 episodes)")
+    axes[0].legend()
+    fig.suptitle("HalfCheetah-v4, seed 1: dense SAC and PlaD 0.9 (reference reading) toward 1M steps")
+    fig.tight_layout()
+    out = os.path.join(os.path.dirname(HERE), "halfcheetah_1m.png")
+    fig.savefig(out, dpi=110)
+    print(f"\nwrote {out}")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2 or not os.path.isdir(os.path.join(sys.argv[1], "runs")):
+        raise SystemExit("usage: python docs/experiments/halfcheetah_1m.py SWEEP_FOLDER (with runs/ in it)")
+    main(sys.argv[1])
