@@ -655,6 +655,9 @@ class FrameReplayMemory:
 
 
 # --- The flags: method defaults and checks (nothing is written before they pass) --------------------
+ARGS_DEFAULTS = {f.name: f.default for f in dataclasses.fields(Args)}
+
+
 def resolve_args(args: Args) -> Args:
     """Fill method-dependent defaults and reject bad input with one line naming the flag."""
     args = dataclasses.replace(args)
@@ -694,6 +697,14 @@ def resolve_args(args: Args) -> Args:
         fail(str(e))
     args.memory_reset = args.prune_method == "plad" if args.memory_reset is None else args.memory_reset
     args.dwr = args.prune_method == "plad" if args.dwr is None else args.dwr
+    # a component of PlaD that is off: its flags, not at their defaults, would change nothing
+    for what, switch, on, names in (("memory reset", "--memory-reset", args.memory_reset, ("memory_reset_interval",
+                                                                                         "collection_after_reset")),
+                                    ("DWR", "--dwr", args.dwr, ("dwr_eps", "dwr_gain", "dwr_heads"))):
+        unused = [n for n in names if getattr(args, n) != ARGS_DEFAULTS[n]]
+        if unused and not on and not args.resume:
+            fail(f"{', '.join('--' + n.replace('_', '-') for n in unused)} {'sets' if len(unused) == 1 else 'set'} PlaD's "
+                 f"{what}, which this run does not have (--prune-method {args.prune_method} without {switch}); drop {'it' if len(unused) == 1 else 'them'} or add {switch}")
     if args.memory_reset and args.memory_reset_interval <= args.collection_after_reset:
         fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
              f"({args.collection_after_reset})")

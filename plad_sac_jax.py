@@ -1075,6 +1075,9 @@ def gradient_steps_in_run(args) -> int:
     return steps
 
 
+ARGS_DEFAULTS = {f.name: f.default for f in dataclasses.fields(Args)}
+
+
 def resolve_args(args: Args) -> Args:
     """Fill the method's and the reading's defaults, then refuse bad input with one line naming the flag."""
     args = dataclasses.replace(args)  # the caller's object is left as it was
@@ -1094,6 +1097,16 @@ def resolve_args(args: Args) -> Args:
         unused = [f"--{name.replace('_', '-')}" for name in flags if getattr(args, name) is not None]
         if unused and method not in methods and not args.resume:
             fail(f"{', '.join(unused)} set the {what} of --prune-method {', '.join(methods)}; {method} has none")
+    # the same for a component of PlaD that is off: its flags, given (or not at their defaults), would change nothing
+    components = {"memory reset": ("--memory-reset", plad if args.memory_reset is None else args.memory_reset,
+                                   [n for n in ("memory_reset_interval", "collection_after_reset", "collection_counts_steps")
+                                    if getattr(args, n) is not None]),
+                  "DWR": ("--dwr", plad if args.dwr is None else args.dwr,
+                          [n for n in ("dwr_form", "dwr_gain", "dwr_eps", "dwr_heads") if getattr(args, n) != ARGS_DEFAULTS[n]])}
+    for what, (switch, on, unused) in components.items():
+        if unused and not on and not args.resume:
+            fail(f"{', '.join('--' + n.replace('_', '-') for n in unused)} {'sets' if len(unused) == 1 else 'set'} PlaD's "
+                 f"{what}, which this run does not have (--prune-method {method} without {switch}); drop {'it' if len(unused) == 1 else 'them'} or add {switch}")
     args.plad_reading = args.plad_reading or (DEFAULT_PLAD_READING if plad else "text")
     if args.total_timesteps > 0:  # (a bad value is refused below)
         for name, value in plad_reading_defaults(args.plad_reading, args.total_timesteps).items():
@@ -1156,6 +1169,8 @@ def resolve_args(args: Args) -> Args:
         fail(f"--target-entropy-scale must be a finite number >= 0, got {args.target_entropy_scale}")
     if args.dwr_heads and args.dwr_form != "weights":
         fail("--dwr-heads rescales output kernels, which only --dwr-form weights does; drop it with --dwr-form layernorm")
+    if args.dwr_gain != ARGS_DEFAULTS["dwr_gain"] and args.dwr_form != "weights" and not args.resume:
+        fail("--dwr-gain scales Eq. 4's standardized weights (--dwr-form weights); the LayerNorm form has no gain")
     if args.schedule_clock == "grad" and method in DENSE_TO_SPARSE:
         most = gradient_steps_in_run(args)
         reached = cp.polynomial_sparsity(min(most, args.prune_end), args.target_sparsity, args.prune_start, args.prune_end)

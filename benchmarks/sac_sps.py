@@ -86,10 +86,10 @@ def method_args(method: str, env_id: str, total: int, learning_starts: int) -> s
         return sac.Args(prune_method=method, target_sparsity=0.9, **common,
                         **(dict(nstep_delay=0) if method == "rlx2" else {}))
     # dense-to-sparse: at 0.9 before the first update (so on the env-step clock, in either reading);
-    # PlaD's memory reset interval past the run's end
+    # PlaD's memory reset interval past the run's end (magnitude and random have no reset)
     return sac.Args(prune_method=method, target_sparsity=0.9, prune_start=1, prune_end=learning_starts,
-                    prune_freq=max(1, learning_starts // 4), schedule_clock="env", memory_reset_interval=10 * total,
-                    **reading, **common)
+                    prune_freq=max(1, learning_starts // 4), schedule_clock="env",
+                    **(dict(memory_reset_interval=10 * total) if method == "plad" else {}), **reading, **common)
 
 
 def pruned_agent_and_buffer(args: sac.Args):

@@ -58,27 +58,34 @@ def resolved_args(runs_dir) -> dict:
 @pytest.mark.slow
 def test_sac_command_line_spelled_as_the_readme_spells_it(tmp_path):
     out = run("plad_sac_jax.py", "--env-id", "Hopper-v4", "--total-timesteps", "600", "--learning-starts", "200",
-              "--batch-size", "32", "--hidden-dim", "16", "--no-memory-reset", "--dwr", "--dwr-form", "layernorm",
-              "--no-collection-counts-steps", "--schedule-clock", "grad", "--target-entropy-scale", "1.0",
+              "--batch-size", "32", "--hidden-dim", "16", "--memory-reset", "--memory-reset-interval", "300",
+              "--collection-after-reset", "50", "--dwr", "--dwr-form", "layernorm", "--no-collection-counts-steps", "--schedule-clock", "grad", "--target-entropy-scale", "1.0",
               "--prune-start", "0", "--prune-end", "300", "--prune-freq", "100", "--eval-freq", "0",
               "--progress-freq", "300", "--runs-dir", str(tmp_path))
     assert out.returncode == 0, out.stderr[-2000:]
     args = resolved_args(tmp_path)
     assert (args["memory_reset"], args["dwr"], args["dwr_form"], args["collection_counts_steps"]) == \
-        (False, True, "layernorm", False)
+        (True, True, "layernorm", False)
     assert (args["schedule_clock"], args["target_entropy_scale"], args["target_sparsity"]) == ("grad", 1.0, 0.9)
     assert "step      600/600" in out.stdout and "ETA 0m00s" in out.stdout
 
 
 @pytest.mark.slow
 def test_sac_ablation_flags_reach_args(tmp_path):
-    out = run("plad_sac_jax.py", "--env-id", "Hopper-v4", "--prune-method", "plad", "--no-dwr", "--dwr-gain", "none",
+    out = run("plad_sac_jax.py", "--env-id", "Hopper-v4", "--prune-method", "plad", "--plad-reading", "text",
+              "--dwr-gain", "none", "--no-memory-reset", "--total-timesteps", "400", "--learning-starts", "300",
+              "--hidden-dim", "16", "--eval-freq", "0", "--batch-size", "32", "--track-wsr-freq", "0",
+              "--progress-freq", "300", "--runs-dir", str(tmp_path / "a"))
+    assert out.returncode == 0, out.stderr[-2000:]
+    args = resolved_args(tmp_path / "a")
+    assert (args["prune_method"], args["dwr"], args["dwr_gain"], args["memory_reset"]) == ("plad", True, "none", False)
+    out = run("plad_sac_jax.py", "--env-id", "Hopper-v4", "--prune-method", "plad", "--no-dwr",
               "--total-timesteps", "400", "--learning-starts", "300", "--hidden-dim", "16", "--eval-freq", "0",
               "--batch-size", "32", "--collection-after-reset", "50", "--track-wsr-freq", "0", "--progress-freq", "300",
-              "--runs-dir", str(tmp_path))
+              "--runs-dir", str(tmp_path / "b"))
     assert out.returncode == 0, out.stderr[-2000:]
-    args = resolved_args(tmp_path)
-    assert (args["prune_method"], args["dwr"], args["dwr_gain"], args["memory_reset"]) == ("plad", False, "none", True)
+    args = resolved_args(tmp_path / "b")
+    assert (args["prune_method"], args["dwr"], args["memory_reset"]) == ("plad", False, True)
 
 
 @pytest.mark.slow

@@ -84,6 +84,8 @@ def test_replay_memory_takes_at_most_8kb_per_transition():
     (dict(prune_method="dense", target_sparsity=0.5), "--prune-method dense"),
     (dict(prune_method="dense", prune_start=100), "--prune-start set the pruning schedule"),  # was taken, did nothing
     (dict(memory_reset=True, memory_reset_interval=100, collection_after_reset=100), "--memory-reset-interval"),
+    (dict(prune_method="dense", collection_after_reset=100), "--collection-after-reset sets PlaD's memory reset"),
+    (dict(prune_method="plad", dwr=False, dwr_gain="none"), "--dwr-gain sets PlaD's DWR"),  # was taken, did nothing
     (dict(buffer_size=2000, learning_starts=4000), "--learning-starts"),
     (dict(learning_rate=float("nan")), "--learning-rate"),
     (dict(learning_rate=-1e-4), "--learning-rate"),

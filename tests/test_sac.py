@@ -64,6 +64,14 @@ def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> sac.Batch:
          "--mask-update-freq set the topology updates of --prune-method set, rigl, rlx2; plad"),
         (dict(prune_method="magnitude", mask_update_end=5), "--mask-update-end set the topology updates"),
         (dict(prune_method="rigl", plad_reading="reference"), "--plad-reading"),
+        # a flag of a component of PlaD that is off was taken and did nothing
+        (dict(prune_method="dense", memory_reset_interval=5000),
+         "--memory-reset-interval sets PlaD's memory reset, which this run does not have (--prune-method dense without"),
+        (dict(memory_reset=False, collection_after_reset=500, collection_counts_steps=False),
+         "--collection-after-reset, --collection-counts-steps set PlaD's memory reset"),
+        (dict(prune_method="magnitude", dwr_eps=1e-3), "--dwr-eps sets PlaD's DWR"),
+        (dict(dwr=False, dwr_form="weights"), "--dwr-form sets PlaD's DWR"),
+        (dict(dwr_gain="none"), "--dwr-gain scales Eq. 4's standardized weights"),  # the LayerNorm form has none
         (dict(runs_dir="/proc/nope"), "--runs-dir"),
         (dict(seed=-1), "--seed must be in [0, 2147483647], got -1"),  # was numpy's traceback at the start of training
         (dict(seed=2**32), "--seed must be in"),

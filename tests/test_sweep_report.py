@@ -116,12 +116,12 @@ def test_report_keeps_other_settings_apart_and_refuses_mixed_steps(tmp_path):
     runs = tmp_path / "runs"
     for env, method, seed, evals in RUNS[:4]:
         write_run(runs, f"{env}__{method}__s{seed}", env, method, seed, evals)
-    write_run(runs, "other_gain", H, "plad", 3, [0, 0, 0, 0], dwr_gain="none")  # another setting: its own row
+    write_run(runs, "other_eps", H, "plad", 3, [0, 0, 0, 0], dwr_eps=1e-3)  # another setting: its own row
     out = report.main([str(tmp_path), "--last-evals", "2", "--out", str(tmp_path / "a"), "--no-plots", "--bootstrap-reps", "50"])
     cells = {(r["method"], r["variant"]): r for r in read_csv(os.path.join(out, "report.csv"))}
-    assert float(cells[("plad", "dwr_gain=fan-in")]["normalized_mean"]) == pytest.approx(70.0)
-    assert cells[("plad", "dwr_gain=none")]["n"] == "1" and cells[("plad", "dwr_gain=fan-in")]["paper_mean"] == ""
-    write_run(runs, "longer", H, "plad", 4, [0, 0, 0, 0], total=6000, dwr_gain="none")
+    assert float(cells[("plad", "dwr_eps=1e-05")]["normalized_mean"]) == pytest.approx(70.0)
+    assert cells[("plad", "dwr_eps=0.001")]["n"] == "1" and cells[("plad", "dwr_eps=1e-05")]["paper_mean"] == ""
+    write_run(runs, "longer", H, "plad", 4, [0, 0, 0, 0], total=6000, dwr_eps=1e-3)
     with pytest.raises(SystemExit, match="mixes runs of 3000 and 6000 steps"):
         report.main([str(tmp_path), "--out", str(tmp_path / "b"), "--no-plots"])
     assert not (tmp_path / "b").exists()  # refused before anything is written
