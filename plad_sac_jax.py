@@ -1092,9 +1092,9 @@ def resolve_args(args: Args) -> Args:
              f"{', '.join(DENSE_TO_SPARSE)} or dense, not {method}")
     # a flag of another kind of method, given, would change nothing: refused (a resumed run's stored flags are its own)
     uses = {"pruning schedule": (("prune_start", "prune_end", "prune_freq", "schedule_clock"), DENSE_TO_SPARSE),
-            "topology updates": (("mask_update_freq", "mask_update_end"), tuple(DROP_AND_GROW))}
+            "topology updates": (("mask_update_freq", "mask_update_end", "drop_fraction"), tuple(DROP_AND_GROW))}
     for what, (flags, methods) in uses.items():
-        unused = [f"--{name.replace('_', '-')}" for name in flags if getattr(args, name) is not None]
+        unused = [f"--{name.replace('_', '-')}" for name in flags if getattr(args, name) != ARGS_DEFAULTS[name]]
         if unused and method not in methods and not args.resume:
             fail(f"{', '.join(unused)} set the {what} of --prune-method {', '.join(methods)}; {method} has none")
     # the same for a component of PlaD that is off: its flags, given (or not at their defaults), would change nothing
@@ -1120,6 +1120,16 @@ def resolve_args(args: Args) -> Args:
     for name, value in method_defaults.items():
         if getattr(args, name) is None:
             setattr(args, name, value)
+    # likewise RLx2's dynamic buffer without one, and the temperature's flags that the other setting of --autotune uses
+    unused = {"RLx2's dynamic buffer (--prune-method rlx2 --dynamic-buffer)": (not args.dynamic_buffer, (
+                  "buffer_min_size", "buffer_threshold", "buffer_adjust_interval", "buffer_drop_fraction")),
+              "a fixed temperature (--no-autotune)": (args.autotune, ("alpha",)),
+              "the autotuned temperature (--autotune)": (not args.autotune, ("target_entropy_scale",))}
+    for what, (off, names) in unused.items():
+        given = [f"--{n.replace('_', '-')}" for n in names if getattr(args, n) != ARGS_DEFAULTS[n]]
+        if off and given and not args.resume:
+            fail(f"{', '.join(given)} {'sets' if len(given) == 1 else 'set'} {what}, which this run does not have; "
+                 f"drop {'it' if len(given) == 1 else 'them'}")
 
     try:
         spec = gym.spec(args.env_id)

@@ -59,7 +59,8 @@ def resolved_args(runs_dir) -> dict:
 def test_sac_command_line_spelled_as_the_readme_spells_it(tmp_path):
     out = run("plad_sac_jax.py", "--env-id", "Hopper-v4", "--total-timesteps", "600", "--learning-starts", "200",
               "--batch-size", "32", "--hidden-dim", "16", "--memory-reset", "--memory-reset-interval", "300",
-              "--collection-after-reset", "50", "--dwr", "--dwr-form", "layernorm", "--no-collection-counts-steps", "--schedule-clock", "grad", "--target-entropy-scale", "1.0",
+              "--collection-after-reset", "50", "--dwr", "--dwr-form", "layernorm", "--no-collection-counts-steps",
+              "--schedule-clock", "grad", "--target-entropy-scale", "1.0",
               "--prune-start", "0", "--prune-end", "300", "--prune-freq", "100", "--eval-freq", "0",
               "--progress-freq", "300", "--runs-dir", str(tmp_path))
     assert out.returncode == 0, out.stderr[-2000:]

@@ -72,6 +72,12 @@ def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> sac.Batch:
         (dict(prune_method="magnitude", dwr_eps=1e-3), "--dwr-eps sets PlaD's DWR"),
         (dict(dwr=False, dwr_form="weights"), "--dwr-form sets PlaD's DWR"),
         (dict(dwr_gain="none"), "--dwr-gain scales Eq. 4's standardized weights"),  # the LayerNorm form has none
+        (dict(prune_method="static", drop_fraction=0.2), "--drop-fraction set the topology updates"),
+        (dict(prune_method="rigl", buffer_threshold=0.5), "--buffer-threshold sets RLx2's dynamic buffer"),
+        (dict(prune_method="rlx2", dynamic_buffer=False, buffer_min_size=10, buffer_drop_fraction=0.2),
+         "--buffer-min-size, --buffer-drop-fraction set RLx2's dynamic buffer"),
+        (dict(alpha=0.05), "--alpha sets a fixed temperature (--no-autotune), which this run does not have"),
+        (dict(autotune=False, target_entropy_scale=1.0), "--target-entropy-scale sets the autotuned temperature"),
         (dict(runs_dir="/proc/nope"), "--runs-dir"),
         (dict(seed=-1), "--seed must be in [0, 2147483647], got -1"),  # was numpy's traceback at the start of training
         (dict(seed=2**32), "--seed must be in"),
