@@ -704,7 +704,8 @@ def resolve_args(args: Args) -> Args:
         unused = [n for n in names if getattr(args, n) != ARGS_DEFAULTS[n]]
         if unused and not on and not args.resume:
             fail(f"{', '.join('--' + n.replace('_', '-') for n in unused)} {'sets' if len(unused) == 1 else 'set'} PlaD's "
-                 f"{what}, which this run does not have (--prune-method {args.prune_method} without {switch}); drop {'it' if len(unused) == 1 else 'them'} or add {switch}")
+                 f"{what}, which this run does not have (--prune-method {args.prune_method} without {switch}); "
+                 f"drop {'it' if len(unused) == 1 else 'them'} or add {switch}")
     if args.memory_reset and args.memory_reset_interval <= args.collection_after_reset:
         fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
              f"({args.collection_after_reset})")

@@ -1106,7 +1106,8 @@ def resolve_args(args: Args) -> Args:
     for what, (switch, on, unused) in components.items():
         if unused and not on and not args.resume:
             fail(f"{', '.join('--' + n.replace('_', '-') for n in unused)} {'sets' if len(unused) == 1 else 'set'} PlaD's "
-                 f"{what}, which this run does not have (--prune-method {method} without {switch}); drop {'it' if len(unused) == 1 else 'them'} or add {switch}")
+                 f"{what}, which this run does not have (--prune-method {method} without {switch}); "
+                 f"drop {'it' if len(unused) == 1 else 'them'} or add {switch}")
     args.plad_reading = args.plad_reading or (DEFAULT_PLAD_READING if plad else "text")
     if args.total_timesteps > 0:  # (a bad value is refused below)
         for name, value in plad_reading_defaults(args.plad_reading, args.total_timesteps).items():

@@ -198,13 +198,15 @@ def output_dir(runs: List[str], out: Optional[str]) -> str:
 
 
 def writable_outputs(runs: List[str], out: Optional[str]) -> str:
-    """The plots' folder (made if need be), after checking that it and every run folder (which gets the CSV
-    and the probe/ scalars) take a file: one line before any work, not a traceback after it."""
+    """The plots' folder, after checking that it (or the folder it will be made in) and every run folder (which
+    gets the CSV and the probe/ scalars) take a file: one line before any work, not a traceback after it."""
     out_dir = output_dir(runs, out)
-    for folder, what in [(out_dir, f"--out {out!r}" if out else f"the plots' folder {out_dir!r}")] + \
+    existing = os.path.abspath(out_dir)
+    while not os.path.exists(existing):  # (made only when the plots are written)
+        existing = os.path.dirname(existing)
+    for folder, what in [(existing, f"--out {out!r}" if out else f"the plots' folder {out_dir!r}")] + \
             [(r, f"run folder {r!r}") for r in runs]:
         try:
-            os.makedirs(folder, exist_ok=True)
             tempfile.TemporaryFile(dir=folder).close()
         except OSError as e:
             fail(f"{what} is not a writable folder ({e.strerror})")
@@ -254,6 +256,7 @@ def curves(runs: Positional[List[str]], k: int = 1, out: Optional[str] = None):
             tag = "wsr" if r["metric"] == "wsr_sum" else r["metric"]
             writer.add_scalar(f"probe/{tag}_{r['network']}{suffix}", r["value"], r["step"])
         writer.close()
+    os.makedirs(out_dir, exist_ok=True)
     plot_panels(os.path.join(out_dir, "wsr.png"), all_rows, [
         ("wsr_sum", "Model WSR (Eq. 2 summed over layers, the paper's)", "WSR, sum over layers"),
         ("wsr_mean", "WSR per layer (Eq. 2 averaged over layers)", "fraction of weights shrinking")])
@@ -380,6 +383,7 @@ def plasticity(runs: Positional[List[str]], batch_size: int = 256, seed: int = 0
             writer.add_scalar("probe/" + cp.plasticity_tag(r["metric"], r["network"], "" if r["layer"] == "model"
                                                            else r["layer"])[len("plasticity/"):], r["value"], r["step"])
         writer.close()
+    os.makedirs(out_dir, exist_ok=True)
     model_rows = [[r for r in rows if r["layer"] == "model"] for rows in all_rows]
     plot_panels(os.path.join(out_dir, "plasticity.png"), model_rows, PLASTICITY_PANELS, columns=4)
     for run_dir, rows in zip(runs, all_rows):

@@ -173,7 +173,7 @@ def test_replay_buffer_memory_reset_empties_it():
     np.testing.assert_array_equal(batch.obs[:, 0], batch.rewards)
 
 
-@pytest.mark.parametrize("dwr, dwr_form", [(False, "weights"), (True, "weights"), (True, "layernorm")])
+@pytest.mark.parametrize("dwr, dwr_form", [(False, None), (True, "weights"), (True, "layernorm")])
 def test_update_keeps_pruned_weights_exactly_zero(dwr, dwr_form):
     args = sac.resolve_args(args_for(prune_method="plad", dwr=dwr, dwr_form=dwr_form, hidden_dim=32, batch_size=16,
                                      total_timesteps=100, learning_starts=10, prune_start=0, prune_end=10))
