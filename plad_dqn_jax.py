@@ -680,6 +680,9 @@ def resolve_args(args: Args) -> Args:
             fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not 0.0 < args.exploration_fraction <= 1.0:
         fail(f"--exploration-fraction must be in (0, 1], got {args.exploration_fraction}")
+    if args.exploration_steps is not None and args.exploration_fraction != ARGS_DEFAULTS["exploration_fraction"] \
+            and not args.resume:
+        fail("--exploration-steps and --exploration-fraction both set the epsilon decay's length; give one")
     if args.exploration_steps is None:
         args.exploration_steps = max(1, int(args.exploration_fraction * args.total_timesteps))
     if args.exploration_steps <= 0:
@@ -688,6 +691,10 @@ def resolve_args(args: Args) -> Args:
         fail(f"--eval-model {args.eval_model!r} is not a file (a run's {args.exp_name}.cleanrl_model, from --save-model)")
     if args.capture_video and args.eval_model is None:
         fail("--capture-video records the games of --eval-model; this script runs no evaluation games while training")
+    for name in ("eval_episodes", "eval_epsilon"):  # (likewise: taken and unused by a training run)
+        if getattr(args, name) != ARGS_DEFAULTS[name] and args.eval_model is None and not args.resume:
+            fail(f"--{name.replace('_', '-')} sets the games of --eval-model; this script runs no evaluation games "
+                 "while training")
     if not 0.0 <= args.eval_epsilon <= 1.0:
         fail(f"--eval-epsilon must be in [0, 1], got {args.eval_epsilon}")
     try:

@@ -86,6 +86,9 @@ def test_replay_memory_takes_at_most_8kb_per_transition():
     (dict(memory_reset=True, memory_reset_interval=100, collection_after_reset=100), "--memory-reset-interval"),
     (dict(prune_method="dense", collection_after_reset=100), "--collection-after-reset sets PlaD's memory reset"),
     (dict(prune_method="plad", dwr=False, dwr_gain="none"), "--dwr-gain sets PlaD's DWR"),  # was taken, did nothing
+    (dict(eval_episodes=3), "--eval-episodes sets the games of --eval-model"),  # likewise
+    (dict(eval_epsilon=0.0), "--eval-epsilon sets the games of --eval-model"),
+    (dict(exploration_steps=1000, exploration_fraction=0.5), "--exploration-steps and --exploration-fraction both set"),
     (dict(buffer_size=2000, learning_starts=4000), "--learning-starts"),
     (dict(learning_rate=float("nan")), "--learning-rate"),
     (dict(learning_rate=-1e-4), "--learning-rate"),
