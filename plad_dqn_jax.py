@@ -1226,6 +1226,10 @@ class Run:
 def check_wandb(args: Args):
     """--track needs wandb and, unless WANDB_MODE is offline or disabled, a login: checked before anything is written."""
     if not args.track:
+        given = [f"--{n.replace('_', '-')}" for n in ("wandb_project_name", "wandb_entity")
+                 if getattr(args, n) != ARGS_DEFAULTS[n]]
+        if given and not args.resume:  # (taken and unused: the run would not be logged to W&B)
+            fail(f"{', '.join(given)} {'names' if len(given) == 1 else 'name'} the W&B project of --track; add --track")
         return
     try:
         import wandb

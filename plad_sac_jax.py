@@ -1149,6 +1149,11 @@ def resolve_args(args: Args) -> Args:
             fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if args.capture_video and not args.eval_freq and not args.eval_model:
         fail("--capture-video records evaluation episodes; --eval-freq 0 runs none")
+    if args.video_freq != ARGS_DEFAULTS["video_freq"] and not args.capture_video and not args.resume:
+        fail("--video-freq sets which evaluations --capture-video records; add --capture-video")
+    if args.eval_episodes != ARGS_DEFAULTS["eval_episodes"] and not args.eval_freq and not args.eval_model \
+            and not args.resume:
+        fail("--eval-episodes sets the evaluations; --eval-freq 0 runs none")
     if args.eval_model is not None and not os.path.isfile(args.eval_model):
         fail(f"--eval-model {args.eval_model!r} is not a file (a run's {args.exp_name}.cleanrl_model, from --save-model)")
     for name, low, high, value in (("tau", 0.0, 1.0, args.tau), ("drop-fraction", 0.0, 1.0, args.drop_fraction),
@@ -1682,6 +1687,10 @@ class Run:
 def check_wandb(args: Args):
     """--track needs wandb and, unless WANDB_MODE is offline or disabled, a login: checked before anything is written."""
     if not args.track:
+        given = [f"--{n.replace('_', '-')}" for n in ("wandb_project_name", "wandb_entity")
+                 if getattr(args, n) != ARGS_DEFAULTS[n]]
+        if given and not args.resume:  # (taken and unused: the run would not be logged to W&B)
+            fail(f"{', '.join(given)} {'names' if len(given) == 1 else 'name'} the W&B project of --track; add --track")
         return
     try:
         import wandb

@@ -166,3 +166,15 @@ def test_eval_model_refuses_the_flags_it_would_ignore(tmp_path, script, monkeypa
     with pytest.raises(SystemExit, match=r"--eval-model takes the settings of the model's run .*; drop --env-id, --seed "
                                          r"\(allowed with it: --eval-episodes, --capture-video"):
         script.main(args, named={"eval_model", "env_id", "seed", "eval_episodes"})
+
+
+@pytest.mark.parametrize("script", [sac, dqn], ids=["sac", "dqn"])
+def test_wandb_flags_without_track_are_refused(tmp_path, script):
+    """`--wandb-project-name P` without --track trained and logged nothing to W&B, silently."""
+    import dataclasses
+    for flags, message in ((dict(wandb_project_name="p"), "--wandb-project-name names the W&B project of --track"),
+                           (dict(wandb_entity="e", wandb_project_name="p"),
+                            "--wandb-project-name, --wandb-entity name the W&B project of --track")):
+        with pytest.raises(SystemExit, match=message + "; add --track"):
+            script.main(dataclasses.replace(script.Args(), runs_dir=str(tmp_path / "runs"), **flags))
+    assert not (tmp_path / "runs").exists()

@@ -78,6 +78,8 @@ def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> sac.Batch:
          "--buffer-min-size, --buffer-drop-fraction set RLx2's dynamic buffer"),
         (dict(alpha=0.05), "--alpha sets a fixed temperature (--no-autotune), which this run does not have"),
         (dict(autotune=False, target_entropy_scale=1.0), "--target-entropy-scale sets the autotuned temperature"),
+        (dict(video_freq=5), "--video-freq sets which evaluations --capture-video records"),
+        (dict(eval_freq=0, eval_episodes=3), "--eval-episodes sets the evaluations; --eval-freq 0 runs none"),
         (dict(runs_dir="/proc/nope"), "--runs-dir"),
         (dict(seed=-1), "--seed must be in [0, 2147483647], got -1"),  # was numpy's traceback at the start of training
         (dict(seed=2**32), "--seed must be in"),
