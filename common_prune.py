@@ -22,6 +22,7 @@ Contents, each the one definition the project uses:
   (Eq. 2), `layer_wsr`, `model_wsr`, `shrinking_set`, `overlap_coefficient`.
 """
 
+import dataclasses
 import math
 from typing import Any, Dict, Optional, Sequence
 
@@ -157,6 +158,14 @@ def resolve_schedule(prune_method: str, target_sparsity, total_timesteps: int, s
 
 
 SEED_RANGE = 2**31  # --seed in [0, 2**31): numpy's global seed takes [0, 2**32), and the eval envs add 20000 at most
+
+
+def changed_flags(args, names: Sequence[str]) -> list:
+    """The flags among `names` (fields of the scripts' Args) whose value differs from the field's default, as
+    a user spells them ("--prune-start"): the ones given. A check that refuses a flag the run would not use
+    refuses these (one given at its default value changes nothing either way)."""
+    defaults = {f.name: f.default for f in dataclasses.fields(args)}
+    return [f"--{n.replace('_', '-')}" for n in names if getattr(args, n) != defaults[n]]
 
 
 def check_run_flags(seed: int, total_timesteps: int, learning_starts: int, buffer_size: int, memory_reset: bool,

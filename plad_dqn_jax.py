@@ -655,13 +655,10 @@ class FrameReplayMemory:
 
 
 # --- The flags: method defaults and checks (nothing is written before they pass) --------------------
-ARGS_DEFAULTS = {f.name: f.default for f in dataclasses.fields(Args)}
-
-
 def resolve_args(args: Args) -> Args:
     """Fill method-dependent defaults and reject bad input with one line naming the flag."""
     args = dataclasses.replace(args)
-    given = [f"--{name.replace('_', '-')}" for name in ("prune_start", "prune_end") if getattr(args, name) is not None]
+    given = cp.changed_flags(args, ("prune_start", "prune_end"))
     if given and args.prune_method == "dense" and not args.resume:  # (a resumed run's stored flags are its own)
         fail(f"{', '.join(given)} set the pruning schedule of --prune-method {', '.join(cp.PRUNE_RULES)}; dense has none")
     try:
@@ -680,7 +677,7 @@ def resolve_args(args: Args) -> Args:
             fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not 0.0 < args.exploration_fraction <= 1.0:
         fail(f"--exploration-fraction must be in (0, 1], got {args.exploration_fraction}")
-    if args.exploration_steps is not None and args.exploration_fraction != ARGS_DEFAULTS["exploration_fraction"] \
+    if cp.changed_flags(args, ["exploration_steps"]) and cp.changed_flags(args, ["exploration_fraction"]) \
             and not args.resume:
         fail("--exploration-steps and --exploration-fraction both set the epsilon decay's length; give one")
     if args.exploration_steps is None:
@@ -692,7 +689,7 @@ def resolve_args(args: Args) -> Args:
     if args.capture_video and args.eval_model is None:
         fail("--capture-video records the games of --eval-model; this script runs no evaluation games while training")
     for name in ("eval_episodes", "eval_epsilon"):  # (likewise: taken and unused by a training run)
-        if getattr(args, name) != ARGS_DEFAULTS[name] and args.eval_model is None and not args.resume:
+        if cp.changed_flags(args, [name]) and args.eval_model is None and not args.resume:
             fail(f"--{name.replace('_', '-')} sets the games of --eval-model; this script runs no evaluation games "
                  "while training")
     if not 0.0 <= args.eval_epsilon <= 1.0:
@@ -708,9 +705,9 @@ def resolve_args(args: Args) -> Args:
     for what, switch, on, names in (("memory reset", "--memory-reset", args.memory_reset, ("memory_reset_interval",
                                                                                          "collection_after_reset")),
                                     ("DWR", "--dwr", args.dwr, ("dwr_eps", "dwr_gain", "dwr_heads"))):
-        unused = [n for n in names if getattr(args, n) != ARGS_DEFAULTS[n]]
+        unused = cp.changed_flags(args, names)
         if unused and not on and not args.resume:
-            fail(f"{', '.join('--' + n.replace('_', '-') for n in unused)} {'sets' if len(unused) == 1 else 'set'} PlaD's "
+            fail(f"{', '.join(unused)} {'sets' if len(unused) == 1 else 'set'} PlaD's "
                  f"{what}, which this run does not have (--prune-method {args.prune_method} without {switch}); "
                  f"drop {'it' if len(unused) == 1 else 'them'} or add {switch}")
     if args.memory_reset and args.memory_reset_interval <= args.collection_after_reset:
@@ -1226,8 +1223,7 @@ class Run:
 def check_wandb(args: Args):
     """--track needs wandb and, unless WANDB_MODE is offline or disabled, a login: checked before anything is written."""
     if not args.track:
-        given = [f"--{n.replace('_', '-')}" for n in ("wandb_project_name", "wandb_entity")
-                 if getattr(args, n) != ARGS_DEFAULTS[n]]
+        given = cp.changed_flags(args, ("wandb_project_name", "wandb_entity"))
         if given and not args.resume:  # (taken and unused: the run would not be logged to W&B)
             fail(f"{', '.join(given)} {'names' if len(given) == 1 else 'name'} the W&B project of --track; add --track")
         return

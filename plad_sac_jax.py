@@ -1075,9 +1075,6 @@ def gradient_steps_in_run(args) -> int:
     return steps
 
 
-ARGS_DEFAULTS = {f.name: f.default for f in dataclasses.fields(Args)}
-
-
 def resolve_args(args: Args) -> Args:
     """Fill the method's and the reading's defaults, then refuse bad input with one line naming the flag."""
     args = dataclasses.replace(args)  # the caller's object is left as it was
@@ -1094,18 +1091,17 @@ def resolve_args(args: Args) -> Args:
     uses = {"pruning schedule": (("prune_start", "prune_end", "prune_freq", "schedule_clock"), DENSE_TO_SPARSE),
             "topology updates": (("mask_update_freq", "mask_update_end", "drop_fraction"), tuple(DROP_AND_GROW))}
     for what, (flags, methods) in uses.items():
-        unused = [f"--{name.replace('_', '-')}" for name in flags if getattr(args, name) != ARGS_DEFAULTS[name]]
+        unused = cp.changed_flags(args, flags)
         if unused and method not in methods and not args.resume:
             fail(f"{', '.join(unused)} set the {what} of --prune-method {', '.join(methods)}; {method} has none")
     # the same for a component of PlaD that is off: its flags, given (or not at their defaults), would change nothing
     components = {"memory reset": ("--memory-reset", plad if args.memory_reset is None else args.memory_reset,
-                                   [n for n in ("memory_reset_interval", "collection_after_reset", "collection_counts_steps")
-                                    if getattr(args, n) is not None]),
-                  "DWR": ("--dwr", plad if args.dwr is None else args.dwr,
-                          [n for n in ("dwr_form", "dwr_gain", "dwr_eps", "dwr_heads") if getattr(args, n) != ARGS_DEFAULTS[n]])}
-    for what, (switch, on, unused) in components.items():
+                                   ("memory_reset_interval", "collection_after_reset", "collection_counts_steps")),
+                  "DWR": ("--dwr", plad if args.dwr is None else args.dwr, ("dwr_form", "dwr_gain", "dwr_eps", "dwr_heads"))}
+    for what, (switch, on, names) in components.items():
+        unused = cp.changed_flags(args, names)
         if unused and not on and not args.resume:
-            fail(f"{', '.join('--' + n.replace('_', '-') for n in unused)} {'sets' if len(unused) == 1 else 'set'} PlaD's "
+            fail(f"{', '.join(unused)} {'sets' if len(unused) == 1 else 'set'} PlaD's "
                  f"{what}, which this run does not have (--prune-method {method} without {switch}); "
                  f"drop {'it' if len(unused) == 1 else 'them'} or add {switch}")
     args.plad_reading = args.plad_reading or (DEFAULT_PLAD_READING if plad else "text")
@@ -1127,7 +1123,7 @@ def resolve_args(args: Args) -> Args:
               "a fixed temperature (--no-autotune)": (args.autotune, ("alpha",)),
               "the autotuned temperature (--autotune)": (not args.autotune, ("target_entropy_scale",))}
     for what, (off, names) in unused.items():
-        given = [f"--{n.replace('_', '-')}" for n in names if getattr(args, n) != ARGS_DEFAULTS[n]]
+        given = cp.changed_flags(args, names)
         if off and given and not args.resume:
             fail(f"{', '.join(given)} {'sets' if len(given) == 1 else 'set'} {what}, which this run does not have; "
                  f"drop {'it' if len(given) == 1 else 'them'}")
@@ -1149,9 +1145,9 @@ def resolve_args(args: Args) -> Args:
             fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if args.capture_video and not args.eval_freq and not args.eval_model:
         fail("--capture-video records evaluation episodes; --eval-freq 0 runs none")
-    if args.video_freq != ARGS_DEFAULTS["video_freq"] and not args.capture_video and not args.resume:
+    if cp.changed_flags(args, ["video_freq"]) and not args.capture_video and not args.resume:
         fail("--video-freq sets which evaluations --capture-video records; add --capture-video")
-    if args.eval_episodes != ARGS_DEFAULTS["eval_episodes"] and not args.eval_freq and not args.eval_model \
+    if cp.changed_flags(args, ["eval_episodes"]) and not args.eval_freq and not args.eval_model \
             and not args.resume:
         fail("--eval-episodes sets the evaluations; --eval-freq 0 runs none")
     if args.eval_model is not None and not os.path.isfile(args.eval_model):
@@ -1185,7 +1181,7 @@ def resolve_args(args: Args) -> Args:
         fail(f"--target-entropy-scale must be a finite number >= 0, got {args.target_entropy_scale}")
     if args.dwr_heads and args.dwr_form != "weights":
         fail("--dwr-heads rescales output kernels, which only --dwr-form weights does; drop it with --dwr-form layernorm")
-    if args.dwr_gain != ARGS_DEFAULTS["dwr_gain"] and args.dwr_form != "weights" and not args.resume:
+    if cp.changed_flags(args, ["dwr_gain"]) and args.dwr_form != "weights" and not args.resume:
         fail("--dwr-gain scales Eq. 4's standardized weights (--dwr-form weights); the LayerNorm form has no gain")
     if args.schedule_clock == "grad" and method in DENSE_TO_SPARSE:
         most = gradient_steps_in_run(args)
@@ -1687,8 +1683,7 @@ class Run:
 def check_wandb(args: Args):
     """--track needs wandb and, unless WANDB_MODE is offline or disabled, a login: checked before anything is written."""
     if not args.track:
-        given = [f"--{n.replace('_', '-')}" for n in ("wandb_project_name", "wandb_entity")
-                 if getattr(args, n) != ARGS_DEFAULTS[n]]
+        given = cp.changed_flags(args, ("wandb_project_name", "wandb_entity"))
         if given and not args.resume:  # (taken and unused: the run would not be logged to W&B)
             fail(f"{', '.join(given)} {'names' if len(given) == 1 else 'name'} the W&B project of --track; add --track")
         return
