@@ -149,6 +149,9 @@ def resolve_schedule(prune_method: str, target_sparsity, total_timesteps: int, s
         raise ValueError(f"--target-sparsity must be in [0, 1), got {target}")
     if not sparse and target != 0.0:
         raise ValueError(f"--prune-method dense takes no --target-sparsity (got {target}); use plad, magnitude or random to prune")
+    if sparse and target == 0.0:  # (its mask updates would be no-ops: a dense run under a sparse method's name)
+        raise ValueError(f"--target-sparsity 0 leaves --prune-method {prune_method} nothing to prune; use --prune-method dense "
+                         f"(with --memory-reset and --dwr for PlaD's other parts)")
     start = int(0.2 * total_timesteps) if start is None else start
     end = int(0.8 * total_timesteps) if end is None else end
     if not 0 <= start < end <= total_timesteps:

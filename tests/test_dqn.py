@@ -82,6 +82,7 @@ def test_replay_memory_takes_at_most_8kb_per_transition():
     (dict(env_id="ALE/Breakout-v5"), "--env-id"),
     (dict(target_sparsity=1.5, prune_method="plad"), "--target-sparsity"),
     (dict(prune_method="dense", target_sparsity=0.5), "--prune-method dense"),
+    (dict(prune_method="plad", target_sparsity=0.0), "--target-sparsity 0"),  # a dense run under a sparse name
     (dict(prune_method="dense", prune_start=100), "--prune-start set the pruning schedule"),  # was taken, did nothing
     (dict(memory_reset=True, memory_reset_interval=100, collection_after_reset=100), "--memory-reset-interval"),
     (dict(prune_method="dense", collection_after_reset=100), "--collection-after-reset sets PlaD's memory reset"),

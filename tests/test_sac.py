@@ -37,6 +37,7 @@ def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> sac.Batch:
         (dict(target_sparsity=1.0), "--target-sparsity"),
         (dict(target_sparsity=-0.1), "--target-sparsity"),
         (dict(prune_method="dense", target_sparsity=0.5), "--prune-method dense"),
+        (dict(prune_method="set", target_sparsity=0.0), "--target-sparsity 0"),  # a dense run under a sparse name
         (dict(prune_start=500, prune_end=400), "--prune-start"),
         (dict(total_timesteps=1000, prune_start=100, prune_end=2000), "--prune-end"),
         (dict(plad_reading="text", memory_reset_interval=5000, collection_after_reset=5000), "--memory-reset-interval"),
