@@ -110,7 +110,7 @@ def load_checkpoint(path: str) -> Checkpoint:
 def check_enough_checkpoints(run_dir: str, k: int):
     n = len(checkpoint_paths(run_dir))
     if n <= k:
-        fail(f"run folder {run_dir!r} has {n} checkpoints; --k {k} needs at least {k + 1}")
+        fail(f"run folder {run_dir!r} has {n} checkpoint{'' if n == 1 else 's'}; --k {k} needs at least {k + 1}")
 
 
 def run_curves(run_dir: str, k: int) -> List[dict]:
