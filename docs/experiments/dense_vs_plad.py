@@ -1,22 +1,21 @@
-"""The table and figure of halfcheetah-1m.md from the sweep folder of `sweep.py custom --envs HalfCheetah-v4
---methods dense plad --sparsities 0.9 --seeds 1 --total-timesteps 1000000` (finished or still running).
+"""The tables and figures of halfcheetah-1m.md and ant-100k.md from the sweep folder of `sweep.py custom
+--envs ENV --methods dense plad --sparsities 0.9 --seeds 1 --total-timesteps N` (finished or still running).
 
-    python docs/experiments/halfcheetah_1m.py /work/sweeps/hc-1m
+    python docs/experiments/dense_vs_plad.py /work/sweeps/hc-1m docs/halfcheetah_1m.png
+    python docs/experiments/dense_vs_plad.py /work/sweeps/ant-100k docs/ant_100k.png
 
-Per run: the evaluation return every 100k counted steps, the sparsity and the env steps taken (the
+Per run: the evaluation return at every tenth of the run's counted steps, the sparsity and the env steps taken (the
 reference reading's uncounted refills added) at each, the newest evaluation, and its score (mean of
 the last 3 evaluations) in % of dense SAC's at the same counted step and at the same env steps taken.
-Writes docs/halfcheetah_1m.png (return against counted steps and against env steps taken).
+Writes the figure (return against counted steps and against env steps taken).
 """
 import glob
+import json
 import os
 import sys
 
 import numpy as np
 from tensorboard.backend.event_processing import event_accumulator
-
-HERE = os.path.dirname(os.path.abspath(__file__))
-
 
 def scalars(run_dir: str) -> dict:
     acc = event_accumulator.EventAccumulator(run_dir, size_guidance={event_accumulator.SCALARS: 0})
@@ -39,10 +38,13 @@ def taken(s: dict) -> np.ndarray:
     return steps + np.array([at(extra, t) if (extra[0] <= t).any() else 0.0 for t in steps])
 
 
-def main(sweep: str):
-    runs = {os.path.basename(d).split("__")[1]: scalars(d) for d in sorted(glob.glob(os.path.join(sweep, "runs", "*")))}
-    marks = list(range(100_000, 1_000_001, 100_000))
-    print("| HalfCheetah-v4, seed 1 | " + " | ".join(f"{m // 1000}k" for m in marks) + " | newest |")
+def main(sweep: str, out: str):
+    folders = sorted(glob.glob(os.path.join(sweep, "runs", "*")))
+    env_id, seed = os.path.basename(folders[0]).split("__")[0], os.path.basename(folders[0]).split("__")[-1][1:]
+    runs = {os.path.basename(d).split("__")[1]: scalars(d) for d in folders}
+    total = json.load(open(os.path.join(folders[0], "args.json")))["total_timesteps"]
+    marks = list(range(total // 10, total + 1, total // 10))
+    print(f"| {env_id}, seed {seed} | " + " | ".join(f"{m // 1000}k" for m in marks) + " | newest |")
     print("|---" * (len(marks) + 2) + "|")
     for name, s in runs.items():
         ev = s["eval/episodic_return"]
@@ -74,14 +76,13 @@ def main(sweep: str):
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("evaluation return (10 episodes)")
     axes[0].legend()
-    fig.suptitle("HalfCheetah-v4, seed 1: dense SAC and PlaD 0.9 (reference reading) toward 1M steps")
+    fig.suptitle(f"{env_id}, seed {seed}: dense SAC and PlaD 0.9 (reference reading), {total // 1000}k steps")
     fig.tight_layout()
-    out = os.path.join(os.path.dirname(HERE), "halfcheetah_1m.png")
     fig.savefig(out, dpi=110)
     print(f"\nwrote {out}")
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2 or not os.path.isdir(os.path.join(sys.argv[1], "runs")):
-        raise SystemExit("usage: python docs/experiments/halfcheetah_1m.py SWEEP_FOLDER (with runs/ in it)")
-    main(sys.argv[1])
+    if len(sys.argv) != 3 or not glob.glob(os.path.join(sys.argv[1], "runs", "*")):
+        raise SystemExit("usage: python docs/experiments/dense_vs_plad.py SWEEP_FOLDER (with runs/ in it) OUT.png")
+    main(sys.argv[1], sys.argv[2])
