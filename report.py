@@ -295,6 +295,12 @@ class Cell:
         return float(np.std(self.normalized, ddof=1)) if len(self.normalized) > 1 else 0.0
 
 
+def last_evaluation_step(r: RunRecord) -> int:
+    """The step of a finished run's last evaluation: the last multiple of its --eval-freq in the run."""
+    freq = int(r.args.get("eval_freq") or 0)
+    return r.total_timesteps // freq * freq if freq else 0
+
+
 def usable(records: List[RunRecord], at_step: Optional[int]) -> Tuple[List[RunRecord], List[Tuple[RunRecord, str]]]:
     """The runs that count, and (run, why not) for the others."""
     ok, left_out = [], []
@@ -304,6 +310,9 @@ def usable(records: List[RunRecord], at_step: Optional[int]) -> Tuple[List[RunRe
             left_out.append((r, "no evaluation (eval/episodic_return) in its events"))
         elif at_step is None and not r.finished:
             left_out.append((r, f"unfinished (last evaluation at step {reached} of {r.total_timesteps})"))
+        elif at_step is None and reached < last_evaluation_step(r):  # finished, but its events stop early
+            left_out.append((r, f"finished, but its events end at step {reached}, before its last evaluation at step "
+                                f"{last_evaluation_step(r)} (an events file damaged or missing)"))
         elif at_step is not None and reached < at_step:
             left_out.append((r, f"has not reached step {at_step} (last evaluation at step {reached})"))
         else:

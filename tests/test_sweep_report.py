@@ -187,6 +187,19 @@ def test_report_lists_runs_it_cannot_read_or_count_and_never_crashes(tmp_path):
         assert out_dir == str(tmp_path / "out") and not (tmp_path / "out" / "curves.png").exists()
 
 
+def test_a_finished_run_whose_events_end_early_is_not_counted(tmp_path):
+    """Before: a run with done.json whose events file was cut short (a copy broken off, a lost file of a
+    resumed run) was scored on whatever evaluations it still had, as if they were its last."""
+    runs = tmp_path / "runs"
+    write_run(runs, "dense", H, "dense", 1, [0, 100, 200, 400], eval_freq=750)
+    write_run(runs, "cut", H, "plad", 1, [0, 500], eval_freq=750)  # done.json, evaluations up to step 1500 of 3000
+    report.main([str(tmp_path), "--out", str(tmp_path / "out")])
+    text = (tmp_path / "out" / "report.md").read_text()
+    section = text[text.index("### Not counted"):]
+    assert "cut: finished, but its events end at step 1500, before its last evaluation at step 3000" in section
+    assert "| plad" not in text[:text.index("### Not counted")]
+
+
 def test_report_reads_a_folder_of_links_to_runs_each_run_once(tmp_path):
     """Runs of two sweeps gathered as links in one folder: before, os.walk did not follow them and the
     report said there were no runs. A run linked twice (or reached by a link and by its own path) counts
