@@ -245,9 +245,15 @@ def is_done(run_dir: str, total: int) -> bool:
         return False
 
 
-def has_checkpoint(run_dir: str) -> bool:
+def checkpoint_steps(run_dir: str) -> List[int]:
+    """The steps of a run folder's checkpoints, from their names (checkpoints/step_{N:08d}.msgpack)."""
     folder = os.path.join(run_dir, "checkpoints")
-    return os.path.isdir(folder) and any(f.startswith("step_") and f.endswith(".msgpack") for f in os.listdir(folder))
+    names = os.listdir(folder) if os.path.isdir(folder) else []
+    return sorted(int(f[5:-8]) for f in names if f.startswith("step_") and f.endswith(".msgpack") and f[5:-8].isdigit())
+
+
+def has_checkpoint(run_dir: str) -> bool:
+    return bool(checkpoint_steps(run_dir))
 
 
 def checkpoint_freq(args: Args, total: int) -> int:
@@ -585,11 +591,13 @@ def main(argv: List[str]) -> int:
             print(f"# done: {run.name}" if action == "skip" else shlex.join(cmd))
         return 0
     actions = {r.name: plan(r, sweep_dir, args)[0] for r in runs}
-    steps_left = {r.name: 0 if actions[r.name] == "skip" else r.total_timesteps for r in runs}
+    steps_left = {r.name: {"skip": 0, "start": r.total_timesteps}.get(actions[r.name]) or
+                  r.total_timesteps - checkpoint_steps(os.path.join(sweep_dir, "runs", r.name))[-1] for r in runs}
     hours = sum(steps_left[r.name] / (args.sps or MEASURED_SPS[r.method]) for r in runs) / 3600
     if args.dry_run:
         for run in runs:
-            print(f"{actions[run.name]:<7} {run.name:<48} {run.total_timesteps:>9} steps")
+            left = f" ({steps_left[run.name]} left)" if actions[run.name] == "resume" else ""
+            print(f"{actions[run.name]:<7} {run.name:<48} {run.total_timesteps:>9} steps{left}")
     counts = {a: sum(1 for v in actions.values() if v == a) for a in ("start", "resume", "skip")}
     print(f"grid {args.grid}: {len(runs)} runs ({counts['start']} to start, {counts['resume']} to resume, "
           f"{counts['skip']} done); compute left ~{hours:.1f} CPU-core-hours at "
@@ -664,10 +672,15 @@ def check_run_flags(runs: List[Run], sweep_dir: str, args: Args):
     """Each script's own argument check on the command line of every run to start (one per setting: a
     command that differs from another only in its seed and name is checked once), in one process per
     script, before any run starts: a bad flag after `--`, an unknown env among --envs or a bad
-    --checkpoint-freq is one line here, not a failure of those runs. Nothing is written."""
+    --checkpoint-freq is one line here, not a failure of those runs; likewise a run to resume whose
+    newest checkpoint is past the new --total-timesteps. Nothing is written."""
     distinct: Dict[str, Dict[str, List[str]]] = {}  # script -> {the setting: its command line}
     for run in runs:
         action, cmd = plan(run, sweep_dir, args)
+        newest = checkpoint_steps(os.path.join(sweep_dir, "runs", run.name))[-1] if action == "resume" else 0
+        if newest > run.total_timesteps:  # (the script would refuse the resume, once per try)
+            fail(f"--total-timesteps {run.total_timesteps}: run {run.name} has a checkpoint at step {newest}, past it; "
+                 "a sweep continues its runs to a longer total, never a shorter one")
         if action == "start":
             argv = cmd[2:]
             setting = [a for i, a in enumerate(argv) if a not in ("--seed", "--run-name")

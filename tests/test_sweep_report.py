@@ -121,7 +121,7 @@ def test_report_keeps_other_settings_apart_and_refuses_mixed_steps(tmp_path):
     cells = {(r["method"], r["variant"]): r for r in read_csv(os.path.join(out, "report.csv"))}
     assert float(cells[("plad", "dwr_eps=1e-05")]["normalized_mean"]) == pytest.approx(70.0)
     assert cells[("plad", "dwr_eps=0.001")]["n"] == "1" and cells[("plad", "dwr_eps=1e-05")]["paper_mean"] == ""
-    write_run(runs, "longer", H, "plad", 4, [0, 0, 0, 0], total=6000, dwr_eps=1e-3)
+    write_run(runs, "longer", H, "plad", 4, [0] * 8, total=6000, dwr_eps=1e-3)  # (evaluations to its end)
     with pytest.raises(SystemExit, match="mixes runs of 3000 and 6000 steps"):
         report.main([str(tmp_path), "--out", str(tmp_path / "b"), "--no-plots"])
     assert not (tmp_path / "b").exists()  # refused before anything is written
@@ -505,6 +505,21 @@ def test_the_estimate_counts_no_more_workers_than_cores_or_runs(tmp_path, capsys
                     "--sps", "100", "--total-timesteps", "360000", "--sweep-dir", str(tmp_path / "s"), "--dry-run"])
         out = capsys.readouterr().out
         assert f"~{core_hours} CPU-core-hours" in out and f"(~{hours} h on this machine's pool)" in out, out
+
+
+def test_a_sweep_counts_what_its_runs_have_left_and_never_shortens_one(tmp_path, capsys, monkeypatch):
+    """The estimate counted a resumed run's whole length (the 1M HalfCheetah runs resumed at 600k: 7.3
+    core-hours for ~5); a total below a run's newest checkpoint started every run to fail its resume."""
+    monkeypatch.setattr(sweep.os, "sched_getaffinity", lambda pid: {0, 1})
+    ckpts = tmp_path / "s" / "runs" / "Hopper-v4__dense__s1" / "checkpoints"
+    ckpts.mkdir(parents=True)
+    (ckpts / "step_00270000.msgpack").write_bytes(b"")
+    base = ["custom", "--envs", "Hopper-v4", "--methods", "dense", "--seeds", "1", "--sps", "100",
+            "--sweep-dir", str(tmp_path / "s"), "--dry-run"]
+    sweep.main(base + ["--total-timesteps", "360000"])
+    assert "~0.2 CPU-core-hours" in capsys.readouterr().out  # 90000 steps at 100 SPS; it said 1.0
+    with pytest.raises(SystemExit, match="--total-timesteps 200000: run Hopper-v4__dense__s1 has a checkpoint at step 270000"):
+        sweep.main(base + ["--total-timesteps", "200000"])
 
 
 def test_sweep_dry_run_knows_every_method(tmp_path, capsys):
