@@ -139,17 +139,17 @@ def memory_reset_due(step: int, memory_reset: bool, interval: int, total_timeste
     return memory_reset and step % interval == 0 and step < total_timesteps
 
 
-def resolve_schedule(prune_method: str, target_sparsity, total_timesteps: int, start, end):
+def resolve_schedule(prune_method: str, target_sparsity, total_timesteps: int, start, end, resumed: bool = False):
     """The pruning flags both scripts share, with their defaults: target 0.9 (0 for dense),
     schedule from 20% to 80% of the run. Bad values raise ValueError with a one-line message
-    naming the flag. Returns (target_sparsity, prune_start, prune_end)."""
+    naming the flag (a `resumed` run's target is its own). Returns (target_sparsity, prune_start, prune_end)."""
     sparse = prune_method != "dense"
     target = (0.9 if sparse else 0.0) if target_sparsity is None else target_sparsity
     if not 0.0 <= target < 1.0:
         raise ValueError(f"--target-sparsity must be in [0, 1), got {target}")
     if not sparse and target != 0.0:
         raise ValueError(f"--prune-method dense takes no --target-sparsity (got {target}); use plad, magnitude or random to prune")
-    if sparse and target == 0.0:  # (its mask updates would be no-ops: a dense run under a sparse method's name)
+    if sparse and target == 0.0 and not resumed:  # (its mask updates would be no-ops: a dense run under a sparse method's name)
         raise ValueError(f"--target-sparsity 0 leaves --prune-method {prune_method} nothing to prune; use --prune-method dense "
                          f"(with --memory-reset and --dwr for PlaD's other parts)")
     start = int(0.2 * total_timesteps) if start is None else start

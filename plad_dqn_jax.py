@@ -696,7 +696,7 @@ def resolve_args(args: Args) -> Args:
         fail(f"--eval-epsilon must be in [0, 1], got {args.eval_epsilon}")
     try:
         args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
-            args.prune_method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end)
+            args.prune_method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end, resumed=bool(args.resume))
     except ValueError as e:
         fail(str(e))
     args.memory_reset = args.prune_method == "plad" if args.memory_reset is None else args.memory_reset

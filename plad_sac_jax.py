@@ -1160,7 +1160,7 @@ def resolve_args(args: Args) -> Args:
         fail(f"--gamma must be in [0, 1], got {args.gamma}")
     try:
         args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
-            method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end)
+            method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end, resumed=bool(args.resume))
     except ValueError as e:
         fail(str(e))
     if method in DROP_AND_GROW and not 0 < args.mask_update_end <= args.total_timesteps:

@@ -85,6 +85,16 @@ def test_resume_accepts_the_runs_own_values_and_resumable_flags():
     assert (merged.prune_method, merged.total_timesteps, merged.log_freq, merged.learning_starts) == ("dense", 3000, 50, 200)
 
 
+@pytest.mark.parametrize("which, method", [("sac", "set"), ("dqn", "plad")])
+def test_a_run_stored_at_target_sparsity_0_still_resumes(which, method):
+    """The refusal of --target-sparsity 0 with a sparse method must not strand a run started before it
+    (as the other refusals of flags that change nothing, a resumed run's stored value is its own)."""
+    module = SCRIPTS[which][1]
+    with pytest.raises(SystemExit, match="--target-sparsity 0"):
+        module.resolve_args(module.Args(prune_method=method, target_sparsity=0.0))
+    assert module.resolve_args(module.Args(prune_method=method, target_sparsity=0.0, resume="run")).target_sparsity == 0.0
+
+
 def test_flags_given_tells_a_flag_at_its_default_from_one_not_given():
     assert sac.flags_given(["--prune-method", "plad", "--no-dwr", "--seed=3", "--resume", "r"]) == \
         {"prune_method", "dwr", "seed", "resume"}
