@@ -256,6 +256,13 @@ def has_checkpoint(run_dir: str) -> bool:
     return bool(checkpoint_steps(run_dir))
 
 
+def steps_to_go(run: Run, action: str, sweep_dir: str) -> int:
+    """The env steps a run has left (a resumed one from its newest checkpoint), for the estimate."""
+    if action == "resume":
+        return run.total_timesteps - checkpoint_steps(os.path.join(sweep_dir, "runs", run.name))[-1]
+    return {"skip": 0, "start": run.total_timesteps}[action]
+
+
 def checkpoint_freq(args: Args, total: int) -> int:
     return args.checkpoint_freq or max(5000, total // 20 // 5000 * 5000)
 
@@ -591,8 +598,7 @@ def main(argv: List[str]) -> int:
             print(f"# done: {run.name}" if action == "skip" else shlex.join(cmd))
         return 0
     actions = {r.name: plan(r, sweep_dir, args)[0] for r in runs}
-    steps_left = {r.name: {"skip": 0, "start": r.total_timesteps}.get(actions[r.name]) or
-                  r.total_timesteps - checkpoint_steps(os.path.join(sweep_dir, "runs", r.name))[-1] for r in runs}
+    steps_left = {r.name: steps_to_go(r, actions[r.name], sweep_dir) for r in runs}
     hours = sum(steps_left[r.name] / (args.sps or MEASURED_SPS[r.method]) for r in runs) / 3600
     if args.dry_run:
         for run in runs:

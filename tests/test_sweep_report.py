@@ -511,10 +511,12 @@ def test_a_sweep_counts_what_its_runs_have_left_and_never_shortens_one(tmp_path,
     """The estimate counted a resumed run's whole length (the 1M HalfCheetah runs resumed at 600k: 7.3
     core-hours for ~5); a total below a run's newest checkpoint started every run to fail its resume."""
     monkeypatch.setattr(sweep.os, "sched_getaffinity", lambda pid: {0, 1})
-    ckpts = tmp_path / "s" / "runs" / "Hopper-v4__dense__s1" / "checkpoints"
-    ckpts.mkdir(parents=True)
-    (ckpts / "step_00270000.msgpack").write_bytes(b"")
-    base = ["custom", "--envs", "Hopper-v4", "--methods", "dense", "--seeds", "1", "--sps", "100",
+    for seed in (1, 2):  # seed 1 stopped at 270000; seed 2 done (its last checkpoint at 270000 too)
+        ckpts = tmp_path / "s" / "runs" / f"Hopper-v4__dense__s{seed}" / "checkpoints"
+        ckpts.mkdir(parents=True)
+        (ckpts / "step_00270000.msgpack").write_bytes(b"")
+    (ckpts.parent / "done.json").write_text('{"total_timesteps": 360000}')
+    base = ["custom", "--envs", "Hopper-v4", "--methods", "dense", "--seeds", "1", "2", "--sps", "100",
             "--sweep-dir", str(tmp_path / "s"), "--dry-run"]
     sweep.main(base + ["--total-timesteps", "360000"])
     assert "~0.2 CPU-core-hours" in capsys.readouterr().out  # 90000 steps at 100 SPS; it said 1.0
