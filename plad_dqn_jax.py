@@ -89,7 +89,7 @@ class Args:
     prune_method: Literal["dense", "plad", "magnitude", "random"] = "dense"
     """dense: no pruning; plad: magnitude pruning + memory reset + DWR; magnitude / random: iterative pruning alone"""
     target_sparsity: Optional[float] = None
-    """final fraction of kernel weights pruned; None = 0.9 (0 for dense)"""
+    """final fraction of kernel weights pruned, in (0, 1) for a sparse method; None = 0.9 (0 for dense)"""
     sparsity_distribution: Literal["erk", "uniform"] = "erk"
     """how the target sparsity is spread over the conv and dense kernels"""
     prune_start: Optional[int] = None

@@ -95,7 +95,8 @@ class Args:
     static / set / rigl: sparse from the start (random ERK mask), fixed / SET / RigL topology;
     rlx2: RigL from a magnitude ERK mask + delayed n-step TD target + dynamic buffer"""
     target_sparsity: Optional[float] = None
-    """final fraction of kernel weights pruned, the same for actor and critics; None = 0.9 (0 for dense)"""
+    """final fraction of kernel weights pruned, the same for actor and critics, in (0, 1) for a sparse method;
+    None = 0.9 (0 for dense)"""
     sparsity_distribution: Literal["erk", "uniform"] = "erk"
     """how the target sparsity is spread over the layers of each network"""
     plad_reading: Optional[PladReading] = None

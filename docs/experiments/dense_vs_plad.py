@@ -50,16 +50,17 @@ def main(sweep: str, out: str):
         ev = s["eval/episodic_return"]
         cells = [f"{at(ev, m):.0f}" if ev[0][-1] >= m else "" for m in marks]
         print(f"| {name} | " + " | ".join(cells) + f" | {ev[1][-1]:.0f} at {ev[0][-1] // 1000}k |")
-    if "plad" in runs and "dense" in runs:
-        dense, plad = runs["dense"]["eval/episodic_return"], runs["plad"]["eval/episodic_return"]
-        plad_taken = taken(runs["plad"])
-        print("\nPlaD in % of dense SAC (scores: mean of the last 3 evaluations), sparsity, env steps taken:")
-        for m in [m for m in marks if m <= min(dense[0][-1], plad[0][-1])]:
-            equal_data = plad[0][plad_taken <= m][-1]  # the last evaluation by which PlaD had taken <= m env steps
-            print(f"- {m // 1000}k counted: {100 * at(plad, m, 3) / at(dense, m, 3):.1f}%; at {m // 1000}k env steps "
-                  f"taken (PlaD's {equal_data // 1000}k counted): {100 * at(plad, equal_data, 3) / at(dense, m, 3):.1f}%; "
-                  f"sparsity actor {at(runs['plad']['sparsity/actor'], m):.3f} critic "
-                  f"{at(runs['plad']['sparsity/critic'], m):.3f}; taken {plad_taken[plad[0] <= m][-1] / 1000:.0f}k")
+    dense = runs["dense"]["eval/episodic_return"] if "dense" in runs else None
+    for name in [n for n in runs if n != "dense" and dense is not None]:
+        ev, ev_taken, s = runs[name]["eval/episodic_return"], taken(runs[name]), runs[name]
+        print(f"\n{name} in % of dense SAC (scores: mean of the last 3 evaluations), env steps taken, sparsity:")
+        for m in [m for m in marks if m <= min(dense[0][-1], ev[0][-1])]:
+            equal_data = ev[0][ev_taken <= m][-1]  # the last evaluation by which the run had taken <= m env steps
+            sparsity = (f"; sparsity actor {at(s['sparsity/actor'], m):.3f} critic {at(s['sparsity/critic'], m):.3f}"
+                        if "sparsity/actor" in s else "")
+            print(f"- {m // 1000}k counted: {100 * at(ev, m, 3) / at(dense, m, 3):.1f}%; at {m // 1000}k env steps "
+                  f"taken ({equal_data // 1000}k counted): {100 * at(ev, equal_data, 3) / at(dense, m, 3):.1f}%; "
+                  f"taken {ev_taken[ev[0] <= m][-1] / 1000:.0f}k{sparsity}")
 
     import matplotlib
 
