@@ -77,7 +77,7 @@ def main(sweep: str, out: str):
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("evaluation return (10 episodes)")
     axes[0].legend()
-    fig.suptitle(f"{env_id}, seed {seed}: dense SAC and PlaD 0.9 (reference reading), {total // 1000}k steps")
+    fig.suptitle(f"{env_id}, seed {seed}, {total // 1000}k steps: {', '.join(runs)} (plad: 0.9, reference reading)")
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     print(f"\nwrote {out}")
