@@ -171,6 +171,19 @@ def changed_flags(args, names: Sequence[str]) -> list:
     return [f"--{n.replace('_', '-')}" for n in names if getattr(args, n) != defaults[n]]
 
 
+def flags_of_components_off(args, method: str, components: Dict[str, tuple]):
+    """One line refusing the flags of a PlaD component that this run does not have (both scripts), or None.
+    `components`: the component's name ("memory reset") -> (its switch "--memory-reset", whether it is on,
+    the names of its fields in Args). Given (not at their defaults), such flags would change nothing."""
+    for what, (switch, on, names) in components.items():
+        given = changed_flags(args, names)
+        if given and not on:
+            one = len(given) == 1
+            return (f"{', '.join(given)} {'sets' if one else 'set'} PlaD's {what}, which this run does not have "
+                    f"(--prune-method {method} without {switch}); drop {'it' if one else 'them'} or add {switch}")
+    return None
+
+
 def check_run_flags(seed: int, total_timesteps: int, learning_starts: int, buffer_size: int, memory_reset: bool,
                     collection_after_reset: int, positive: Dict[str, float], periodic: Dict[str, int]) -> list:
     """The two scripts' shared check that a run can train at all (plain Python). Raises ValueError,

@@ -702,14 +702,11 @@ def resolve_args(args: Args) -> Args:
     args.memory_reset = args.prune_method == "plad" if args.memory_reset is None else args.memory_reset
     args.dwr = args.prune_method == "plad" if args.dwr is None else args.dwr
     # a component of PlaD that is off: its flags, not at their defaults, would change nothing
-    for what, switch, on, names in (("memory reset", "--memory-reset", args.memory_reset, ("memory_reset_interval",
-                                                                                         "collection_after_reset")),
-                                    ("DWR", "--dwr", args.dwr, ("dwr_eps", "dwr_gain", "dwr_heads"))):
-        unused = cp.changed_flags(args, names)
-        if unused and not on and not args.resume:
-            fail(f"{', '.join(unused)} {'sets' if len(unused) == 1 else 'set'} PlaD's "
-                 f"{what}, which this run does not have (--prune-method {args.prune_method} without {switch}); "
-                 f"drop {'it' if len(unused) == 1 else 'them'} or add {switch}")
+    problem = cp.flags_of_components_off(args, args.prune_method, {
+        "memory reset": ("--memory-reset", args.memory_reset, ("memory_reset_interval", "collection_after_reset")),
+        "DWR": ("--dwr", args.dwr, ("dwr_eps", "dwr_gain", "dwr_heads"))})
+    if problem and not args.resume:
+        fail(problem)
     if args.memory_reset and args.memory_reset_interval <= args.collection_after_reset:
         fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
              f"({args.collection_after_reset})")

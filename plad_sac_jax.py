@@ -1099,12 +1099,9 @@ def resolve_args(args: Args) -> Args:
     components = {"memory reset": ("--memory-reset", plad if args.memory_reset is None else args.memory_reset,
                                    ("memory_reset_interval", "collection_after_reset", "collection_counts_steps")),
                   "DWR": ("--dwr", plad if args.dwr is None else args.dwr, ("dwr_form", "dwr_gain", "dwr_eps", "dwr_heads"))}
-    for what, (switch, on, names) in components.items():
-        unused = cp.changed_flags(args, names)
-        if unused and not on and not args.resume:
-            fail(f"{', '.join(unused)} {'sets' if len(unused) == 1 else 'set'} PlaD's "
-                 f"{what}, which this run does not have (--prune-method {method} without {switch}); "
-                 f"drop {'it' if len(unused) == 1 else 'them'} or add {switch}")
+    problem = cp.flags_of_components_off(args, method, components)
+    if problem and not args.resume:
+        fail(problem)
     args.plad_reading = args.plad_reading or (DEFAULT_PLAD_READING if plad else "text")
     if args.total_timesteps > 0:  # (a bad value is refused below)
         for name, value in plad_reading_defaults(args.plad_reading, args.total_timesteps).items():
