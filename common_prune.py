@@ -133,6 +133,16 @@ def is_prune_step(step: int, start: int, end: int, freq: int) -> bool:
     return start <= step <= end and ((step - start) % freq == 0 or step == end)
 
 
+def last_prune_step(start: int, end: int, freq: int, horizon: int) -> Optional[int]:
+    """The last step up to `horizon` (the steps a run's schedule clock reaches) at which `is_prune_step`
+    updates the masks; None if the run ends before `start`."""
+    if horizon < start:
+        return None
+    if horizon >= end:
+        return end
+    return start + (horizon - start) // freq * freq
+
+
 def memory_reset_due(step: int, memory_reset: bool, interval: int, total_timesteps: int) -> bool:
     """PlaD's periodic memory reset (Section 5): the buffer is emptied every `interval` env steps,
     never at the run's last step."""

@@ -1181,15 +1181,6 @@ def resolve_args(args: Args) -> Args:
         fail("--dwr-heads rescales output kernels, which only --dwr-form weights does; drop it with --dwr-form layernorm")
     if cp.changed_flags(args, ["dwr_gain"]) and args.dwr_form != "weights" and not args.resume:
         fail("--dwr-gain scales Eq. 4's standardized weights (--dwr-form weights); the LayerNorm form has no gain")
-    if args.schedule_clock == "grad" and method in DENSE_TO_SPARSE:
-        most = gradient_steps_in_run(args)
-        reached = cp.polynomial_sparsity(min(most, args.prune_end), args.target_sparsity, args.prune_start, args.prune_end)
-        if reached < args.target_sparsity - 5e-4:  # (the reference reading at 1M: 0.9 to four decimals, no warning)
-            paused = most < args.total_timesteps - args.learning_starts
-            warnings.append(f"warning: --schedule-clock grad: {most} gradient steps happen"
-                            f"{' (updates pause after each memory reset while the buffer refills)' if paused else ''}, "
-                            f"before --prune-end ({args.prune_end}); the schedule reaches sparsity {reached:.4f} of the "
-                            f"target {args.target_sparsity}")
     if args.batch_size > args.buffer_size:
         fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
     positive = {"policy-lr": args.policy_lr, "q-lr": args.q_lr, "dwr-eps": args.dwr_eps, "alpha": args.alpha}
@@ -1199,6 +1190,19 @@ def resolve_args(args: Args) -> Args:
                                        args.memory_reset, args.collection_after_reset, positive, periodic)
     except ValueError as e:
         fail(str(e))
+    if args.schedule_clock == "grad" and method in DENSE_TO_SPARSE:
+        most = gradient_steps_in_run(args)
+        last = cp.last_prune_step(args.prune_start, args.prune_end, args.prune_freq, most)
+        if last is None:
+            fail(f"--schedule-clock grad: {most} gradient steps happen, before --prune-start ({args.prune_start}): "
+                 f"the run would never prune; give a smaller --prune-start or a longer run")
+        reached = cp.polynomial_sparsity(last, args.target_sparsity, args.prune_start, args.prune_end)
+        if reached < args.target_sparsity - 5e-4:  # (the reference reading at 1M: 0.9 to four decimals, no warning)
+            paused = most < args.total_timesteps - args.learning_starts
+            warnings.append(f"warning: --schedule-clock grad: {most} gradient steps happen"
+                            f"{' (updates pause after each memory reset while the buffer refills)' if paused else ''}, "
+                            f"before --prune-end ({args.prune_end}); the last mask update, at gradient step {last}, reaches "
+                            f"sparsity {reached:.4f} of the target {args.target_sparsity}")
     for warning in warnings:
         print(warning)
     return args

@@ -57,6 +57,8 @@ def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> sac.Batch:
         (dict(target_entropy_scale=float("inf")), "--target-entropy-scale"),
         (dict(dwr_form="layernorm", dwr_heads=True), "--dwr-heads"),
         (dict(prune_method="rigl", schedule_clock="grad"), "--schedule-clock"),
+        (dict(total_timesteps=20_000, prune_start=15_000, collection_after_reset=1000),  # 10000 gradient steps
+         "--schedule-clock grad: 10000 gradient steps happen, before --prune-start (15000): the run would never prune"),
         # a flag of another kind of method was taken and did nothing
         (dict(prune_method="dense", prune_freq=7),
          "--prune-freq set the pruning schedule of --prune-method plad, magnitude, random; dense has none"),
@@ -155,6 +157,10 @@ def test_grad_clock_warns_when_paused_updates_leave_the_schedule_short(capsys):
     assert "105000 gradient steps happen (updates pause" in out and "reaches sparsity 0.8750" in out
     sac.resolve_args(args_for(total_timesteps=150_000))
     assert "--schedule-clock grad" not in capsys.readouterr().out
+    # the last mask update is the last one of --prune-freq's within the gradient steps, not the last step: with
+    # one every 10^6 the run's only update is at --prune-start and the networks stay dense (was said as 0.7841)
+    sac.resolve_args(args_for(total_timesteps=20_000, prune_freq=1_000_000, collection_after_reset=1000))
+    assert "the last mask update, at gradient step 200, reaches sparsity 0.0000" in capsys.readouterr().out
 
 
 def fill(rb, n, first=0, ends=()):
