@@ -1061,9 +1061,10 @@ def check_run_name(args: Args):
 
 def make_run_dir(args: Args) -> str:
     """Create the run's folder: --run-name exactly (refused if it exists), or
-    {env}__{exp}__{run_label}__{seed}__{unix time}, with -2, -3, ... appended while that exists
-    (mkdir is atomic, so parallel launches never clash)."""
-    base = os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}__{run_label(args)}__{args.seed}__{int(time.time())}")
+    {env}__{exp}__{run_label}__{seed}__{unix time} (a "/" of the env id as "-"), with -2, -3, ... appended while
+    that exists (mkdir is atomic, so parallel launches never clash)."""
+    env = args.env_id.replace("/", "-")  # (dm_control/cheetah-run-v0: one folder, not two)
+    base = os.path.join(args.runs_dir, f"{env}__{args.exp_name}__{run_label(args)}__{args.seed}__{int(time.time())}")
     try:
         os.makedirs(args.runs_dir, exist_ok=True)
         if args.run_name:

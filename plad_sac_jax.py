@@ -57,7 +57,8 @@ class Args:
     seed: int = 1
     """seed of the experiment (env, networks, buffer sampling, random masks)"""
     env_id: str = "Hopper-v4"
-    """the gymnasium MuJoCo environment id (HalfCheetah-v4, Hopper-v4, Walker2d-v4, Ant-v4, ...)"""
+    """the gymnasium MuJoCo environment id (HalfCheetah-v4, Hopper-v4, Walker2d-v4, Ant-v4, ...), or a DeepMind
+    Control Suite task as dm_control/{domain}-{task}-v0 (dm_control/cheetah-run-v0; App. A, Fig. 23)"""
     total_timesteps: int = 1_000_000
     """total environment steps"""
 
@@ -234,8 +235,31 @@ def plad_reading_defaults(reading: PladReading, total_timesteps: int) -> dict:
     return {k: max(1, int(v * total_timesteps)) if isinstance(v, float) else v for k, v in PLAD_READINGS[reading].items()}
 
 
+DM_CONTROL = "dm_control/"  # the DeepMind Control Suite's ids through shimmy (App. A, Fig. 23): dm_control/cheetah-run-v0
+
+
+def gym_make(env_id: str, **kwargs) -> gym.Env:
+    """gym.make, and for a DeepMind Control Suite task (shimmy) its dict observation flattened into one vector."""
+    if env_id.startswith(DM_CONTROL):
+        register_dm_control()
+        return gym.wrappers.FlattenObservation(gym.make(env_id, **kwargs))
+    return gym.make(env_id, **kwargs)
+
+
+def register_dm_control():
+    import warnings
+
+    from absl import logging as absl_logging
+
+    absl_logging.set_verbosity(absl_logging.ERROR)  # (dm_control's models warn of a deprecated attribute, 11 lines an env)
+    with warnings.catch_warnings():  # (dm_control looks for a display at import, which a headless machine lacks)
+        warnings.simplefilter("ignore")
+        import shimmy
+    gym.register_envs(shimmy)
+
+
 def make_env(env_id: str, seed: int) -> gym.Env:
-    env = gym.make(env_id)
+    env = gym_make(env_id)
     env = gym.wrappers.RecordEpisodeStatistics(env)
     env.action_space.seed(seed)
     return env
@@ -556,11 +580,16 @@ def update_flops(args, flops: PerNetwork, weight_grads: PerNetwork, nstep: int) 
     return args.batch_size * ((nstep + 2) * flops.actor + weight_grads.actor + 5 * flops.critic + weight_grads.critic)
 
 
+def has_layer_norm(args) -> bool:
+    """DWR as the reference code implements it: a LayerNorm in every hidden layer of actor and critics."""
+    return args.dwr and args.dwr_form == "layernorm"
+
+
 def make_sac(args, obs_dim: int, action_dim: int, action_scale: np.ndarray, action_bias: np.ndarray) -> SAC:
     """Networks, optimizers, the initial state and masks, and the jitted SAC functions for `args` (resolved)."""
     key = jax.random.PRNGKey(args.seed)
     key, actor_key, qf1_key, qf2_key = jax.random.split(key, 4)
-    layer_norm = args.dwr and args.dwr_form == "layernorm"  # DWR as the reference code implements it
+    layer_norm = has_layer_norm(args)
     actor = Actor(action_dim, args.hidden_dim, args.activation, layer_norm, args.dwr_eps)
     qf = QNetwork(args.hidden_dim, args.activation, layer_norm, args.dwr_eps)
     dummy_obs, dummy_act = jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))
@@ -805,7 +834,7 @@ def check_rendering(env_id: str):
     """--capture-video: MuJoCo renders headless with EGL here (osmesa fails); one line, before anything is written."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
-        probe = gym.make(env_id, render_mode="rgb_array")
+        probe = gym_make(env_id, render_mode="rgb_array")
         probe.reset(seed=0)
         probe.render()
         probe.close()
@@ -822,9 +851,9 @@ def make_eval_envs(args, video_dir: str, video: dict) -> gym.vector.SyncVectorEn
         return recording
 
     def recorded():
-        return gym.wrappers.RecordVideo(gym.make(args.env_id, render_mode="rgb_array"), video_dir, episode_trigger=due,
+        return gym.wrappers.RecordVideo(gym_make(args.env_id, render_mode="rgb_array"), video_dir, episode_trigger=due,
                                         name_prefix="eval")
-    fns = [lambda: gym.make(args.env_id) for _ in range(args.eval_episodes)]
+    fns = [lambda: gym_make(args.env_id) for _ in range(args.eval_episodes)]
     if args.capture_video:
         fns[0] = recorded
     return gym.vector.SyncVectorEnv(fns)
@@ -847,10 +876,10 @@ def evaluate_saved_model(args) -> str:
     try:
         run_dir, run_args, model = read_saved_model(path)
         actor_params = model["actor"]
-        probe = gym.make(run_args.env_id)
+        probe = gym_make(run_args.env_id)
         space = probe.action_space
-        layer_norm = run_args.dwr and run_args.dwr_form == "layernorm"
-        actor = Actor(int(np.prod(space.shape)), run_args.hidden_dim, run_args.activation, layer_norm, run_args.dwr_eps)
+        actor = Actor(int(np.prod(space.shape)), run_args.hidden_dim, run_args.activation, has_layer_norm(run_args),
+                      run_args.dwr_eps)
         scale, bias = (space.high - space.low) / 2.0, (space.high + space.low) / 2.0
         policy = jax.jit(lambda p, o: jnp.tanh(actor.apply(p, o)[0]) * scale + bias)
         policy(actor_params, np.zeros((1, *probe.observation_space.shape), np.float32))  # (the model fits the env)
@@ -1126,12 +1155,18 @@ def resolve_args(args: Args) -> Args:
             fail(f"{', '.join(given)} {'sets' if len(given) == 1 else 'set'} {what}, which this run does not have; "
                  f"drop {'it' if len(given) == 1 else 'them'}")
 
+    if args.capture_video:  # before a renderer is imported: dm_control picks its OpenGL backend at import
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    if args.env_id.startswith(DM_CONTROL):
+        register_dm_control()
     try:
         spec = gym.spec(args.env_id)
     except gym.error.Error:
-        fail(f"--env-id {args.env_id!r} is not a registered gymnasium env (e.g. HalfCheetah-v4, Hopper-v4, Walker2d-v4, Ant-v4)")
-    if "mujoco" not in str(spec.entry_point):
-        fail(f"--env-id {args.env_id!r} is not a MuJoCo env; allowed: gymnasium MuJoCo ids such as Hopper-v4, Ant-v4")
+        fail(f"--env-id {args.env_id!r} is not a registered gymnasium env (e.g. HalfCheetah-v4, Hopper-v4, Walker2d-v4, Ant-v4, "
+             f"{DM_CONTROL}cheetah-run-v0)")
+    if "mujoco" not in str(spec.entry_point) and not (args.env_id.startswith(DM_CONTROL) and "suite_env" in str(spec.entry_point)):
+        fail(f"--env-id {args.env_id!r} is not a MuJoCo env; allowed: gymnasium MuJoCo ids such as Hopper-v4, Ant-v4, and "
+             f"the DeepMind Control Suite's tasks such as {DM_CONTROL}cheetah-run-v0")
     for name in ("total_timesteps", "buffer_size", "batch_size", "prune_freq", "memory_reset_interval", "hidden_dim",
                  "eval_episodes", "log_freq", "progress_freq", "mask_update_freq", "video_freq", "nstep",
                  "buffer_adjust_interval", "buffer_min_size"):
@@ -1226,30 +1261,75 @@ def find_wrapper(env: gym.Env, kind: type):
     return env
 
 
+def env_rng_state(random) -> str:
+    """An env's RNG as text: gymnasium's Generator, or the RandomState of a DeepMind Control Suite task."""
+    if isinstance(random, np.random.Generator):
+        return rng_state(random)
+    state = random.get_state(legacy=False)
+    return json.dumps({**state, "state": {"key": state["state"]["key"].tolist(), "pos": state["state"]["pos"]}})
+
+
+def set_env_rng_state(random, state: str):
+    if isinstance(random, np.random.Generator):
+        return set_rng_state(random, state)
+    saved = json.loads(state)
+    saved["state"]["key"] = np.asarray(saved["state"]["key"], np.uint32)
+    random.set_state(saved)
+
+
+def mujoco_structs(env: gym.Env) -> tuple:
+    """(MjModel, MjData) of a gymnasium MuJoCo env or of a DeepMind Control Suite task (its Physics)."""
+    u = env.unwrapped
+    if hasattr(u, "model"):
+        return u.model, u.data
+    return u._env.physics.model.ptr, u._env.physics.data.ptr
+
+
+def model_arrays(model) -> dict:
+    """The arrays of an MjModel: a DeepMind Control Suite task moves its targets in the model at each
+    episode's start (reacher's target, fish's, the quadruped's terrain), so the model is part of the state;
+    all but the textures (about 12 MB, for rendering only, and no task changes them): 20-200 kB."""
+    return {name: np.array(value) for name in dir(model) if not name.startswith("_") and name != "tex_data"
+            and isinstance(value := getattr(model, name), np.ndarray)}
+
+
 def mujoco_env_state(env: gym.Env) -> dict:
-    """All that the next steps of a (wrapped) gymnasium MuJoCo env depend on: MuJoCo's full
-    integration state (qpos, qvel, act, warm start, time, ...), the env's and its action space's
-    RNGs, the time-limit counter and the episode statistics of the episode in progress."""
+    """All that the next steps of a (wrapped) MuJoCo env depend on: MuJoCo's full integration state
+    (qpos, qvel, act, warm start, time, ...), the env's and its action space's RNGs, the episode's step
+    count (gymnasium's time limit, or the Control Suite's own) and the episode statistics of the
+    episode in progress; for a Control Suite task also its model's arrays."""
     import mujoco
 
     u = env.unwrapped
+    model, data = mujoco_structs(env)
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
-    physics = np.empty(mujoco.mj_stateSize(u.model, spec))
-    mujoco.mj_getState(u.model, u.data, physics, spec)
+    physics = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, physics, spec)
     stats = find_wrapper(env, gym.wrappers.RecordEpisodeStatistics)
-    return {"physics": physics, "np_random": rng_state(u.np_random), "action_space": rng_state(u.action_space.np_random),
-            "elapsed_steps": find_wrapper(env, gym.wrappers.TimeLimit)._elapsed_steps,
-            "episode_return": float(stats.episode_returns), "episode_length": int(stats.episode_lengths)}
+    saved = {"physics": physics, "np_random": env_rng_state(u.np_random), "action_space": rng_state(u.action_space.np_random),
+             "episode_return": float(stats.episode_returns), "episode_length": int(stats.episode_lengths)}
+    if hasattr(u, "model"):
+        return {**saved, "elapsed_steps": find_wrapper(env, gym.wrappers.TimeLimit)._elapsed_steps}
+    return {**saved, "elapsed_steps": u._env._step_count, "reset_next_step": u._env._reset_next_step,
+            "model": model_arrays(model)}
 
 
 def restore_mujoco_env_state(env: gym.Env, saved: dict):
     import mujoco
 
     u = env.unwrapped
-    mujoco.mj_setState(u.model, u.data, np.asarray(saved["physics"]), mujoco.mjtState.mjSTATE_INTEGRATION)
-    set_rng_state(u.np_random, saved["np_random"])
+    model, data = mujoco_structs(env)
+    if "model" in saved:  # a Control Suite task: its model, then the state, then what its next step expects computed
+        for name, value in saved["model"].items():
+            getattr(model, name)[...] = np.asarray(value)
+    mujoco.mj_setState(model, data, np.asarray(saved["physics"]), mujoco.mjtState.mjSTATE_INTEGRATION)
+    set_env_rng_state(u.np_random, saved["np_random"])
     set_rng_state(u.action_space.np_random, saved["action_space"])
-    find_wrapper(env, gym.wrappers.TimeLimit)._elapsed_steps = int(saved["elapsed_steps"])
+    if "model" in saved:
+        mujoco.mj_step1(model, data)  # (dm_control steps as mj_step2 then mj_step1: the positions' stage is current)
+        u._env._step_count, u._env._reset_next_step = int(saved["elapsed_steps"]), bool(saved["reset_next_step"])
+    else:
+        find_wrapper(env, gym.wrappers.TimeLimit)._elapsed_steps = int(saved["elapsed_steps"])
     stats = find_wrapper(env, gym.wrappers.RecordEpisodeStatistics)
     stats.episode_returns, stats.episode_lengths = np.float64(saved["episode_return"]), int(saved["episode_length"])
 
@@ -1265,7 +1345,7 @@ def checkpoint_payload(args, loop, state, masks, acting_weights, wsr_reference, 
         "loop": vars(loop), "obs": obs,
         "pending_info": None if info is None else {k: np.asarray(v) for k, v in jax.device_get(info).items()},
         "numpy_rng": rng_state(rb.rng), "diagnostics_rng": rng_state(diagnostics_rng), "env": mujoco_env_state(env),
-        "eval_envs": [rng_state(e.unwrapped.np_random) for e in eval_envs.envs],
+        "eval_envs": [env_rng_state(e.unwrapped.np_random) for e in eval_envs.envs],
         "buffer": {"written": rb.written, "size": rb.size},
     }
 
@@ -1286,7 +1366,7 @@ def restore_checkpoint(ckpt, agent, acting_weights, wsr_reference, loop, rb, dia
     set_rng_state(diagnostics_rng, ckpt["diagnostics_rng"])
     restore_mujoco_env_state(env, ckpt["env"])
     for e, saved in zip(eval_envs.envs, ckpt["eval_envs"]):
-        set_rng_state(e.unwrapped.np_random, saved)
+        set_env_rng_state(e.unwrapped.np_random, saved)
     run.restore_buffer(rb)
     rb.written, rb.size = int(ckpt["buffer"]["written"]), int(ckpt["buffer"]["size"])
     print(f"resumed from {ckpt['path']} at step {loop.global_step} (of {run.args.total_timesteps})", flush=True)
@@ -1526,9 +1606,10 @@ def check_run_name(args: Args):
 
 def make_run_dir(args: Args) -> str:
     """Create the run's folder: --run-name exactly (refused if it exists), or
-    {env}__{exp}__{run_label}__{seed}__{unix time}, with -2, -3, ... appended while that exists
-    (mkdir is atomic, so parallel launches never clash)."""
-    base = os.path.join(args.runs_dir, f"{args.env_id}__{args.exp_name}__{run_label(args)}__{args.seed}__{int(time.time())}")
+    {env}__{exp}__{run_label}__{seed}__{unix time} (a "/" of the env id as "-"), with -2, -3, ... appended while
+    that exists (mkdir is atomic, so parallel launches never clash)."""
+    env = args.env_id.replace("/", "-")  # (dm_control/cheetah-run-v0: one folder, not two)
+    base = os.path.join(args.runs_dir, f"{env}__{args.exp_name}__{run_label(args)}__{args.seed}__{int(time.time())}")
     try:
         os.makedirs(args.runs_dir, exist_ok=True)
         if args.run_name:

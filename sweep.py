@@ -34,6 +34,10 @@ SAC, DQN = "plad_sac_jax.py", "plad_dqn_jax.py"
 EXIT_STOPPED = 75  # the training scripts' exit status after a stop signal, with a checkpoint written
 
 MUJOCO = ("HalfCheetah-v4", "Hopper-v4", "Walker2d-v4", "Ant-v4")  # Section 6
+# App. A, Fig. 23 (the feasible pruning ratio of SAC on the DeepMind Control Suite) names no task: four of the
+# suite's usual state-based SAC tasks, through shimmy (plad_sac_jax.py's --env-id dm_control/...)
+DM_CONTROL = ("dm_control/cheetah-run-v0", "dm_control/walker-walk-v0", "dm_control/finger-spin-v0",
+              "dm_control/quadruped-run-v0")
 ATARI = ("BreakoutNoFrameskip-v4", "PongNoFrameskip-v4", "SeaquestNoFrameskip-v4")  # the paper names only Seaquest
 PAPER_SPARSITIES = (0.5, 0.8, 0.85, 0.9, 0.93)  # Fig. 5, Tables 2-5
 PAPER_SEEDS = (1, 2, 3, 4, 5)  # "5 independent seeds"
@@ -96,6 +100,9 @@ GRIDS: Dict[str, Grid] = {
                  doc="Fig. 6 and App. B.4 (Fig. 25): reset buffer (PlaD) vs small buffer (0.2M, no reset)"),
     "wsr-sac": Grid(MUJOCO, ("dense",), (), extra=("--checkpoint-freq", "5000", "--keep-checkpoints", "0"),
                     doc="Section 4, MuJoCo: dense SAC with a checkpoint every k=5000 steps for wsr_probe.py"),
+    "wsr-dmc": Grid(DM_CONTROL, ("dense",), (), extra=("--checkpoint-freq", "5000", "--keep-checkpoints", "0"),
+                    doc="App. A, Fig. 23: dense SAC on the DeepMind Control Suite, a checkpoint every 5000 steps "
+                        "for wsr_probe.py feasible"),
     "wsr-dqn": Grid(ATARI, ("dqn-dense",), (), total_timesteps=1_000_000,  # Table 6: 1M steps
                     extra=("--checkpoint-freq", "200000", "--keep-checkpoints", "0"),
                     doc="Section 4, Atari: dense DQN with a checkpoint every k=200k steps for wsr_probe.py"),
@@ -114,8 +121,9 @@ MEASURED_SPS = {"dense": 101, "plad": 61, "plad-text": 87, "plad-no-dwr": 95, "p
 
 @dataclass
 class Args:
-    grid: tyro.conf.Positional[Literal["table1", "fig5", "fig6", "wsr-sac", "wsr-dqn", "repro", "custom"]]
-    """the experiment: table1, fig5 (= Tables 2-5), fig6 (and App. B.4), wsr-sac, wsr-dqn (Section 4), repro
+    grid: tyro.conf.Positional[Literal["table1", "fig5", "fig6", "wsr-sac", "wsr-dmc", "wsr-dqn", "repro", "custom"]]
+    """the experiment: table1, fig5 (= Tables 2-5), fig6 (and App. B.4), wsr-sac, wsr-dqn (Section 4), wsr-dmc
+    (App. A, Fig. 23), repro
     (the README's small reproduction), or custom (give --envs --methods --sparsities --seeds)"""
     envs: Optional[Tuple[str, ...]] = None
     """envs of the grid (None: the grid's own)"""
@@ -229,7 +237,7 @@ def expand(args: Args, extra: List[str]) -> List[Run]:
                     if sparsity is not None:
                         flags += ["--target-sparsity", f"{sparsity:g}"]
                     flags += ["--env-id", env_id, "--seed", str(seed), "--total-timesteps", str(total)] + extra
-                    name = f"{env_id}__{method}" + (f"__{sparsity:g}" if sparsity is not None else "") + f"__s{seed}{tag}"
+                    name = f"{env_id.replace('/', '-')}__{method}" + (f"__{sparsity:g}" if sparsity is not None else "") + f"__s{seed}{tag}"
                     runs.append(Run(name, env_id, method, sparsity, seed, total, spec.script, tuple(flags)))
     return runs
 

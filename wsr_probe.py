@@ -308,7 +308,7 @@ def make_agent(algorithm: str, args, batch, raw: dict):
     if algorithm == "dqn":
         n_actions = int(np.asarray(raw["state"]["q_params"]["params"]["q_head"]["kernel"]).shape[-1])
         return dqn.make_dqn(args, n_actions, np.asarray(batch.obs[0]))
-    space = gym.make(args.env_id).action_space  # SAC's action scale enters the actor's loss
+    space = sac.gym_make(args.env_id).action_space  # SAC's action scale enters the actor's loss
     return sac.make_sac(args, batch.obs.shape[-1], space.shape[0], (space.high - space.low) / 2.0,
                         (space.high + space.low) / 2.0)
 
@@ -413,10 +413,10 @@ def evaluate_ratios(ckpt: Checkpoint, ratios: List[float], episodes: int, max_st
     stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs),
                                      *[prune_one_shot(ckpt.networks[POLICY[ckpt.algorithm]], r) for r in ratios])
     if ckpt.algorithm == "sac":
-        envs = gym.vector.SyncVectorEnv([lambda: gym.make(args.env_id) for _ in range(n)])
+        envs = gym.vector.SyncVectorEnv([lambda: sac.gym_make(args.env_id) for _ in range(n)])
         space = envs.single_action_space
         scale, bias = (space.high - space.low) / 2.0, (space.high + space.low) / 2.0
-        actor = sac.Actor(int(np.prod(space.shape)), args.hidden_dim, args.activation)
+        actor = sac.Actor(int(np.prod(space.shape)), args.hidden_dim, args.activation, sac.has_layer_norm(args), args.dwr_eps)
 
         @jax.jit
         def policy(params, obs):  # obs: (ratios, episodes, ...)

@@ -179,6 +179,27 @@ def dqn_final(run_dir):
     return plad_sac_jax.read_checkpoint(os.path.join(run_dir, "checkpoints", "step_00000400.msgpack"))
 
 
+@pytest.mark.slow
+def test_dm_control_run_killed_after_a_checkpoint_resumes_bit_exact(tmp_path):
+    """A DeepMind Control Suite task (Fig. 23's envs) through the whole checkpoint: its state is not gymnasium's
+    MuJoCo env's (the task's RNG is a RandomState, the step count is dm_control's own; test_sac checks each
+    piece on an env alone). Before, its checkpoint failed (no `model` on the env)."""
+    flags = [*FLAGS[2:], "--env-id", "dm_control/cheetah-run-v0", "--eval-freq", "600", "--runs-dir", str(tmp_path)]
+    straight = subprocess.run([sys.executable, "plad_sac_jax.py", *flags, "--run-name", "straight"], cwd=ROOT,
+                              capture_output=True, text=True, timeout=600)
+    assert straight.returncode == 0, straight.stderr[-2000:]
+    proc = subprocess.Popen([sys.executable, "plad_sac_jax.py", *flags, "--run-name", "killed"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for(tmp_path / "killed" / "checkpoints" / "step_00000600.msgpack", proc)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    out = resume(tmp_path / "killed")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "at step 600" in out.stdout
+    assert_same_run(tmp_path / "straight", tmp_path / "killed")
+
+
 def start_dqn(runs, name):
     return subprocess.Popen([sys.executable, "plad_dqn_jax.py", *DQN_FLAGS, "--runs-dir", str(runs), "--run-name", name],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -267,3 +288,8 @@ def test_default_run_names_never_clash(tmp_path, monkeypatch):
     first, second = sac.make_run_dir(args), sac.make_run_dir(args)
     assert os.path.basename(first) == "HalfCheetah-v4__plad_sac_jax__plad0.9__1__1797000000"
     assert second == first + "-2"
+    # a Control Suite id's "/" would have made two folders, the run one level below the others (sweep and
+    # report read {runs}/*/)
+    dmc = sac.make_run_dir(sac.resolve_args(sac.Args(env_id="dm_control/cheetah-run-v0", runs_dir=str(tmp_path))))
+    assert os.path.dirname(dmc) == str(tmp_path)
+    assert os.path.basename(dmc) == "dm_control-cheetah-run-v0__plad_sac_jax__plad0.9__1__1797000000"

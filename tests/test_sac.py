@@ -532,3 +532,28 @@ def test_diagnostics_count_dead_units_after_the_activation_and_pool_the_twin_cri
     assert diag["plasticity/dormant_tau0_actor/fc2"] == 2 / 8
     assert diag["plasticity/dormant_tau0_critic/fc1"] == 1 / 16
     assert diag["plasticity/grad_norm_critic"] > 0 and diag["plasticity/grad_norm_actor"] > 0
+
+
+@pytest.mark.parametrize("task", ["reacher-hard", "walker-walk"])
+def test_dm_control_env_state_restored_into_another_env_steps_the_same(task):
+    """A Control Suite env's state (what a checkpoint holds) put into an env of another seed: the next steps,
+    across an episode's end, are the same bit for bit. Caught, each alone: the model's arrays left out (reacher
+    moves its target in the model at each episode's start), dm_control's step count (its episodes end
+    after 1000 steps, no gymnasium TimeLimit), the positions' stage that its next step expects computed."""
+    a, b = sac.make_env(f"dm_control/{task}-v0", 0), sac.make_env(f"dm_control/{task}-v0", 0)
+    a.reset(seed=0)
+    b.reset(seed=5)
+    rng = np.random.default_rng(0)
+    for _ in range(1100):  # into the second episode: its target drawn at the reset
+        a.step(rng.uniform(-1, 1, a.action_space.shape))
+    sac.restore_mujoco_env_state(b, sac.mujoco_env_state(a))
+    ends = 0
+    for _ in range(950):
+        action = rng.uniform(-1, 1, a.action_space.shape)
+        (obs_a, r_a, term_a, trunc_a, _), (obs_b, r_b, term_b, trunc_b, _) = a.step(action), b.step(action)
+        np.testing.assert_array_equal(obs_a, obs_b)
+        assert (r_a, term_a, trunc_a) == (r_b, term_b, trunc_b)
+        if term_a or trunc_a:
+            ends += 1
+            np.testing.assert_array_equal(a.reset()[0], b.reset()[0])
+    assert ends == 1

@@ -241,3 +241,25 @@ def test_curves_and_feasible_read_dqn_checkpoints_with_gradient_shrinkage(tmp_pa
     assert sorted({int(r["step"]) for r in rows if r["metric"] == "grown"}) == [400, 600]
     wsr_probe.feasible(run, ratios=(0.9,), eval_episodes=1, checkpoints=[600], max_eval_steps=50)
     assert [r["ratio"] for r in read_csv(os.path.join(run, "feasible.csv"))] == ["0.0", "0.9"]
+
+
+@pytest.mark.slow
+def test_feasible_evaluates_the_policy_the_run_acts_with(tmp_path):
+    """The unpruned policy of the feasible ratio is the one the run acts with: at a checkpoint of a PlaD run
+    (LayerNorm DWR), its return equals the script's deterministic policy's on the same evaluation seeds.
+    Before, the probe built the actor without its LayerNorms and scored another policy (25.2 against 19.9)."""
+    args = dataclasses.replace(sac.Args(), env_id="Hopper-v4", total_timesteps=600, learning_starts=200, batch_size=16,
+                               hidden_dim=16, prune_start=200, prune_end=500, prune_freq=100, memory_reset_interval=400,
+                               collection_after_reset=16, checkpoint_freq=300, eval_freq=0, log_freq=300,
+                               progress_freq=600, runs_dir=str(tmp_path))
+    run = sac.main(args)
+    ckpt = wsr_probe.load_checkpoint(os.path.join(run, "checkpoints", "step_00000600.msgpack"))
+    assert sac.has_layer_norm(ckpt.args) and "ln1" in json.dumps(jax.tree_util.tree_map(np.shape, ckpt.networks["actor"]))
+    returns = wsr_probe.evaluate_ratios(ckpt, [0.0], 3, 1000)
+    envs = sac.make_eval_envs(dataclasses.replace(ckpt.args, eval_episodes=3), str(tmp_path), {"due": False})
+    space = envs.single_action_space
+    agent = sac.make_sac(ckpt.args, envs.single_observation_space.shape[0], space.shape[0], (space.high - space.low) / 2.0,
+                         (space.high + space.low) / 2.0)
+    expected = sac.episode_returns(envs, lambda o: sac.act_deterministic(agent, ckpt.networks["actor"], o),
+                                   seed=ckpt.args.seed + 10_000)
+    assert returns[0] == pytest.approx(expected.mean(), rel=1e-4)
