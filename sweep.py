@@ -284,8 +284,9 @@ def plan(run: Run, sweep_dir: str, args: Args) -> Tuple[str, List[str]]:
         return "skip", []
     if has_checkpoint(run_dir):
         return "resume", python + ["--resume", run_dir, "--total-timesteps", str(run.total_timesteps)]
-    ckpt = [] if "--checkpoint-freq" in run.flags else ["--checkpoint-freq", str(checkpoint_freq(args, run.total_timesteps)),
-                                                         "--keep-checkpoints", "2"]
+    ckpt = [] if "--checkpoint-freq" in run.flags else ["--checkpoint-freq", str(checkpoint_freq(args, run.total_timesteps))]
+    if "--checkpoint-freq" not in run.flags and "--keep-checkpoints" not in run.flags:  # (a flag given last would win)
+        ckpt += ["--keep-checkpoints", "2"]
     return "start", python + list(run.flags) + ckpt + ["--runs-dir", os.path.join(sweep_dir, "runs"), "--run-name", run.name]
 
 

@@ -322,6 +322,21 @@ def test_sweep_grids_names_and_plans(tmp_path):
     assert sweep.plan(run, str(tmp_path), args)[0] == "skip"
 
 
+def test_a_run_flag_after_the_double_dash_is_never_overridden_by_the_sweep(tmp_path):
+    """`-- --keep-checkpoints 0` (keep every checkpoint, as wsr_probe.py needs) with the sweep's own checkpoint
+    frequency: before, the sweep appended its `--keep-checkpoints 2` after it, and the last flag wins, so
+    the run silently kept two."""
+    def keep(argv, extra):
+        runs = sweep.expand(sweep.tyro.cli(sweep.Args, args=argv), extra)
+        cmd = sweep.plan(runs[0], str(tmp_path), sweep.tyro.cli(sweep.Args, args=argv))[1]
+        return sweep.tyro.cli(psac.Args, args=cmd[2:]).keep_checkpoints, cmd
+    grid = ["custom", "--envs", "Hopper-v4", "--methods", "dense", "--seeds", "1", "--total-timesteps", "100000"]
+    assert keep(grid + ["--checkpoint-freq", "10000"], ["--keep-checkpoints", "0"])[0] == 0
+    assert keep(grid, ["--keep-checkpoints", "5"])[0] == 5
+    kept, cmd = keep(grid, [])
+    assert kept == 2 and cmd[cmd.index("--checkpoint-freq") + 1] == "5000"  # the sweep's defaults, when nothing is given
+
+
 def test_sweep_refuses_bad_input():
     for argv, message in ((["custom", "--envs", "Hopper-v4"], "grid custom needs --methods, --seeds"),
                           (["repro", "--methods", "plad", "sac"], "--methods sac: unknown; allowed: dense, dense-layernorm, plad"),
