@@ -199,6 +199,14 @@ def fail(msg: str):
     raise SystemExit(f"error: {msg}")
 
 
+# the flags the sweep sets in every run's command; given after `--` they would win (the last flag does) and
+# train another run than its name says
+SWEEP_OWNS = {"--env-id": "--envs", "--seed": "--seeds", "--total-timesteps": "the sweep's --total-timesteps",
+              "--prune-method": "--methods", "--target-sparsity": "--sparsities", "--runs-dir": "--sweep-dir",
+              "--run-name": "the run's name from its settings", "--resume": "the sweep resumes its runs itself",
+              "--eval-model": "a sweep trains"}
+
+
 def expand(args: Args, extra: List[str]) -> List[Run]:
     """The grid's runs, in launch order: seed-major, so that a grid cut short has whole seeds."""
     if args.grid == "custom":
@@ -224,6 +232,16 @@ def expand(args: Args, extra: List[str]) -> List[Run]:
         fail(f"--sparsities: the sparse methods of grid {args.grid} need at least one")
     if steps <= 0:
         fail(f"--total-timesteps must be a positive integer, got {steps}")
+    flag_name = lambda a: a.split("=", 1)[0].replace("_", "-").replace("--no-", "--")  # noqa: E731 - --no-dwr sets --dwr
+    given = {flag_name(a): a for a in extra if a.startswith("--")}
+    for flag, where in SWEEP_OWNS.items():
+        if flag in given:
+            fail(f"{given[flag]} after -- would override what the sweep gives each run ({where}); drop it")
+    for method in methods:
+        clash = [given[f] for f in given if f in {flag_name(a) for a in METHODS[method].flags if a.startswith("--")}]
+        if clash:
+            fail(f"{', '.join(clash)} after -- sets what method {method} sets itself ({' '.join(METHODS[method].flags)}); "
+                 f"drop it, or pick the method that has it")
     tag = "" if not extra else "__x" + hashlib.sha1(" ".join(extra).encode()).hexdigest()[:6]  # the grid's own flags name no run
     extra = list(grid.extra) + extra
     runs = []

@@ -353,6 +353,22 @@ def test_sweep_refuses_bad_input():
             sweep.main(argv + ["--dry-run"])
 
 
+def test_flags_after_the_double_dash_never_change_what_a_run_is():
+    """Flags after -- come last in each run's command, and the last flag wins: before, `-- --seed 7` or
+    `-- --env-id Ant-v4` trained every run of the grid on that seed or env under its name's own
+    (Hopper-v4__dense__s1 was an Ant run), and `-- --dwr` made plad-no-dwr PlaD with DWR."""
+    grid = ["custom", "--envs", "Hopper-v4", "--methods", "dense", "plad-no-dwr", "--sparsities", "0.9", "--seeds", "1",
+            "--dry-run"]
+    for extra, message in ((["--seed", "7"], "--seed after -- would override what the sweep gives each run"),
+                           (["--env-id=Ant-v4"], "--env-id=Ant-v4 after --"), (["--total_timesteps", "5"], "--total_timesteps"),
+                           (["--prune-method", "rigl"], "--prune-method"), (["--target-sparsity", "0.5"], "--target-sparsity"),
+                           (["--run-name", "x"], "--run-name"), (["--runs-dir", "x"], "--runs-dir"),
+                           (["--resume", "x"], "--resume"),
+                           (["--dwr"], "--dwr after -- sets what method plad-no-dwr sets itself")):
+        with pytest.raises(SystemExit, match=message):
+            sweep.main(grid + ["--"] + extra)
+
+
 def test_sweep_refuses_a_sweep_dir_it_cannot_make(tmp_path):
     """--sweep-dir under a file (or on a read-only disk) gave makedirs' traceback."""
     (tmp_path / "file").write_text("")
