@@ -183,8 +183,12 @@ def dqn_final(run_dir):
 def test_dm_control_run_killed_after_a_checkpoint_resumes_bit_exact(tmp_path):
     """A DeepMind Control Suite task (Fig. 23's envs) through the whole checkpoint: its state is not gymnasium's
     MuJoCo env's (the task's RNG is a RandomState, the step count is dm_control's own; test_sac checks each
-    piece on an env alone). Before, its checkpoint failed (no `model` on the env)."""
-    flags = [*FLAGS[2:], "--env-id", "dm_control/cheetah-run-v0", "--eval-freq", "600", "--runs-dir", str(tmp_path)]
+    piece on an env alone); with gymnasium's MuJoCo state alone its checkpoint fails (the env has no `model`)."""
+    flags = ["--env-id", "dm_control/cheetah-run-v0", "--prune-method", "magnitude", "--prune-start", "300",
+             "--prune-end", "1100", "--prune-freq", "100", "--total-timesteps", "1200",
+             "--learning-starts", "200", "--batch-size", "32", "--hidden-dim", "32", "--eval-freq", "600",
+             "--eval-episodes", "2", "--log-freq", "100", "--progress-freq", "600", "--checkpoint-freq", "600",
+             "--runs-dir", str(tmp_path)]
     straight = subprocess.run([sys.executable, "plad_sac_jax.py", *flags, "--run-name", "straight"], cwd=ROOT,
                               capture_output=True, text=True, timeout=600)
     assert straight.returncode == 0, straight.stderr[-2000:]
