@@ -457,6 +457,7 @@ class SAC(NamedTuple):
     topology_update: callable = None
     used_weights_of: callable = None
     diagnostics: callable = None
+    probe_gradient: callable = None
 
 
 def sample_action(sac: SAC, mean, log_std, key):
@@ -620,7 +621,8 @@ def make_sac(args, obs_dim: int, action_dim: int, action_scale: np.ndarray, acti
     bind = lambda fn: jax.jit(lambda *a: fn(sac, *a))  # noqa: E731
     return sac._replace(act=bind(act), act_deterministic=bind(act_deterministic), update=bind(update),
                         prune=jax.jit(lambda *a: prune(*a, args)), topology_update=bind(topology_update),
-                        used_weights_of=bind(used_weights_of), diagnostics=bind(diagnostics))
+                        used_weights_of=bind(used_weights_of), diagnostics=bind(diagnostics),
+                        probe_gradient=bind(probe_gradient))
 
 
 @dataclass
@@ -935,6 +937,18 @@ def diagnostics(sac: SAC, state: SACState, masks: PerNetwork, batch) -> dict:
     out.update(cp.norm_metrics(state.actor_params, actor_grads, "actor"))
     out.update(cp.norm_metrics(state.critic_params, critic_grads, "critic"))
     return out
+
+
+def probe_gradient(sac: SAC, state: SACState, masks: PerNetwork, batch, key) -> dict:
+    """The gradient shrinkage ratio's gradients (App. A, Figs. 15-17; wsr_probe.py curves): the critic loss's
+    and the actor loss's gradients on a fixed batch, w.r.t. the weights as each network uses them, with a
+    fixed `key` for the sampled actions, so that from checkpoint to checkpoint only the weights change."""
+    actor_used, critic_used = used_weights_of(sac, state, masks)
+    td_key, pi_key = jax.random.split(key)
+    td_target = soft_td_target(sac, state, masks, batch, td_key)
+    critic_grads = jax.grad(lambda used: critic_loss(sac, used, batch, td_target)[0])(critic_used)
+    actor_grads = jax.grad(lambda used: actor_loss(sac, used, critic_used, batch, jnp.exp(state.log_alpha), pi_key)[0])(actor_used)
+    return {"actor": actor_grads, "critic": critic_grads}
 
 
 POLICY_DISTANCE_K = 256  # App. B.2: K = the batch size
@@ -1277,12 +1291,18 @@ def set_env_rng_state(random, state: str):
     random.set_state(saved)
 
 
+def is_control_suite(env: gym.Env) -> bool:
+    """A DeepMind Control Suite task through shimmy (its MuJoCo structs are in a dm_control Physics), not a
+    gymnasium MuJoCo env."""
+    return not hasattr(env.unwrapped, "model")
+
+
 def mujoco_structs(env: gym.Env) -> tuple:
     """(MjModel, MjData) of a gymnasium MuJoCo env or of a DeepMind Control Suite task (its Physics)."""
     u = env.unwrapped
-    if hasattr(u, "model"):
-        return u.model, u.data
-    return u._env.physics.model.ptr, u._env.physics.data.ptr
+    if is_control_suite(env):
+        return u._env.physics.model.ptr, u._env.physics.data.ptr
+    return u.model, u.data
 
 
 def model_arrays(model) -> dict:
@@ -1308,10 +1328,10 @@ def mujoco_env_state(env: gym.Env) -> dict:
     stats = find_wrapper(env, gym.wrappers.RecordEpisodeStatistics)
     saved = {"physics": physics, "np_random": env_rng_state(u.np_random), "action_space": rng_state(u.action_space.np_random),
              "episode_return": float(stats.episode_returns), "episode_length": int(stats.episode_lengths)}
-    if hasattr(u, "model"):
-        return {**saved, "elapsed_steps": find_wrapper(env, gym.wrappers.TimeLimit)._elapsed_steps}
-    return {**saved, "elapsed_steps": u._env._step_count, "reset_next_step": u._env._reset_next_step,
-            "model": model_arrays(model)}
+    if is_control_suite(env):
+        return {**saved, "elapsed_steps": u._env._step_count, "reset_next_step": u._env._reset_next_step,
+                "model": model_arrays(model)}
+    return {**saved, "elapsed_steps": find_wrapper(env, gym.wrappers.TimeLimit)._elapsed_steps}
 
 
 def restore_mujoco_env_state(env: gym.Env, saved: dict):
@@ -1319,13 +1339,13 @@ def restore_mujoco_env_state(env: gym.Env, saved: dict):
 
     u = env.unwrapped
     model, data = mujoco_structs(env)
-    if "model" in saved:  # a Control Suite task: its model, then the state, then what its next step expects computed
+    if is_control_suite(env):  # its model, then the state, then what its next step expects computed
         for name, value in saved["model"].items():
             getattr(model, name)[...] = np.asarray(value)
     mujoco.mj_setState(model, data, np.asarray(saved["physics"]), mujoco.mjtState.mjSTATE_INTEGRATION)
     set_env_rng_state(u.np_random, saved["np_random"])
     set_rng_state(u.action_space.np_random, saved["action_space"])
-    if "model" in saved:
+    if is_control_suite(env):
         mujoco.mj_step1(model, data)  # (dm_control steps as mj_step2 then mj_step1: the positions' stage is current)
         u._env._step_count, u._env._reset_next_step = int(saved["elapsed_steps"]), bool(saved["reset_next_step"])
     else:

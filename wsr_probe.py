@@ -1,6 +1,6 @@
 """The implicit-sparsity analysis of Section 4 and Appendix A over a run's checkpoints.
 
-    python wsr_probe.py curves runs/<run> [runs/<run2> ...]   # WSR (Eq. 2) and overlap curves, per network
+    python wsr_probe.py curves runs/<run> [runs/<run2> ...]   # WSR (Eq. 2), overlap, gradient shrinkage
     python wsr_probe.py plasticity runs/<run> [runs/<run2> ...]  # dormant units, ranks, norms over checkpoints
     python wsr_probe.py feasible runs/<run>                    # feasible pruning ratio (Fig. 3)
     python wsr_probe.py gaussian-demo                          # the Gaussian example of Fig. 1
@@ -43,6 +43,11 @@ def fail(msg: str):
     raise SystemExit(f"error: {msg}")
 
 
+def check_seed(seed: int):
+    if not 0 <= seed < 2**32:
+        fail(f"--seed must be in [0, {2**32 - 1}], got {seed}")
+
+
 # --- Reading a run --------------------------------------------------------------------
 
 
@@ -52,7 +57,7 @@ class Checkpoint:
     algorithm: str
     args: object  # the Args of the script that wrote it
     networks: Dict[str, dict]  # network name -> params as the network computes with them
-    probe_gradients: Optional[dict]  # DQN: TD-loss gradient on the run's fixed probe batch
+    probe_gradients: Optional[Dict[str, dict]]  # network -> its loss's gradient on a fixed batch (see probe_gradients)
 
 
 def checkpoint_paths(run_dir: str) -> List[str]:
@@ -100,8 +105,9 @@ def load_checkpoint(path: str) -> Checkpoint:
         }
     else:
         networks = {"q_network": dqn.used_weights(state["q_params"], masks["q_network"], args)}
+    grads = raw.get("probe_gradients")  # (DQN's, stored by the run; SAC's are computed here: probe_gradients)
     return Checkpoint(int(raw["step"]), algorithm, args, jax.tree_util.tree_map(np.asarray, networks),
-                      raw.get("probe_gradients"))
+                      None if grads is None else {"q_network": grads})
 
 
 # --- curves -------------------------------------------------------------------------
@@ -113,12 +119,33 @@ def check_enough_checkpoints(run_dir: str, k: int):
         fail(f"run folder {run_dir!r} has {n} checkpoint{'' if n == 1 else 's'}; --k {k} needs at least {k + 1}")
 
 
-def run_curves(run_dir: str, k: int) -> List[dict]:
+def probe_gradients(run_dir: str, ckpts: List[Checkpoint], batch_size: int, seed: int):
+    """SAC: each checkpoint's critic-loss and actor-loss gradients (the script's own `probe_gradient`) on one
+    fixed batch, drawn from the newest checkpoint's buffer as `plasticity` draws it, with one fixed key for the
+    sampled actions: from checkpoint to checkpoint only the weights change. (A DQN run stores its own, on its
+    fixed probe batch, in every checkpoint.)"""
+    paths = checkpoint_paths(run_dir)
+    newest = read_raw(paths[-1])
+    if not (newest.get("buffer") or {}).get("files"):  # (a checkpoint at a memory reset in the text's reading, or of format 1)
+        print(f"{run_dir}: the newest checkpoint holds no buffer, so there is no batch for the gradient shrinkage ratio")
+        return
+    batch = fixed_batch(newest, run_dir, "sac", batch_size, seed)
+    agent = make_agent("sac", ckpts[-1].args, batch, newest)
+    key = jax.random.PRNGKey(seed)
+    for path, ckpt in zip(paths, ckpts):
+        state, masks = agent_state(agent, read_raw(path), "sac")
+        ckpt.probe_gradients = jax.device_get(agent.probe_gradient(state, masks, batch, key))
+
+
+def run_curves(run_dir: str, k: int, batch_size: int = 256, seed: int = 0) -> List[dict]:
     """Rows (step, network, layer, metric, value) of one run: per layer WSR, the model WSR
-    (sum over layers, and the mean), and the overlap of each checkpoint's shrinking set with
-    the final checkpoint's (App. A, footnote 1)."""
+    (sum over layers, and the mean), the overlap of each checkpoint's shrinking set with
+    the final checkpoint's (App. A, footnote 1), and the gradient shrinkage ratio (Eq. 2 on the
+    gradients of a fixed batch, App. A)."""
     check_enough_checkpoints(run_dir, k)
     ckpts = [load_checkpoint(p) for p in checkpoint_paths(run_dir)]
+    if ckpts[-1].algorithm == "sac":
+        probe_gradients(run_dir, ckpts, batch_size, seed)
     rows = []
     final = {net: cp.shrinking_set(ckpts[-1].networks[net], ckpts[-1 - k].networks[net]) for net in ckpts[-1].networks}
     for i in range(k, len(ckpts)):
@@ -134,11 +161,12 @@ def run_curves(run_dir: str, k: int) -> List[dict]:
             overlap = cp.overlap_coefficient(cp.shrinking_set(new.networks[net], old.networks[net]), final[net])
             rows.append(dict(step=new.step, network=net, layer="model", metric="overlap", value=overlap))
         if new.probe_gradients is not None and old.probe_gradients is not None:  # Eq. 2 on gradients (App. A)
-            grads = cp.layer_wsr(new.probe_gradients, old.probe_gradients)
-            net = POLICY[new.algorithm]
-            rows.append(dict(step=new.step, network=net, layer="model", metric="grad_shrinkage", value=cp.model_wsr(grads)))
-            rows.append(dict(step=new.step, network=net, layer="model", metric="grad_shrinkage_mean",
-                             value=float(np.mean(list(grads.values())))))
+            for net in new.probe_gradients:
+                grads = cp.layer_wsr(new.probe_gradients[net], old.probe_gradients[net])
+                rows.append(dict(step=new.step, network=net, layer="model", metric="grad_shrinkage",
+                                 value=cp.model_wsr(grads, members=WSR_MEMBERS[net])))
+                rows.append(dict(step=new.step, network=net, layer="model", metric="grad_shrinkage_mean",
+                                 value=float(np.mean(list(grads.values())))))
     return rows
 
 
@@ -171,7 +199,7 @@ def plot_panels(path: str, runs_rows: List[List[dict]], panels: List[Tuple[str, 
             series = [{r["step"]: r["value"] for r in rows if r["network"] == net and r["metric"] == metric}
                       for rows in runs_rows]
             steps = sorted(set.intersection(*(set(s) for s in series)))
-            if not steps:  # this network has no such metric (e.g. gradient shrinkage of a SAC critic)
+            if not steps:  # this network has no such metric (e.g. an overlap before k + 1 checkpoints)
                 continue
             values = np.array([[s[t] for t in steps] for s in series])
             mean = values.mean(0)
@@ -230,24 +258,31 @@ def check_one_configuration(runs: List[str]):
             f"{', '.join(rs)} ({a}, {env}, {method}, sparsity {sparsity})" for (a, env, method, sparsity), rs in kinds.items()))
 
 
-def curves(runs: Positional[List[str]], k: int = 1, out: Optional[str] = None):
+def curves(runs: Positional[List[str]], k: int = 1, out: Optional[str] = None, batch_size: int = 256, seed: int = 0):
     """WSR (Eq. 2) per layer and per network between each checkpoint and the one k before, the model
-    WSR (sum over layers, as the paper; and the mean), and the overlap coefficient of each
-    checkpoint's shrinking weights with the final checkpoint's. Writes curves.csv and probe/...
-    TensorBoard scalars into each run folder, wsr.png and overlap.png into --out.
+    WSR (sum over layers, as the paper; and the mean), the overlap coefficient of each
+    checkpoint's shrinking weights with the final checkpoint's, and the gradient shrinkage ratio
+    (Eq. 2 on the losses' gradients on a fixed batch; Figs. 15-20). Writes curves.csv and probe/...
+    TensorBoard scalars into each run folder, wsr.png, overlap.png and grad_shrinkage.png into --out.
 
     Args:
         runs: one or more run folders (several: seeds of one configuration, plotted as mean ± std)
         k: WSR's k as a multiple of the checkpoint spacing
         out: folder for the plots (default: the run folder, or <common parent>/probe for several runs)
+        batch_size: SAC: the gradient shrinkage's fixed batch, transitions drawn from the newest checkpoint's
+            buffer (DQN: the run's own probe batch)
+        seed: seed of that draw and of the sampled actions in the losses
     """
     if k < 1:
         fail(f"--k must be a positive integer, got {k}")
+    if batch_size < 1:
+        fail(f"--batch-size must be a positive integer, got {batch_size}")
+    check_seed(seed)
     check_one_configuration(runs)
     for r in runs:
         check_enough_checkpoints(r, k)
     out_dir = writable_outputs(runs, out)
-    all_rows = [run_curves(r, k) for r in runs]  # everything is read before anything is written
+    all_rows = [run_curves(r, k, batch_size, seed) for r in runs]  # everything is read before anything is written
     for run_dir, rows in zip(runs, all_rows):
         write_csv(os.path.join(run_dir, "curves.csv"), rows, ["step", "network", "layer", "metric", "value"])
         writer = sac.SummaryWriter(os.path.join(run_dir, "probe"))
@@ -262,7 +297,9 @@ def curves(runs: Positional[List[str]], k: int = 1, out: Optional[str] = None):
         ("wsr_mean", "WSR per layer (Eq. 2 averaged over layers)", "fraction of weights shrinking")])
     plot_panels(os.path.join(out_dir, "overlap.png"), all_rows, [
         ("overlap", "Overlap of the shrinking weights with the final checkpoint's", "overlap coefficient")])
-    if any(r["metric"] == "grad_shrinkage" for rows in all_rows for r in rows):
+    written = ["wsr.png", "overlap.png"]
+    if any(r["metric"] == "grad_shrinkage" for rows in all_rows for r in rows):  # (a DQN run from before probe gradients: none)
+        written.append("grad_shrinkage.png")
         plot_panels(os.path.join(out_dir, "grad_shrinkage.png"), all_rows, [
             ("grad_shrinkage", "Gradient shrinkage ratio (Eq. 2 on probe gradients, sum)", "ratio, sum over layers"),
             ("grad_shrinkage_mean", "Gradient shrinkage ratio (mean over layers)", "fraction of gradients shrinking")])
@@ -270,10 +307,11 @@ def curves(runs: Positional[List[str]], k: int = 1, out: Optional[str] = None):
         for net in sorted({r["network"] for r in rows}):
             values = [(r["step"], r["value"]) for r in rows if r["network"] == net and r["metric"] == "wsr_sum"]
             overlaps = [r["value"] for r in rows if r["network"] == net and r["metric"] == "overlap"]
+            grads = [r["value"] for r in rows if r["network"] == net and r["metric"] == "grad_shrinkage"]
             print(f"{run_dir} {net}: WSR {values[0][1]:.3f} at {values[0][0]} -> {values[-1][1]:.3f} at {values[-1][0]}; "
-                  f"overlap {overlaps[0]:.3f} -> {overlaps[-1]:.3f}")
-    print(f"wrote curves.csv and probe/ TensorBoard scalars per run; wsr.png, overlap.png (and grad_shrinkage.png "
-          f"where checkpoints carry probe gradients) in {out_dir}")
+                  f"overlap {overlaps[0]:.3f} -> {overlaps[-1]:.3f}"
+                  + (f"; gradient shrinkage {grads[0]:.3f} -> {grads[-1]:.3f}" if grads else ""))
+    print(f"wrote curves.csv and probe/ TensorBoard scalars per run; {', '.join(written)} in {out_dir}")
 
 
 # --- plasticity ---------------------------------------------------------------------
@@ -313,6 +351,15 @@ def make_agent(algorithm: str, args, batch, raw: dict):
                         (space.high + space.low) / 2.0)
 
 
+def agent_state(agent, raw: dict, algorithm: str):
+    """(state, masks) of a checkpoint, in the agent's own types, for its jitted functions."""
+    state = type(agent.state)(**serialization.from_state_dict(agent.state._asdict(), raw["state"]))
+    if algorithm == "sac":
+        return state, sac.PerNetwork(*(serialization.from_state_dict(m, raw["masks"][n])
+                                       for m, n in zip(agent.masks, sac.PerNetwork._fields)))
+    return state, serialization.from_state_dict(agent.masks, raw["masks"]["q_network"])
+
+
 def run_plasticity(run_dir: str, batch_size: int, seed: int) -> List[dict]:
     """Rows (step, network, layer, metric, value) of one run: the metrics of every checkpoint, and
     the fraction of unpruned weights grown since the checkpoint before."""
@@ -325,12 +372,7 @@ def run_plasticity(run_dir: str, batch_size: int, seed: int) -> List[dict]:
     rows, previous = [], None
     for path in paths:
         raw = read_raw(path)
-        state = type(agent.state)(**serialization.from_state_dict(agent.state._asdict(), raw["state"]))
-        if algorithm == "sac":
-            masks = sac.PerNetwork(*(serialization.from_state_dict(m, raw["masks"][n])
-                                     for m, n in zip(agent.masks, sac.PerNetwork._fields)))
-        else:
-            masks = serialization.from_state_dict(agent.masks, raw["masks"]["q_network"])
+        state, masks = agent_state(agent, raw, algorithm)
         for tag, value in jax.device_get(agent.diagnostics(state, masks, batch)).items():
             parsed = cp.split_plasticity_tag(tag)
             if parsed:
@@ -371,6 +413,7 @@ def plasticity(runs: Positional[List[str]], batch_size: int = 256, seed: int = 0
     """
     if batch_size < 2:
         fail(f"--batch-size must be at least 2, got {batch_size}")
+    check_seed(seed)
     check_one_configuration(runs)
     for r in runs:
         check_checkpoints(checkpoint_paths(r))
@@ -484,6 +527,10 @@ def feasible(run: Positional[str], ratios: Tuple[float, ...] = (0.0, 0.1, 0.2, 0
         fail(f"--eval-episodes must be a positive integer, got {eval_episodes}")
     if any(not 0.0 <= r < 1.0 for r in ratios):
         fail(f"--ratios must lie in [0, 1), got {list(ratios)}")
+    if not any(r > 0.0 for r in ratios):  # (0 alone: every checkpoint's feasible ratio would be 0, by construction)
+        fail(f"--ratios needs at least one ratio above 0 (0, the unpruned reference, is always added), got {list(ratios)}")
+    if max_eval_steps < 1:
+        fail(f"--max-eval-steps must be a positive integer, got {max_eval_steps}")
     grid = sorted(set(ratios) | {0.0})
     paths = checkpoint_paths(run)
     steps = {int(os.path.basename(p)[len("step_"):-len(".msgpack")]): p for p in paths}
@@ -551,6 +598,7 @@ def gaussian_demo(sigmas: Tuple[float, ...] = (0.6, 0.8, 1.0), samples: int = 10
         fail(f"--sigmas needs at least two positive values, got {list(sigmas)}")
     if samples < 1:
         fail(f"--samples must be a positive integer, got {samples}")
+    check_seed(seed)
     rng = np.random.default_rng(seed)
     draws = [rng.normal(0.0, s, samples) for s in sigmas]
     print(f"{'old -> new':>14}  {'sampled WSR':>11}  {'closed form':>11}  (n = {samples}, sampling std "

@@ -37,9 +37,10 @@ def test_curves_writes_csv_plots_and_scalars(tiny_run):
     rows = read_csv(os.path.join(tiny_run, "curves.csv"))
     assert list(rows[0]) == ["step", "network", "layer", "metric", "value"]
     assert {r["step"] for r in rows} == {"600", "900"}  # k = one checkpoint spacing
-    assert {r["metric"] for r in rows} == {"wsr", "wsr_sum", "wsr_mean", "overlap"}
-    assert {r["network"] for r in rows} == {"actor", "critic"}
-    for name in ("wsr.png", "overlap.png"):
+    assert {r["metric"] for r in rows} == {"wsr", "wsr_sum", "wsr_mean", "overlap", "grad_shrinkage", "grad_shrinkage_mean"}
+    assert {(r["network"], r["metric"]) for r in rows if r["metric"] == "grad_shrinkage"} == {
+        ("actor", "grad_shrinkage"), ("critic", "grad_shrinkage")}
+    for name in ("wsr.png", "overlap.png", "grad_shrinkage.png"):
         assert os.path.getsize(os.path.join(tiny_run, name)) > 0
     ea = EventAccumulator(os.path.join(tiny_run, "probe"))
     ea.Reload()
@@ -51,6 +52,25 @@ def test_curves_writes_csv_plots_and_scalars(tiny_run):
     probe_wsr = {int(r["step"]): float(r["value"]) for r in rows if r["network"] == "actor" and r["metric"] == "wsr_sum"}
     for step, value in probe_wsr.items():
         assert value == pytest.approx(online_wsr[step], abs=1e-5)
+
+
+@pytest.mark.slow
+def test_sac_gradient_shrinkage_compares_each_checkpoints_gradients_on_one_batch_and_key(tiny_run, tmp_path):
+    """Figs. 15-17: the SAC gradients of the gradient shrinkage ratio change only with the weights. A checkpoint
+    that repeats the one before (step 600's file replaced by step 300's) has the same gradients, so nothing
+    shrinks (exactly 0); a batch or a sampling key drawn anew per checkpoint would make about half shrink.
+    Against a real later checkpoint some do (gradients all taken at the newest weights would give 0 there too)."""
+    import shutil
+
+    run = str(tmp_path / "run")
+    shutil.copytree(tiny_run, run)
+    shutil.copy(os.path.join(run, "checkpoints", "step_00000300.msgpack"), os.path.join(run, "checkpoints", "step_00000600.msgpack"))
+    rows = wsr_probe.run_curves(run, k=1)
+    shrink = {(r["network"], i): r["value"] for i, r in enumerate(r for r in rows if r["metric"] == "grad_shrinkage_mean")}
+    by_net = {net: [v for (n, _), v in sorted(shrink.items(), key=lambda kv: kv[0][1]) if n == net] for net in ("actor", "critic")}
+    for net, (repeat, later) in by_net.items():
+        assert repeat == 0.0, net  # the copy of step 300 against step 300
+        assert 0.05 < later < 0.95, net  # step 900 against the copy
 
 
 @pytest.mark.slow
@@ -184,6 +204,15 @@ def test_bad_runs_get_one_line_and_nothing_is_written(tmp_path):
     empty.mkdir()
     with pytest.raises(SystemExit, match="no checkpoints"):
         wsr_probe.curves([str(empty)])
+    for subcommand in (wsr_probe.curves, wsr_probe.plasticity):  # (was a traceback from numpy's generator)
+        with pytest.raises(SystemExit, match=r"--seed must be in \[0, 4294967295\], got -1"):
+            subcommand([str(empty)], seed=-1)
+    with pytest.raises(SystemExit, match="--seed must be in"):
+        wsr_probe.gaussian_demo(seed=-1)
+    for flags, message in (({"ratios": ()}, "at least one ratio above 0"), ({"ratios": (0.0,)}, "at least one ratio above 0"),
+                           ({"max_eval_steps": 0}, "--max-eval-steps must be a positive integer")):  # (both ran: nonsense)
+        with pytest.raises(SystemExit, match=message):
+            wsr_probe.feasible(str(empty), **flags)
     old = str(tmp_path / "old")
     for step in (100, 200):
         write_checkpoint(old, step, np.ones((1, 2)), np.ones((2, 1)), version=0)
