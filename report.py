@@ -10,7 +10,9 @@ env, method and sparsity. A cell's score is each seed's final performance divide
 performance of dense SAC on the same env (%), reported as mean ± std over seeds with the seed count,
 and the paper's own value beside it where the paper has that cell (paper_results.csv, Tables 1-5).
 Aggregates across envs use rliable: the IQM of normalized scores with 95% stratified-bootstrap CIs,
-and the probability that each PlaD variant improves on each baseline. Unfinished, failed and missing
+and the probability that each PlaD variant improves on each baseline. Beside the scores: the env data and
+training FLOPs of each cell, the plasticity metrics, and Figs. 4 and 24's training signals (critic loss,
+Q-value, the buffer's policy distance; stability.png over training). Unfinished, failed and missing
 runs are listed, never dropped silently; a cell whose runs have different step counts is refused.
 """
 
@@ -37,6 +39,14 @@ EXTRA_TAG = "charts/extra_env_steps"  # env steps taken outside the step counter
 FLOPS_TAG = "charts/train_flops"  # the training scripts' training FLOPs so far (their update_flops)
 PLASTICITY_METRICS = (cp.dormant_tag(0.025), cp.dormant_tag(0.0), "srank", "effective_rank", "feature_norm",
                       "param_norm", "grad_norm", "grown")  # the report's plasticity section, in this order
+# The training signals of Fig. 4 (critic loss, Q-value) and Fig. 24 (App. B.2's policy distance of the
+# buffer's oldest data): name -> the tags averaged, per script (the first set a run logged all of): SAC's
+# twin critics averaged, DQN's one Q-network. A run that logged none of a signal's sets has no such signal.
+TRAINING_SIGNALS = {"critic_loss": (("losses/qf1_loss", "losses/qf2_loss"), ("losses/td_loss",)),
+                    "q_value": (("losses/qf1_values", "losses/qf2_values"), ("losses/q_values",)),
+                    "policy_distance": (("plasticity/policy_distance",),)}
+SIGNAL_NAMES = {"critic_loss": "critic loss (TD error², batch mean)", "q_value": "Q-value (batch mean)",
+                "policy_distance": "policy distance of the oldest 256 (App. B.2)"}
 DENSE = "dense"
 PAPER_ROW = {"plad-text": "plad", "plad-reference": "plad"}  # every reading of PlaD sits beside the paper's one PlaD row
 # Flags that never make two runs different experiments (seeds, bookkeeping, logging, output).
@@ -97,15 +107,17 @@ def fail(msg: str):
 
 def read_scalars(run_dir: str) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
     """(steps, values) of every scalar the report uses (the evaluations, the uncounted env steps, the
-    training FLOPs, the plasticity metrics), through TensorBoard's own reader (which drops the events a
-    resumed run purged, as TensorBoard does); a tag the run never logged is absent."""
+    training FLOPs, the plasticity metrics, the training signals of Figs. 4 and 24), through TensorBoard's
+    own reader (which drops the events a resumed run purged, as TensorBoard does); a tag the run never
+    logged is absent."""
     from tensorboard.backend.event_processing import event_accumulator
 
     acc = event_accumulator.EventAccumulator(run_dir, size_guidance={event_accumulator.SCALARS: 0})
     acc.Reload()
     out = {}
+    signal_tags = {tag for sets in TRAINING_SIGNALS.values() for tags in sets for tag in tags}
     for tag in acc.Tags()["scalars"]:
-        if tag in (EVAL_TAG, EXTRA_TAG, FLOPS_TAG) or plasticity_metric(tag):
+        if tag in (EVAL_TAG, EXTRA_TAG, FLOPS_TAG) or tag in signal_tags or plasticity_metric(tag):
             events = acc.Scalars(tag)
             out[tag] = (np.array([e.step for e in events], dtype=np.int64), np.array([e.value for e in events], dtype=np.float64))
     return out
@@ -117,6 +129,17 @@ def plasticity_metric(tag: str) -> Optional[Tuple[str, str]]:
     if parsed is None or parsed[2] or parsed[0] not in PLASTICITY_METRICS:
         return None
     return parsed[0], parsed[1]
+
+
+def training_signal(r: "RunRecord", name: str) -> Optional[Tuple[np.ndarray, np.ndarray]]:
+    """(steps, values) of one of the training signals (TRAINING_SIGNALS): the mean of its tags at the steps they
+    all logged; None if the run logged none of its tag sets."""
+    for tags in TRAINING_SIGNALS[name]:
+        if all(tag in r.scalars for tag in tags):
+            steps = functools.reduce(np.intersect1d, [r.scalars[tag][0] for tag in tags])
+            values = [r.scalars[tag][1][np.searchsorted(r.scalars[tag][0], steps)] for tag in tags]
+            return steps, np.mean(values, axis=0)
+    return None
 
 
 def value_at(series: Tuple[np.ndarray, np.ndarray], step: int, default: float = 0.0) -> float:
@@ -271,6 +294,13 @@ def final_plasticity(r: "RunRecord", metric: Tuple[str, str], last_k: int, step:
     return final_performance(series[0], series[1], last_k, step)
 
 
+def final_signal(r: "RunRecord", name: str, last_k: int, step: int) -> float:
+    """One of the training signals (TRAINING_SIGNALS) at the end (or at `step`): the mean of its last
+    `last_k` logged values at or before it. NaN if the run never logged it."""
+    series = training_signal(r, name)
+    return float("nan") if series is None else final_performance(series[0], series[1], last_k, step)
+
+
 @dataclass
 class Cell:
     env: str
@@ -284,6 +314,7 @@ class Cell:
     env_steps: np.ndarray  # per seed, env steps taken by `steps` (env_steps_taken)
     flops: np.ndarray  # per seed, training FLOPs spent by `steps` (train_flops)
     plasticity: Dict[Tuple[str, str], np.ndarray]  # (metric, network) -> per seed, final_plasticity
+    signals: Dict[str, np.ndarray]  # TRAINING_SIGNALS name -> per seed, final_signal (NaN: not logged)
 
     @property
     def mean(self) -> float:
@@ -326,7 +357,7 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
     groups = defaultdict(list)
     for r in records:
         groups[(r.env, r.method, r.sparsity, r.variant)].append(r)
-    finals, taken, flops, plasticity = {}, {}, {}, {}
+    finals, taken, flops, plasticity, signals = {}, {}, {}, {}, {}
     for key, group in groups.items():
         steps = sorted({at_step or r.total_timesteps for r in group})
         if len(steps) > 1:
@@ -339,6 +370,7 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
         flops[key] = np.array([train_flops(r, steps[0]) for r in group])
         metrics = sorted({m for r in group for m in map(plasticity_metric, r.scalars) if m})
         plasticity[key] = {m: np.array([final_plasticity(r, m, last_evals, steps[0]) for r in group]) for m in metrics}
+        signals[key] = {name: np.array([final_signal(r, name, last_evals, steps[0]) for r in group]) for name in TRAINING_SIGNALS}
     dense = {}
     for (env, method, sparsity, variant), (steps, _, values) in finals.items():
         if method == DENSE:
@@ -351,7 +383,7 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
         reference = dense.get(env)
         normalized = values / reference * 100.0 if reference else np.full(len(values), np.nan)
         cells[key] = Cell(env, key[1], key[2], key[3], steps, seeds, values, normalized, taken[key], flops[key],
-                          plasticity[key])
+                          plasticity[key], signals[key])
     return cells
 
 
@@ -525,6 +557,26 @@ def plasticity_tables(cells: Dict[tuple, Cell], last_k: int) -> str:
     return "\n".join(out)
 
 
+def signal_tables(cells: Dict[tuple, Cell], last_k: int) -> str:
+    """The training signals (Figs. 4 and 24) of each cell at the step scored (the mean of its last K logged
+    values), mean ± std over the seeds that logged them."""
+    shown = [c for c in sorted_cells(cells) if any(np.isfinite(v).any() for v in c.signals.values())]
+    if not shown:
+        return ""
+    out = [f"## Training stability (Figs. 4 and 24)\n\nAt the step scored: the mean of each run's last {last_k} "
+           "logged values (losses every --log-freq steps, the policy distance every --track-wsr-freq), then mean ± std "
+           "over seeds; SAC's two critics averaged. Over training: stability.png.\n",
+           "| env | method | " + " | ".join(SIGNAL_NAMES[name] for name in TRAINING_SIGNALS) + " |",
+           "|---|---|" + "---|" * len(TRAINING_SIGNALS)]
+    for c in shown:
+        values = []
+        for name in TRAINING_SIGNALS:
+            v = c.signals[name][np.isfinite(c.signals[name])]
+            values.append("-" if not len(v) else f"{np.mean(v):.4g}" + (f" ± {np.std(v, ddof=1):.3g}" if len(v) > 1 else ""))
+        out.append(f"| {c.env} | {cell_label(c)} (n={len(c.seeds)}) | " + " | ".join(values) + " |")
+    return "\n".join(out) + "\n"
+
+
 def plasticity_csv_rows(cells: Dict[tuple, Cell]) -> List[dict]:
     rows = []
     for c in sorted_cells(cells):
@@ -651,6 +703,29 @@ def seed_curves(group: List[RunRecord], series, at_step: Optional[int], x: str):
     return xs, values.mean(0), values.std(0, ddof=1) if len(group) > 1 else np.zeros(len(steps))
 
 
+def method_groups(records: List[RunRecord], env: str) -> Dict[tuple, List[RunRecord]]:
+    """The runs of one env by (method, sparsity, variant), in the tables' order of methods."""
+    groups = defaultdict(list)
+    for r in records:
+        if r.env == env:
+            groups[(r.method, r.sparsity, r.variant)].append(r)
+    return {key: groups[key] for key in sorted(groups, key=lambda k: (method_rank(k[0]), str(k)))}
+
+
+def draw_methods(ax, groups: Dict[tuple, List[RunRecord]], series, at_step: Optional[int], x: str, linewidth=1.0, alpha=0.12):
+    """One line per method (the mean over its seeds that have `series`, a ± std band), dense SAC dashed black."""
+    for (method, sparsity, variant), runs in groups.items():
+        group = [r for r in runs if series(r) is not None]
+        curve = seed_curves(group, series, at_step, x) if group else None
+        if curve is None:
+            continue
+        xs, mean, std = curve
+        label = method + (f" {sparsity:g}" if sparsity is not None else "") + (f" [{variant}]" if variant else "") + f" (n={len(group)})"
+        line, = ax.plot(xs, mean, "--" if method == DENSE else "-", color="k" if method == DENSE else None, label=label,
+                        linewidth=linewidth)
+        ax.fill_between(xs, mean - std, mean + std, color=line.get_color(), alpha=alpha)
+
+
 def plot_curves(records: List[RunRecord], path: str, at_step: Optional[int], x: str = "env-steps"):
     """Fig. 6's layout: per env, eval return against steps (or env steps taken), mean ± std band over
     seeds, one line per method and sparsity, dense SAC dashed. Seeds are averaged at the evaluation
@@ -663,19 +738,7 @@ def plot_curves(records: List[RunRecord], path: str, at_step: Optional[int], x: 
     envs = sorted({r.env for r in records})
     fig, axes = plt.subplots(1, len(envs), figsize=(5.5 * len(envs), 4), squeeze=False)
     for ax, env in zip(axes[0], envs):
-        groups = defaultdict(list)
-        for r in records:
-            if r.env == env:
-                groups[(r.method, r.sparsity, r.variant)].append(r)
-        for (method, sparsity, variant) in sorted(groups, key=lambda k: (method_rank(k[0]), str(k))):
-            group = groups[(method, sparsity, variant)]
-            curve = seed_curves(group, lambda r: (r.steps, r.returns), at_step, x)
-            if curve is None:
-                continue
-            steps, mean, std = curve
-            label = method + (f" {sparsity:g}" if sparsity is not None else "") + (f" [{variant}]" if variant else "") + f" (n={len(group)})"
-            line, = ax.plot(steps, mean, "--" if method == DENSE else "-", color="k" if method == DENSE else None, label=label)
-            ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.15)
+        draw_methods(ax, method_groups(records, env), lambda r: (r.steps, r.returns), at_step, x, linewidth=1.5, alpha=0.15)
         ax.set_title(env)
         ax.set_xlabel(X_LABELS[x])
         ax.set_ylabel("eval return (deterministic policy)")
@@ -698,29 +761,43 @@ def plot_plasticity(records: List[RunRecord], path: str, at_step: Optional[int],
     fig, axes = plt.subplots(len(rows), len(PLASTICITY_METRICS), figsize=(3.6 * len(PLASTICITY_METRICS), 2.8 * len(rows)),
                              squeeze=False)
     for (env, net), axrow in zip(rows, axes):
-        groups = defaultdict(list)
-        for r in records:
-            if r.env == env:
-                groups[(r.method, r.sparsity, r.variant)].append(r)
+        groups = method_groups(records, env)
         for ax, metric in zip(axrow, PLASTICITY_METRICS):
             tag = cp.plasticity_tag(metric, net)
-            for key in sorted(groups, key=lambda k: (method_rank(k[0]), str(k))):
-                group = [r for r in groups[key] if tag in r.scalars]
-                curve = seed_curves(group, lambda r: r.scalars[tag], at_step, x) if group else None
-                if curve is None:
-                    continue
-                xs, mean, std = curve
-                method, sparsity, variant = key
-                label = method + (f" {sparsity:g}" if sparsity is not None else "") + (f" [{variant}]" if variant else "")
-                line, = ax.plot(xs, mean, "--" if method == DENSE else "-", color="k" if method == DENSE else None,
-                                label=label, linewidth=1.0)
-                ax.fill_between(xs, mean - std, mean + std, color=line.get_color(), alpha=0.12)
+            draw_methods(ax, groups, lambda r: r.scalars.get(tag), at_step, x)
             ax.set_title(f"{env} {net}\n{PLASTICITY_NAMES[metric]}", fontsize=8)
             ax.tick_params(labelsize=7)
             ax.grid(alpha=0.3)
         axrow[0].legend(fontsize=6)
     for ax in axes[-1]:
         ax.set_xlabel(X_LABELS[x], fontsize=7)
+    save_figure(fig, path)
+    return True
+
+
+def plot_stability(records: List[RunRecord], path: str, at_step: Optional[int], x: str) -> bool:
+    """Fig. 4's layout: per env, the critic loss, the Q-value, the policy distance (Fig. 24) and the eval
+    return against steps, one line per method (mean ± std band over seeds). False (nothing written) when no
+    run logged any of them."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    envs = sorted({r.env for r in records if any(training_signal(r, name) for name in TRAINING_SIGNALS)})
+    if not envs:
+        return False
+    panels = [(SIGNAL_NAMES[name], lambda r, name=name: training_signal(r, name)) for name in TRAINING_SIGNALS]
+    panels.append(("eval return (deterministic policy)", lambda r: (r.steps, r.returns)))
+    fig, axes = plt.subplots(len(envs), len(panels), figsize=(4.5 * len(panels), 3.2 * len(envs)), squeeze=False)
+    for env, axrow in zip(envs, axes):
+        groups = method_groups(records, env)
+        for ax, (title, series) in zip(axrow, panels):
+            draw_methods(ax, groups, series, at_step, x)
+            ax.set_title(f"{env}: {title}", fontsize=9)
+            ax.set_xlabel(X_LABELS[x], fontsize=8)
+            ax.grid(alpha=0.3)
+        axrow[0].legend(fontsize=7)
     save_figure(fig, path)
     return True
 
@@ -786,6 +863,8 @@ def main(argv: Optional[List[str]] = None) -> str:
         fail(f"--at-step must be a positive integer, got {args.at_step}")
     if args.bootstrap_reps <= 0:
         fail(f"--bootstrap-reps must be a positive integer, got {args.bootstrap_reps}")
+    if not 0 <= args.bootstrap_seed < 2**32:
+        fail(f"--bootstrap-seed must be in [0, {2**32 - 1}], got {args.bootstrap_seed}")
     sweep_methods.cache_clear()  # a sweep.json may have changed since an earlier call in this process
     unreadable = []
     records = load_runs(args.folders, unreadable)
@@ -812,6 +891,7 @@ def main(argv: Optional[List[str]] = None) -> str:
     if no_dense:
         not_counted += [f"env {env}: no finished dense SAC run to normalize by" for env in no_dense]
     text.append(plasticity_tables(cells, args.last_evals))
+    text.append(signal_tables(cells, args.last_evals))
     text.append("### Not counted\n\n" + ("\n".join(f"- {line}" for line in not_counted) if not_counted else "none") + "\n")
     report = "\n".join(text)
     written = []
@@ -826,6 +906,8 @@ def main(argv: Optional[List[str]] = None) -> str:
             written = ["curves.png", "sparsity.png"]
             if plot_plasticity(ok, os.path.join(out_dir, "plasticity.png"), args.at_step, args.x):
                 written.append("plasticity.png")
+            if plot_stability(ok, os.path.join(out_dir, "stability.png"), args.at_step, args.x):
+                written.append("stability.png")
     except OSError as e:
         fail(f"--out {out_dir!r}: the report cannot be written ({e.strerror})")
     print(report)

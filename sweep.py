@@ -209,6 +209,9 @@ SWEEP_OWNS = {"--env-id": "--envs", "--seed": "--seeds", "--total-timesteps": "t
 
 def expand(args: Args, extra: List[str]) -> List[Run]:
     """The grid's runs, in launch order: seed-major, so that a grid cut short has whole seeds."""
+    empty = [f"--{n}" for n in ("envs", "methods", "seeds") if getattr(args, n) == ()]
+    if empty:  # (an empty one was taken as not given: the whole grid's, or no run at all in custom)
+        fail(f"{', '.join(empty)} given without a value; leave a flag out for the grid's own")
     if args.grid == "custom":
         missing = [f"--{n}" for n in ("envs", "methods", "seeds") if getattr(args, n) is None]
         if missing:

@@ -235,6 +235,8 @@ def test_a_failed_report_keeps_the_previous_one_and_says_why_in_one_line(tmp_pat
     (out / "report.md").write_text("the previous report")
     with pytest.raises(SystemExit, match="--bootstrap-reps must be a positive integer, got 0"):
         report.main([str(tmp_path), "--out", str(out), "--no-plots", "--bootstrap-reps", "0"])
+    with pytest.raises(SystemExit, match=r"--bootstrap-seed must be in \[0, 4294967295\], got -1"):  # (numpy's ValueError)
+        report.main([str(tmp_path), "--out", str(out), "--no-plots", "--bootstrap-seed", "-1"])
 
     def broken(*args):
         raise RuntimeError("a fault while the tables are made")
@@ -348,7 +350,9 @@ def test_sweep_refuses_bad_input():
                           (["repro", "--status-freq", "0"], "--status-freq must be a positive"),  # a table every poll
                           (["repro", "--launcher", "slurm", "--timeout-min", "0"], "--timeout-min must be a positive"),
                           (["repro", "--launcher", "slurm", "--signal-delay-s", "50000"], "--signal-delay-s must be in"),
-                          (["repro", "--seeds", "-1"], r"--seed must be in \[0, 2147483647\], got -1")):  # numpy's traceback in every run
+                          (["repro", "--seeds", "-1"], r"--seed must be in \[0, 2147483647\], got -1"),  # numpy's traceback in every run
+                          (["table1", "--envs"], "--envs given without a value"),  # ran all of Table 1's envs
+                          (["custom", "--envs", "Hopper-v4", "--methods", "--seeds", "1"], "--methods given without")):  # 0 runs
         with pytest.raises(SystemExit, match=message):
             sweep.main(argv + ["--dry-run"])
 
@@ -593,6 +597,30 @@ def test_report_shows_the_env_data_and_plasticity_of_each_cell_and_plots_against
                       if r["method"] == "plad")["env_steps_taken"]) == 4000
     for png in ("curves.png", "plasticity.png"):
         assert os.path.getsize(tmp_path / "report" / png) > 0
+    assert not (tmp_path / "report" / "stability.png").exists()  # (no run logged the critics' losses)
     runs = report.load_runs((str(tmp_path),))
     plad_run = next(r for r in runs if r.method == "plad")
     assert [report.env_steps_taken(plad_run, s) for s in (750, 1500, 2250, 3000)] == [750, 2000, 3250, 4000]
+
+
+def test_report_shows_fig4s_critic_loss_and_q_value_of_each_cell(tmp_path):
+    """Fig. 4 (PlaD with and without DWR): per cell the critic loss and Q-value at the step scored, each
+    run's last --last-evals logs of the twin critics' mean, then mean ± std over seeds; DQN's one
+    Q-network (losses/td_loss, losses/q_values) where a run logged no twin critics; Fig. 24's policy
+    distance; stability.png drawn. Catches: one twin only, the first logs instead of the last, a cell's
+    seeds not pooled, a DQN run's losses not read."""
+    for seed, (loss1, loss2, q1) in ((1, ({2000: 2, 3000: 4}, {2000: 4, 3000: 6}, 100)),  # means 3, 5 -> 4
+                                     (2, ({2000: 6, 3000: 8}, {2000: 8, 3000: 10}, 120))):  # 7, 9 -> 8: 6 ± 2.83
+        scalars = {"losses/qf1_loss": {1000: 99, **loss1}, "losses/qf2_loss": {1000: 99, **loss2},
+                   "losses/qf1_values": {2000: q1, 3000: q1}, "losses/qf2_values": {2000: 50, 3000: 50},
+                   "plasticity/policy_distance": {2000: 0.1 * seed + 0.2, 3000: 0.1 * seed + 0.4}}  # 0.4, 0.5
+        write_run(tmp_path, f"plad{seed}", H, "plad", seed, [0, 100, 350, 350], scalars=scalars)
+        write_run(tmp_path, f"nodwr{seed}", H, "plad", seed, [0, 100, 350, 350], dwr=False,
+                  scalars={tag: {step: 10 * v for step, v in points.items()} for tag, points in scalars.items()})
+    write_run(tmp_path, "dense1", H, "dense", 1, [0, 100, 350, 350], scalars={"losses/td_loss": {2000: 1.5, 3000: 2.5}})
+    report.main([str(tmp_path), "--last-evals", "2", "--bootstrap-reps", "50"])
+    text = open(tmp_path / "report" / "report.md").read()
+    assert "| HalfCheetah-v4 | plad 0.9 (n=2) | 6 ± 2.83 | 80 ± 7.07 | 0.45 ± 0.0707 |" in text  # Q: (100+50)/2, (120+50)/2
+    assert "| HalfCheetah-v4 | plad-no-dwr 0.9 (n=2) | 60 ± 28.3 | 800 ± 70.7 | 4.5 ± 0.707 |" in text
+    assert "| HalfCheetah-v4 | dense (n=1) | 2 | - | - |" in text
+    assert os.path.getsize(tmp_path / "report" / "stability.png") > 0
