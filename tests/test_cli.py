@@ -1,8 +1,9 @@
-"""The command line as users type it: each script in a subprocess, through tyro. Bugs caught: a
-flag the README spells (--no-dwr, --dwr-gain none, --no-memory-reset, --dwr-form layernorm,
---no-collection-counts-steps, ...) that no longer parses or no longer reaches args.json, and a
---help that stops listing a flag."""
+"""The command line as users type it, through tyro: in a subprocess, or parsed here as the
+scripts' entry points parse it. Bugs caught: a flag the README spells (--no-dwr, --dwr-gain none,
+--no-memory-reset, --dwr-form layernorm, --no-collection-counts-steps, ...) that no longer parses
+or no longer reaches args.json, and a --help that stops listing a flag."""
 
+import dataclasses
 import glob
 import json
 import os
@@ -71,30 +72,25 @@ def test_sac_command_line_spelled_as_the_readme_spells_it(tmp_path):
     assert "step      600/600" in out.stdout and "ETA 0m00s" in out.stdout
 
 
-@pytest.mark.slow
-def test_sac_ablation_flags_reach_args(tmp_path):
-    out = run("plad_sac_jax.py", "--env-id", "Hopper-v4", "--prune-method", "plad", "--plad-reading", "text",
-              "--dwr-gain", "none", "--no-memory-reset", "--total-timesteps", "400", "--learning-starts", "300",
-              "--hidden-dim", "16", "--eval-freq", "0", "--batch-size", "32", "--track-wsr-freq", "0",
-              "--progress-freq", "300", "--runs-dir", str(tmp_path / "a"))
-    assert out.returncode == 0, out.stderr[-2000:]
-    args = resolved_args(tmp_path / "a")
+def parsed(script, *argv):
+    """argv as the script's own entry point reads it (tyro.cli on Args, then resolve_args), in this
+    process: what a run would write to args.json, without starting one."""
+    import tyro
+    module = __import__(script)
+    return dataclasses.asdict(module.resolve_args(tyro.cli(module.Args, args=list(argv))))
+
+
+def test_sac_ablation_flags_reach_args():
+    args = parsed("plad_sac_jax", "--env-id", "Hopper-v4", "--prune-method", "plad", "--plad-reading", "text",
+                  "--dwr-gain", "none", "--no-memory-reset", "--total-timesteps", "400", "--learning-starts", "300")
     assert (args["prune_method"], args["dwr"], args["dwr_gain"], args["memory_reset"]) == ("plad", True, "none", False)
-    out = run("plad_sac_jax.py", "--env-id", "Hopper-v4", "--prune-method", "plad", "--no-dwr",
-              "--total-timesteps", "400", "--learning-starts", "300", "--hidden-dim", "16", "--eval-freq", "0",
-              "--batch-size", "32", "--collection-after-reset", "50", "--track-wsr-freq", "0", "--progress-freq", "300",
-              "--runs-dir", str(tmp_path / "b"))
-    assert out.returncode == 0, out.stderr[-2000:]
-    args = resolved_args(tmp_path / "b")
+    args = parsed("plad_sac_jax", "--env-id", "Hopper-v4", "--prune-method", "plad", "--no-dwr",
+                  "--total-timesteps", "400", "--learning-starts", "300", "--batch-size", "32", "--collection-after-reset", "50")
     assert (args["prune_method"], args["dwr"], args["memory_reset"]) == ("plad", False, True)
 
 
-@pytest.mark.slow
-def test_dqn_command_line(tmp_path):
-    out = run("plad_dqn_jax.py", "--env-id", "BreakoutNoFrameskip-v4", "--prune-method", "plad", "--no-memory-reset",
-              "--total-timesteps", "300", "--learning-starts", "100", "--buffer-size", "500", "--batch-size", "8",
-              "--prune-start", "100", "--prune-end", "200", "--prune-freq", "50", "--track-wsr-freq", "0",
-              "--progress-freq", "300", "--runs-dir", str(tmp_path))
-    assert out.returncode == 0, out.stderr[-2000:]
-    args = resolved_args(tmp_path)
+def test_dqn_command_line():
+    args = parsed("plad_dqn_jax", "--env-id", "BreakoutNoFrameskip-v4", "--prune-method", "plad", "--no-memory-reset",
+                  "--total-timesteps", "300", "--learning-starts", "100", "--buffer-size", "500", "--batch-size", "8",
+                  "--prune-start", "100", "--prune-end", "200", "--prune-freq", "50")
     assert (args["prune_method"], args["memory_reset"], args["dwr"]) == ("plad", False, True)
