@@ -242,7 +242,10 @@ def writable_outputs(runs: List[str], out: Optional[str]) -> str:
 
 
 def check_one_configuration(runs: List[str]):
-    """Several runs are seeds of one configuration: one script, env, method and sparsity, each run once."""
+    """At least one run; several are seeds of one configuration: one script, env, method and sparsity, each
+    run once."""
+    if not runs:  # (was os.path.commonpath's traceback on an empty list)
+        fail("give at least one run folder (a folder with checkpoints/)")
     if len(runs) < 2:
         return
     real = [os.path.realpath(r) for r in runs]

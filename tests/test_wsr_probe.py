@@ -204,6 +204,9 @@ def test_bad_runs_get_one_line_and_nothing_is_written(tmp_path):
     empty.mkdir()
     with pytest.raises(SystemExit, match="no checkpoints"):
         wsr_probe.curves([str(empty)])
+    for subcommand in (wsr_probe.curves, wsr_probe.plasticity):
+        with pytest.raises(SystemExit, match="give at least one run folder"):  # (was commonpath's traceback)
+            subcommand([])
     for subcommand in (wsr_probe.curves, wsr_probe.plasticity):  # (was a traceback from numpy's generator)
         with pytest.raises(SystemExit, match=r"--seed must be in \[0, 4294967295\], got -1"):
             subcommand([str(empty)], seed=-1)
