@@ -337,7 +337,10 @@ def usable(records: List[RunRecord], at_step: Optional[int]) -> Tuple[List[RunRe
     ok, left_out = [], []
     for r in records:
         reached = int(r.steps.max()) if len(r.steps) else 0
-        if not len(r.steps):
+        if not len(r.steps) and "target_network_frequency" in r.args:  # (an Args field of plad_dqn_jax.py only)
+            left_out.append((r, "a DQN run: no evaluations while training, nothing to score (its analysis: "
+                                "wsr_probe.py; docs/dqn-and-probe.md)"))
+        elif not len(r.steps):
             left_out.append((r, "no evaluation (eval/episodic_return) in its events"))
         elif at_step is None and not r.finished:
             left_out.append((r, f"unfinished (last evaluation at step {reached} of {r.total_timesteps})"))
@@ -507,7 +510,7 @@ def env_data_table(cells: Dict[tuple, Cell]) -> str:
            "(charts/extra_env_steps: the reference reading's refill after every memory reset). A \"% of dense SAC\" "
            "compares equal data only where that column is 100%. Training FLOPs: charts/train_flops by the step "
            "scored, the sparse-training papers' count (docs/implementation-notes.md, \"Training FLOPs\"), the mean "
-           "over the runs that logged it (it does not depend on the seed); - where none did (DQN, runs from before "
+           "over the runs that logged it (it does not depend on the seed); - where none did (runs from before "
            "the count).\n",
            "| env | method | counted steps | env steps taken (mean) | % of dense SAC's | training FLOPs (mean) | % of dense SAC's |",
            "|---|---|---|---|---|---|---|"]

@@ -174,6 +174,11 @@ def test_report_lists_runs_it_cannot_read_or_count_and_never_crashes(tmp_path):
     evaluation (or --at-step past all of them) crashed in matplotlib after writing report.md."""
     runs = tmp_path / "runs"
     write_run(runs, "noeval", H, "dense", 1, [])  # as --eval-freq 0 writes it
+    dqn_run = write_run(runs, "dqn", H, "dense", 1, [])  # the DQN script evaluates nothing while training
+    with open(os.path.join(dqn_run, "args.json")) as f:
+        args = json.load(f)
+    with open(os.path.join(dqn_run, "args.json"), "w") as f:
+        json.dump({**args, "target_network_frequency": 1000}, f)
     for name, text in (("garbage", "{not json"), ("a_list", "[1, 2]"), ("no_env", '{"seed": 1}')):
         (runs / name).mkdir()
         (runs / name / "args.json").write_text(text)
@@ -182,7 +187,8 @@ def test_report_lists_runs_it_cannot_read_or_count_and_never_crashes(tmp_path):
         text = (tmp_path / "out" / "report.md").read_text()
         section = text[text.index("### Not counted"):]
         for name, why in (("garbage", "args.json cannot be read"), ("a_list", "not a JSON object"),
-                          ("no_env", "has no 'env_id'"), ("noeval", "no evaluation")):
+                          ("no_env", "has no 'env_id'"), ("noeval", "no evaluation"),
+                          ("dqn", "a DQN run: no evaluations while training")):
             assert name in section and why in section, (name, section)
         assert out_dir == str(tmp_path / "out") and not (tmp_path / "out" / "curves.png").exists()
 
