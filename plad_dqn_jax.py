@@ -447,8 +447,10 @@ def train(args, resumed: Optional[dict], stop) -> str:
             loop.mask_updates += 1
             loop.prune_due = False
 
-        # TRY NOT TO MODIFY: the plasticity metrics of Section 4 (WSR, gradient shrinkage, overlap), every k steps
-        if args.track_wsr_freq and global_step % args.track_wsr_freq == 0 and rb.can_sample(args.probe_batch_size):
+        # TRY NOT TO MODIFY: the plasticity metrics of Section 4 (WSR, gradient shrinkage, overlap), every k steps;
+        # the memory is needed only to draw the probe batch, once (a memory reset at a measurement's step skips nothing)
+        if args.track_wsr_freq and global_step % args.track_wsr_freq == 0 and (
+                probe_batch is not None or rb.can_sample(args.probe_batch_size)):
             if probe_batch is None:
                 probe_batch = rb.sample(args.probe_batch_size)
             weights = jax.device_get(used_weights(state.q_params, masks, args))

@@ -108,6 +108,7 @@ def test_end_to_end_trains_prunes_and_logs_plasticity(tmp_path):
     args = dataclasses.replace(
         dqn.Args(), total_timesteps=700, learning_starts=200, buffer_size=1000, batch_size=8, train_frequency=4,
         target_network_frequency=100, prune_method="magnitude", prune_start=200, prune_end=500, prune_freq=100,
+        memory_reset=True, memory_reset_interval=350, collection_after_reset=50,
         track_wsr_freq=175, probe_batch_size=16, log_freq=100, progress_freq=700, checkpoint_freq=175,
         save_model=True, runs_dir=str(tmp_path))
     run_dir = dqn.main(args)
@@ -133,7 +134,9 @@ def test_end_to_end_trains_prunes_and_logs_plasticity(tmp_path):
     old = dqn.read_checkpoint(ckpts[-2])
     kernels = lambda c: [v["kernel"] for v in c["state"]["q_params"]["params"].values()]  # noqa: E731
     per_layer = [np.mean(np.abs(new) < np.abs(prev)) for new, prev in zip(kernels(ckpt), kernels(old))]
-    assert ea.Scalars("plasticity/wsr_mean")[-1].step == 700
+    # every k steps after the first (the reference), the memory reset's step at 350 included: it was skipped,
+    # because the memory could not give a probe batch, which only the first measurement draws
+    assert [e.step for e in ea.Scalars("plasticity/wsr_mean")] == [350, 525, 700]
     assert ea.Scalars("plasticity/wsr_mean")[-1].value == pytest.approx(np.mean(per_layer), abs=1e-6)
     assert ea.Scalars("plasticity/wsr")[-1].value == pytest.approx(np.sum(per_layer), abs=1e-5)
     # Training FLOPs from 600 to 700, after the last mask update (at 500): 25 updates (every 4th step) of
