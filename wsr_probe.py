@@ -83,9 +83,10 @@ def read_raw(path: str) -> dict:
         fail(str(e))
 
 
-def load_checkpoint(path: str) -> Checkpoint:
-    """One checkpoint, with the networks as they compute (Eq. 3 masks, Eq. 4 DWR if used)."""
-    raw = read_raw(path)
+def load_checkpoint(path: str, raw: Optional[dict] = None) -> Checkpoint:
+    """One checkpoint, with the networks as they compute (Eq. 3 masks, Eq. 4 DWR if used); `raw`: the file
+    as read_raw gives it, where the caller has read it already."""
+    raw = read_raw(path) if raw is None else raw
     version, algorithm = raw.get("format_version"), raw.get("algorithm")
     if algorithm not in SCRIPTS or version not in SUPPORTED_FORMATS[algorithm]:
         fail(f"checkpoint {path!r} has format {version!r} of algorithm {algorithm!r}; this probe reads "
@@ -369,7 +370,7 @@ def run_plasticity(run_dir: str, batch_size: int, seed: int) -> List[dict]:
     paths = checkpoint_paths(run_dir)
     newest = read_raw(paths[-1])
     algorithm = newest["algorithm"]
-    args = load_checkpoint(paths[-1]).args
+    args = load_checkpoint(paths[-1], newest).args
     batch = fixed_batch(newest, run_dir, algorithm, batch_size, seed)
     agent = make_agent(algorithm, args, batch, newest)
     rows, previous = [], None
@@ -382,7 +383,7 @@ def run_plasticity(run_dir: str, batch_size: int, seed: int) -> List[dict]:
                 metric, net, layer = parsed
                 rows.append(dict(step=int(raw["step"]), network=net, layer=layer or "model", metric=metric,
                                  value=float(value)))
-        ckpt = load_checkpoint(path)
+        ckpt = load_checkpoint(path, raw)
         net_masks = dict(zip(sac.PerNetwork._fields, masks)) if algorithm == "sac" else {"q_network": masks}
         if previous is not None:
             for net, weights in ckpt.networks.items():
