@@ -11,16 +11,10 @@ import os
 import sys
 
 import numpy as np
-from tensorboard.backend.event_processing import event_accumulator
+
+from dense_vs_plad import scalars  # (this folder's reader of a run's TensorBoard scalars)
 
 WINDOW = 25_000
-
-
-def scalars(run_dir: str) -> dict:
-    acc = event_accumulator.EventAccumulator(run_dir, size_guidance={event_accumulator.SCALARS: 0})
-    acc.Reload()
-    return {t: (np.array([e.step for e in acc.Scalars(t)]), np.array([e.value for e in acc.Scalars(t)]))
-            for t in acc.Tags()["scalars"]}
 
 
 def windows(series, last_step: int):
