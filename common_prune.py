@@ -1,5 +1,6 @@
-"""Pruning, DWR and the plasticity metrics, the one module `plad_sac_jax.py` and `plad_dqn_jax.py`
-share (and `wsr_probe.py` reads its metrics from).
+"""The algorithm's shared pieces: masks, sparsity distributions, the schedule, the prune rules, DWR,
+drop-and-grow, the memory-reset rule and the FLOPs count, as `plad_sac_jax.py` and `plad_dqn_jax.py` use
+them (the plasticity metrics are `plasticity.py`'s; the run plumbing is `run_plumbing.py`).
 
 A *mask tree* has the structure of a parameter tree: a 0/1 array (same shape and dtype as the
 weight) for each prunable kernel, `None` for every leaf that is never pruned (biases, scalars,
@@ -10,23 +11,23 @@ the rest is said where it is defined.
 Contents, each the one definition the project uses:
 - sparsity distributions: `erk_densities` (Evci et al. 2020), `uniform_densities`;
 - the polynomial schedule of Zhu & Gupta (2017): `polynomial_sparsity`, `is_prune_step`,
-  `target_counts`; and `resolve_schedule`, the two scripts' shared check and defaults of its flags,
-  and `check_run_flags`, their shared check that a run can train at all (plain Python, ValueError);
+  `target_counts`; `resolve_schedule`, the two scripts' shared check and defaults of its flags;
+  `memory_reset_due`, when PlaD's memory reset empties the buffer;
 - mask rules: `topk_mask`, `magnitude_prune`, `random_prune`, `random_masks`;
 - dynamic sparse training (SET, RigL, RLx2; only the SAC script uses them): `cosine_drop_fraction`,
   `drop_and_grow`, `set_update`, `rigl_update`, `restart_multipliers`, and `restart_moments`,
   which zeroes an optax optimizer's per-weight moments;
 - `apply_masks`; `sparsity_report` (host floats, for logging); `forward_flops` (the FLOPs count);
 - dynamic weight rescaling, Eq. 4 of the PlaD paper: `dwr_kernel`, `dwr`, `used_weights`;
-- the plasticity metrics of Section 4 (host floats, measured every k steps): `weight_shrinkage_ratio`
-  (Eq. 2), `layer_wsr`, `model_wsr`, `shrinking_set`, `overlap_coefficient`.
+- the invariants a copier's change could break: `unmasked_kernels` (pruned weights exactly 0) and
+  `output_layers` (the layers a network's output comes from, left out of DWR).
 """
 
-import dataclasses
 import math
 from typing import Any, Dict, Optional, Sequence
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -34,7 +35,7 @@ import optax
 PyTree = Any
 
 
-def _is_none(x) -> bool:
+def is_none(x) -> bool:
     return x is None
 
 
@@ -51,13 +52,13 @@ def layer_name(path) -> str:
 
 def named_kernels(tree: PyTree) -> Dict[str, Any]:
     """The prunable leaves of a parameter (or mask) tree, by layer name, in tree order."""
-    leaves = jax.tree_util.tree_flatten_with_path(tree, is_leaf=_is_none)[0]
+    leaves = jax.tree_util.tree_flatten_with_path(tree, is_leaf=is_none)[0]
     return {layer_name(p): x for p, x in leaves if x is not None and is_prunable(x)}
 
 
 def map_kernels(fn, masks: PyTree, *trees: PyTree) -> PyTree:
     """tree_map `fn(mask, *leaves)` over the masked kernels; None where the mask is None."""
-    return jax.tree_util.tree_map(lambda m, *xs: None if m is None else fn(m, *xs), masks, *trees, is_leaf=_is_none)
+    return jax.tree_util.tree_map(lambda m, *xs: None if m is None else fn(m, *xs), masks, *trees, is_leaf=is_none)
 
 
 def init_masks(params: PyTree) -> PyTree:
@@ -170,55 +171,6 @@ def resolve_schedule(prune_method: str, target_sparsity, total_timesteps: int, s
     return target, start, end
 
 
-SEED_RANGE = 2**31  # --seed in [0, 2**31): numpy's global seed takes [0, 2**32), and the eval envs add 20000 at most
-
-
-def changed_flags(args, names: Sequence[str]) -> list:
-    """The flags among `names` (fields of the scripts' Args) whose value differs from the field's default, as
-    a user spells them ("--prune-start"): the ones given. A check that refuses a flag the run would not use
-    refuses these (one given at its default value changes nothing either way)."""
-    defaults = {f.name: f.default for f in dataclasses.fields(args)}
-    return [f"--{n.replace('_', '-')}" for n in names if getattr(args, n) != defaults[n]]
-
-
-def flags_of_components_off(args, method: str, components: Dict[str, tuple]):
-    """One line refusing the flags of a PlaD component that this run does not have (both scripts), or None.
-    `components`: the component's name ("memory reset") -> (its switch "--memory-reset", whether it is on,
-    the names of its fields in Args). Given (not at their defaults), such flags would change nothing."""
-    for what, (switch, on, names) in components.items():
-        given = changed_flags(args, names)
-        if given and not on:
-            one = len(given) == 1
-            return (f"{', '.join(given)} {'sets' if one else 'set'} PlaD's {what}, which this run does not have "
-                    f"(--prune-method {method} without {switch}); drop {'it' if one else 'them'} or add {switch}")
-    return None
-
-
-def check_run_flags(seed: int, total_timesteps: int, learning_starts: int, buffer_size: int, memory_reset: bool,
-                    collection_after_reset: int, positive: Dict[str, float], periodic: Dict[str, int]) -> list:
-    """The two scripts' shared check that a run can train at all (plain Python). Raises ValueError,
-    one line naming the flags, for a seed that numpy refuses, a run that would never take a gradient
-    step or a coefficient that cannot work (`positive`: flag name -> value that must be finite and
-    > 0); returns warnings for periodic outputs (`periodic`: flag name -> frequency) that the run
-    would never reach."""
-    if not 0 <= seed < SEED_RANGE:
-        raise ValueError(f"--seed must be in [0, {SEED_RANGE - 1}], got {seed}")
-    for flag, value in positive.items():
-        if not (math.isfinite(value) and value > 0):
-            raise ValueError(f"--{flag} must be a finite number > 0, got {value}")
-    if learning_starts >= total_timesteps:
-        raise ValueError(f"--learning-starts ({learning_starts}) must be below --total-timesteps ({total_timesteps}): "
-                         "no gradient step would ever happen")
-    if learning_starts > buffer_size:
-        raise ValueError(f"--learning-starts ({learning_starts}) must not exceed --buffer-size ({buffer_size}): the buffer "
-                         "could never hold that many transitions, so no gradient step would ever happen")
-    if memory_reset and collection_after_reset > buffer_size:
-        raise ValueError(f"--collection-after-reset ({collection_after_reset}) must not exceed --buffer-size "
-                         f"({buffer_size}): after the first memory reset no gradient step would ever happen")
-    return [f"warning: --{flag} {freq} is beyond --total-timesteps {total_timesteps}: it never happens"
-            for flag, freq in periodic.items() if freq > total_timesteps]
-
-
 def target_counts(target_densities: PyTree, masks: PyTree, step: int, start: int, end: int) -> PyTree:
     """Weights each kernel keeps at `step`: every layer follows the polynomial schedule
     towards its own target density (as Jaxpruner schedules each layer's ERK sparsity), so
@@ -263,7 +215,7 @@ def magnitude_prune(params: PyTree, masks: PyTree, counts: PyTree) -> PyTree:
 
 
 def _uniform_scores(key: jax.Array, masks: PyTree) -> PyTree:
-    leaves, treedef = jax.tree_util.tree_flatten(masks, is_leaf=_is_none)
+    leaves, treedef = jax.tree_util.tree_flatten(masks, is_leaf=is_none)
     keys = iter(jax.random.split(key, len(leaves)))
     return jax.tree_util.tree_unflatten(
         treedef, [None if m is None else jax.random.uniform(next(keys), m.shape) for m in leaves]
@@ -337,7 +289,7 @@ def restart_multipliers(params: PyTree, new_masks: PyTree, grown: PyTree) -> PyT
     """0/1 multipliers over a whole parameter tree after a topology update: 0 at dropped and
     at grown weights (a grown weight starts from 0), 1 at kept weights and unmasked leaves."""
     return jax.tree_util.tree_map(
-        lambda m, g, p: jnp.ones_like(p) if m is None else m * (1 - g), new_masks, grown, params, is_leaf=_is_none
+        lambda m, g, p: jnp.ones_like(p) if m is None else m * (1 - g), new_masks, grown, params, is_leaf=is_none
     )
 
 
@@ -349,7 +301,7 @@ def restart_moments(optimizer, opt_state, multipliers: PyTree):
 
 def apply_masks(params: PyTree, masks: PyTree) -> PyTree:
     """Eq. 3: a = h * gamma for every masked kernel; other leaves unchanged."""
-    return jax.tree_util.tree_map(lambda m, w: w if m is None else w * m, masks, params, is_leaf=_is_none)
+    return jax.tree_util.tree_map(lambda m, w: w if m is None else w * m, masks, params, is_leaf=is_none)
 
 
 def sparsity_report(masks: PyTree) -> Dict[str, float]:
@@ -418,7 +370,7 @@ def dwr(params: PyTree, masks: PyTree, eps: float, gain: str = "fan-in", exclude
     """DWR over a tree: every masked kernel whose layer name does not start with one of
     `exclude` is rescaled by `dwr_kernel`; excluded kernels are only masked (Eq. 3), or left as
     they are with `masked=True` (see `dwr_kernel`)."""
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(masks, is_leaf=_is_none)
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(masks, is_leaf=is_none)
     skip = [m is None or layer_name(p).startswith(tuple(exclude)) for p, m in leaves]
     flat_params = treedef.flatten_up_to(params)
     out = []
@@ -443,158 +395,45 @@ def used_weights(params: PyTree, masks: PyTree, use_dwr: bool, eps: float, gain:
     return params if masked else apply_masks(params, masks)
 
 
-# --- Plasticity metrics (Section 4) -------------------------------------------------
+# --- Invariants a change to the scripts could break silently --------------------------------------
 
 
-def shrinking_weights(new: jax.Array, old: jax.Array) -> jax.Array:
-    """The weights whose magnitude decreased from `old` to `new` (the indicator of Eq. 2)."""
-    return jnp.abs(new) < jnp.abs(old)
+def unmasked_kernels(params: PyTree, masks: PyTree) -> list:
+    """The kernels (by layer name) holding a nonzero weight where their mask is 0. Every writer of raw
+    weights re-masks (Eq. 3: pruned weights stay exactly 0), and the scripts' used weights rely on it;
+    a write that does not (new noise, fresh weights) un-prunes the network. One device sync."""
+    weights, mask_k = named_kernels(params), named_kernels(masks)
+    leaks = jax.device_get({n: jnp.any((m == 0) & (weights[n] != 0)) for n, m in mask_k.items()})
+    return [n for n, leak in leaks.items() if leak]
 
 
-def shrinking_set(new_params: PyTree, old_params: PyTree) -> np.ndarray:
-    """The shrinking weights of all of a network's kernels, flattened into one boolean array
-    (the set whose overlap coefficient App. A follows)."""
-    new_k, old_k = named_kernels(new_params), named_kernels(old_params)
-    return np.concatenate([np.asarray(shrinking_weights(new_k[n], old_k[n])).ravel() for n in new_k])
+_PRODUCTS = ("dot_general", "conv_general_dilated")  # how a layer's kernel meets its input
 
 
-def weight_shrinkage_ratio(new: jax.Array, old: jax.Array) -> float:
-    """Eq. 2: the fraction of a layer's N^l weights whose magnitude decreased from the
-    checkpoint t - k (`old`) to step t (`new`). Applied to gradients in place of weights it
-    is the gradient shrinkage ratio of Appendix A."""
-    return float(jnp.mean(shrinking_weights(new, old)))
+def output_layers(apply, params: PyTree, *inputs) -> tuple:
+    """The kernels (by layer name) that a network's outputs come from directly, its output layers (kept out
+    of DWR): those whose product with their input reaches an output without passing through another kernel's
+    product. Read from the network's computation (its jaxpr), not from names: a layer added, removed or
+    renamed is seen as it is. `apply(params, *inputs)` is the network's forward pass."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(params)
+    jaxpr = jax.make_jaxpr(lambda *xs: apply(jax.tree_util.tree_unflatten(treedef, xs), *inputs))(
+        *(leaf for _, leaf in leaves)).jaxpr
+    kernel = {v: layer_name(p) for v, (p, leaf) in zip(jaxpr.invars, leaves) if is_prunable(leaf)}
+    source = {}  # var -> the kernels whose products it was last computed from
 
+    def var(x):  # (literals are constants: no source, no kernel)
+        return x if isinstance(x, jax.extend.core.Var) else None
 
-def layer_wsr(new_params: PyTree, old_params: PyTree) -> Dict[str, float]:
-    """Eq. 2 for every kernel of a network, by layer name."""
-    new_k, old_k = named_kernels(new_params), named_kernels(old_params)
-    return {name: weight_shrinkage_ratio(new_k[name], old_k[name]) for name in new_k}
-
-
-def model_wsr(layer_values: Dict[str, float], members: Sequence[str] = ()) -> float:
-    """The model's WSR, the paper's sum of Eq. 2 over the layers (Section 4.1). With `members`
-    (layer-name prefixes of an ensemble, e.g. twin critics "qf1", "qf2"): each member's sum,
-    averaged over the members, so an ensemble reads on the scale of one network."""
-    if members:
-        return float(np.mean([model_wsr({k: v for k, v in layer_values.items() if k.startswith(m)}) for m in members]))
-    return float(sum(layer_values.values()))
-
-
-def overlap_coefficient(x: jax.Array, y: jax.Array) -> float:
-    """|X & Y| / min(|X|, |Y|) of two sets given as boolean arrays (App. A, footnote 1);
-    0 when either set is empty."""
-    x, y = np.asarray(x, bool), np.asarray(y, bool)
-    smaller = min(x.sum(), y.sum())
-    return float((x & y).sum() / smaller) if smaller else 0.0
-
-
-# --- The field's plasticity metrics (beside Section 4's) -------------------------------
-# Each network's metrics on a batch, logged as plasticity/{metric}_{net}[/{layer}] (`plasticity_tag`).
-# Definitions and sources: docs/implementation-notes.md, "Plasticity metrics".
-
-DORMANT_TAUS = (0.025, 0.0)  # Plasticine's tau, and tau = 0: units that never fire on the batch
-SRANK_DELTA = 0.01  # Kumar et al. (2021)
-
-
-def plasticity_tag(metric: str, net: str, layer: str = "") -> str:
-    """The one naming of the plasticity scalars: plasticity/{metric}_{net}, per layer .../{layer}."""
-    return f"plasticity/{metric}_{net}" + (f"/{layer}" if layer else "")
-
-
-NETWORKS = ("actor", "critic", "q_network")  # the networks the two scripts measure
-
-
-def split_plasticity_tag(tag: str):
-    """(metric, net, layer) of a `plasticity_tag` (layer "" for the network's own value); None for a
-    tag of another form (Section 4's wsr_*, policy_distance, ...)."""
-    if not tag.startswith("plasticity/"):
-        return None
-    head, _, layer = tag[len("plasticity/"):].partition("/")
-    for net in NETWORKS:
-        if head.endswith(f"_{net}"):
-            return head[:-len(net) - 1], net, layer
-    return None
-
-
-def dormant_tag(tau: float) -> str:
-    return f"dormant_tau{tau:g}"
-
-
-def unit_scores(activations: jax.Array) -> jax.Array:
-    """ReDo (Sokar et al. 2023, Def. 3.1): each unit's mean |activation| over the batch (and, for a
-    conv layer, its positions), divided by the layer's mean of that over its units. The last axis
-    indexes the units; ReDo's 1e-9 keeps an all-zero layer finite (every unit then scores 0)."""
-    score = jnp.mean(jnp.abs(activations), axis=tuple(range(activations.ndim - 1)))
-    return score / (jnp.mean(score) + 1e-9)
-
-
-def dormant_ratio(activations: jax.Array, tau: float) -> jax.Array:
-    """The fraction of a layer's units that are tau-dormant (score <= tau, `unit_scores`)."""
-    return jnp.mean(unit_scores(activations) <= tau)
-
-
-def stable_rank(features: jax.Array, delta: float = SRANK_DELTA) -> jax.Array:
-    """srank_delta of Kumar et al. (2021): the fewest singular values of the (batch, features)
-    matrix whose sum reaches 1 - delta of the sum of all; 0 for a zero matrix. (Not the
-    ||F||_F^2 / ||F||_2^2 that some code also calls stable rank.)"""
-    s = jnp.linalg.svd(features, compute_uv=False)
-    total = jnp.sum(s)
-    below = jnp.sum(jnp.cumsum(s) < (1.0 - delta) * total)  # singular values still short of 1 - delta
-    return jnp.where(total > 0, below + 1, 0)
-
-
-def effective_rank(features: jax.Array) -> jax.Array:
-    """Roy & Vetterli (2007): exp of the entropy of the normalized singular values p_i = s_i / sum s
-    (0 log 0 = 0); 0 for a zero matrix."""
-    s = jnp.linalg.svd(features, compute_uv=False)
-    total = jnp.sum(s)
-    p = s / jnp.where(total > 0, total, 1.0)
-    entropy = -jnp.sum(jnp.where(p > 0, p * jnp.log(jnp.where(p > 0, p, 1.0)), 0.0))
-    return jnp.where(total > 0, jnp.exp(entropy), 0.0)
-
-
-def feature_norm(features: jax.Array) -> jax.Array:
-    """The mean over the batch of each row's L2 norm."""
-    return jnp.mean(jnp.linalg.norm(features, axis=-1))
-
-
-def activation_metrics(members: Sequence[Dict[str, jax.Array]], net: str) -> Dict[str, jax.Array]:
-    """The activation-based metrics of one network, by tag. `members`: for each member of an
-    ensemble (one dict for a single network; the twin critics give two), its hidden layers'
-    outputs after the activation, by layer name, in order; the last layer's outputs are the
-    features. The network's dormant ratio pools every hidden unit of every member; the per-layer
-    ratios pool the members; the ranks and the feature norm are averaged over the members.
-    Jittable."""
-    out = {}
-    layers = list(members[0])
-    for tau in DORMANT_TAUS:
-        metric = dormant_tag(tau)
-        dormant = {name: jnp.stack([jnp.sum(unit_scores(m[name]) <= tau) for m in members]).sum() for name in layers}
-        units = {name: sum(m[name].shape[-1] for m in members) for name in layers}
-        out[plasticity_tag(metric, net)] = sum(dormant.values()) / sum(units.values())
-        for name in layers:
-            out[plasticity_tag(metric, net, name)] = dormant[name] / units[name]
-    features = [m[layers[-1]].reshape(m[layers[-1]].shape[0], -1) for m in members]
-    for metric, fn in (("srank", stable_rank), ("effective_rank", effective_rank), ("feature_norm", feature_norm)):
-        out[plasticity_tag(metric, net)] = jnp.mean(jnp.stack([fn(f).astype(jnp.float32) for f in features]))
-    return out
-
-
-def norm_metrics(params: PyTree, grads: PyTree, net: str) -> Dict[str, jax.Array]:
-    """The global L2 norm of a network's parameters and of its loss gradient (optax.global_norm)."""
-    return {plasticity_tag("param_norm", net): optax.global_norm(params),
-            plasticity_tag("grad_norm", net): optax.global_norm(grads)}
-
-
-def growing_fraction(new_params: PyTree, old_params: PyTree, masks: PyTree) -> float:
-    """The fraction of the unpruned kernel weights (mask 1, or every weight where the mask tree has
-    None) whose magnitude grew from `old` to `new`; with Eq. 2's WSR counting those that shrank,
-    the two add up to 1 less the unchanged ones. Host float."""
-    new_k, old_k = named_kernels(new_params), named_kernels(old_params)
-    mask_k = {layer_name(p): m for p, m in jax.tree_util.tree_flatten_with_path(masks, is_leaf=_is_none)[0]}
-    grown = kept = 0
-    for name in new_k:
-        live = np.ones(new_k[name].shape, bool) if mask_k.get(name) is None else np.asarray(mask_k[name]) > 0
-        grown += int(np.sum((np.abs(np.asarray(new_k[name])) > np.abs(np.asarray(old_k[name]))) & live))
-        kept += int(live.sum())
-    return grown / kept if kept else 0.0
+    for eqn in jaxpr.eqns:
+        ins = [var(x) for x in eqn.invars]
+        weights = {kernel[v] for v in ins if v in kernel}
+        if eqn.primitive.name in _PRODUCTS and weights:
+            out_source = weights
+        else:
+            out_source = set().union(*(source.get(v, set()) for v in ins if v is not None))
+            if weights and len(eqn.outvars) == 1:  # a kernel cast or reshaped stays that kernel
+                kernel[eqn.outvars[0]] = next(iter(weights))
+        for v in eqn.outvars:
+            source[v] = out_source
+    heads = set().union(*(source.get(var(v), set()) for v in jaxpr.outvars))
+    return tuple(sorted(heads))

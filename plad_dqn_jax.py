@@ -14,18 +14,11 @@ after it the replay memory, the checks of the flags and the run plumbing.
 """
 
 import dataclasses
-import glob
 import json
 import os
-import pickle
 import random
-import shlex
-import signal
-import socket
 import sys
 import time
-import zipfile
-import zlib
 from dataclasses import asdict, dataclass
 from typing import Literal, NamedTuple, Optional
 
@@ -38,12 +31,10 @@ import numpy as np
 import optax
 import tyro
 from flax import serialization
-from tensorboard.compat.proto import event_pb2, summary_pb2
-from tensorboard.plugins.text import metadata as text_metadata
-from tensorboard.summary.writer.record_writer import RecordWriter
-from tensorboard.util import tensor_util
 
 import common_prune as cp
+import plasticity as pl
+import run_plumbing as rp
 
 gym.register_envs(ale_py)
 
@@ -217,7 +208,6 @@ def make_env(env_id: str, seed: int, video_dir: Optional[str] = None) -> gym.Env
 
 # --- Q-network (the Nature CNN, as CleanRL's DQN uses it; Table 6) ------------------------
 ACTIVATIONS = {"relu": nn.relu, "leaky_relu": nn.leaky_relu, "sigmoid": nn.sigmoid}
-Q_HEAD = ("q_head",)  # output layer, left out of DWR unless --dwr-heads
 
 
 class QNetwork(nn.Module):
@@ -261,12 +251,23 @@ def prune(state: DQNState, masks: dict, counts: dict, key: jax.Array, args):
                     state.opt_state), new_masks
 
 
+def check_pruned_zero(state: DQNState, masks: dict, step: int):
+    """Eq. 3's invariant, checked after every mask change and every --log-freq steps (as in plad_sac_jax.py):
+    the online and target weights are exactly 0 where the masks are; one line naming the tensor if not."""
+    for what, params in (("Q-network", state.q_params), ("target network", state.target_params)):
+        leaks = cp.unmasked_kernels(params, masks)
+        if leaks:
+            rp.fail(f"step {step}: the {what}'s {leaks[0]} holds nonzero weights where it is pruned: a writer of its "
+                    "parameters did not re-mask them (every write of raw weights, an optimizer step, a prune or one "
+                    "of yours, must end with cp.apply_masks)")
+
+
 # --- PlaD, part 3: dynamic weight rescaling (Eq. 4; common_prune.dwr) -----------------------------
-def used_weights(raw: dict, masks: dict, args) -> dict:
+def used_weights(raw: dict, masks: dict, heads: tuple, args) -> dict:
     """The weights the Q-network computes with (masks, and DWR with --dwr; the head only masked by default).
     The raw weights are 0 where the masks are (re-masked after every step and prune; the target is
     a copy), so the masking itself is not repeated here."""
-    return cp.used_weights(raw, masks, args.dwr, args.dwr_eps, args.dwr_gain, () if args.dwr_heads else Q_HEAD,
+    return cp.used_weights(raw, masks, args.dwr, args.dwr_eps, args.dwr_gain, () if args.dwr_heads else heads,
                            masked=True)
 
 
@@ -279,6 +280,7 @@ class DQN(NamedTuple):
     masks: dict
     target_density: dict
     conv_positions: dict  # conv kernel name -> its output height x width (a conv weight's uses per input)
+    heads: tuple  # the output layer (left out of DWR unless --dwr-heads), found from the network: cp.output_layers
     update: callable = None
     probe_gradient: callable = None
     diagnostics: callable = None
@@ -295,12 +297,12 @@ def td_loss(dqn: DQN, used: dict, target_used: dict, batch):
 
 def update(dqn: DQN, state: DQNState, masks: dict, batch):
     """One gradient step on the TD loss; pruned weights stay exactly 0."""
-    target_used = used_weights(state.target_params, masks, dqn.args)
+    target_used = used_weights(state.target_params, masks, dqn.heads, dqn.args)
     (loss, q_mean), grads = jax.value_and_grad(
-        lambda raw: td_loss(dqn, used_weights(raw, masks, dqn.args), target_used, batch), has_aux=True)(state.q_params)
+        lambda raw: td_loss(dqn, used_weights(raw, masks, dqn.heads, dqn.args), target_used, batch), has_aux=True)(state.q_params)
     updates, opt_state = dqn.tx.update(grads, state.opt_state)
     q_params = cp.apply_masks(optax.apply_updates(state.q_params, updates), masks)
-    return state._replace(q_params=q_params, opt_state=opt_state), used_weights(q_params, masks, dqn.args), loss, q_mean
+    return state._replace(q_params=q_params, opt_state=opt_state), used_weights(q_params, masks, dqn.heads, dqn.args), loss, q_mean
 
 
 # Training FLOPs as plad_sac_jax.py counts them (common_prune.forward_flops, a conv weight once per output
@@ -312,7 +314,8 @@ def update_flops(args, dqn: DQN, masks: dict) -> float:
 
 def probe_gradient(dqn: DQN, state: DQNState, masks: dict, batch):
     """The TD-loss gradient on the fixed probe batch, w.r.t. the weights as the network uses them."""
-    online_used, target_used = used_weights(state.q_params, masks, dqn.args), used_weights(state.target_params, masks, dqn.args)
+    online_used = used_weights(state.q_params, masks, dqn.heads, dqn.args)
+    target_used = used_weights(state.target_params, masks, dqn.heads, dqn.args)
     return jax.grad(lambda p: td_loss(dqn, p, target_used, batch)[0])(online_used)
 
 
@@ -320,13 +323,14 @@ def diagnostics(dqn: DQN, state: DQNState, masks: dict, batch) -> dict:
     """The plasticity metrics of common_prune on a batch: dormant units of every hidden layer (a
     conv layer's channels are its units), srank, effective rank and norm of fc1's features, the
     parameter norm, and the norm of the TD-loss gradient w.r.t. the raw weights."""
-    used = used_weights(state.q_params, masks, dqn.args)
+    used = used_weights(state.q_params, masks, dqn.heads, dqn.args)
     _, inter = dqn.q_network.apply(used, batch.obs, capture_intermediates=True, mutable=["intermediates"])
     activation = ACTIVATIONS[dqn.args.activation]
-    hidden = {name: activation(inter["intermediates"][name]["__call__"][0]) for name in ("conv1", "conv2", "conv3", "fc1")}
-    target_used = used_weights(state.target_params, masks, dqn.args)
-    grads = jax.grad(lambda raw: td_loss(dqn, used_weights(raw, masks, dqn.args), target_used, batch)[0])(state.q_params)
-    return {**cp.activation_metrics([hidden], "q_network"), **cp.norm_metrics(state.q_params, grads, "q_network")}
+    hidden = {name.split("/")[0]: activation(inter["intermediates"][name.split("/")[0]]["__call__"][0])
+              for name in cp.named_kernels(used) if name not in dqn.heads}  # every layer but the output layer
+    target_used = used_weights(state.target_params, masks, dqn.heads, dqn.args)
+    grads = jax.grad(lambda raw: td_loss(dqn, used_weights(raw, masks, dqn.heads, dqn.args), target_used, batch)[0])(state.q_params)
+    return {**pl.activation_metrics([hidden], "q_network"), **pl.norm_metrics(state.q_params, grads, "q_network")}
 
 
 def greedy(dqn: DQN, acting_weights, obs):
@@ -344,7 +348,8 @@ def make_dqn(args, n_actions: int, obs: np.ndarray) -> DQN:
     _, layers = q_network.apply(q_params, obs[None], capture_intermediates=True, mutable=["intermediates"])
     conv_positions = {f"{name}/kernel": int(np.prod(out["__call__"][0].shape[1:-1]))
                       for name, out in layers["intermediates"].items() if name.startswith("conv")}
-    dqn = DQN(args, q_network, tx, DQNState(q_params, q_params, tx.init(q_params)), masks, target_density, conv_positions)
+    dqn = DQN(args, q_network, tx, DQNState(q_params, q_params, tx.init(q_params)), masks, target_density, conv_positions,
+              cp.output_layers(q_network.apply, q_params, obs[None]))
     bind = lambda fn: jax.jit(lambda *a: fn(dqn, *a))  # noqa: E731
     return dqn._replace(update=bind(update), probe_gradient=bind(probe_gradient), diagnostics=bind(diagnostics),
                         greedy=bind(greedy),
@@ -374,7 +379,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
     random.seed(args.seed)
     np.random.seed(args.seed)
     env = make_env(args.env_id, args.seed)
-    run = Run(args, resumed)
+    run = rp.Run(SCRIPT, args, resumed)
     writer = run.writer
 
     # ALGO LOGIC: the agent, the replay memory, the keys
@@ -390,7 +395,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
           f"devices={jax.devices()}", flush=True)
     if resumed is None:
         writer.add_scalar("charts/replay_bytes_per_transition", rb.nbytes / args.buffer_size, 0)
-    acting_weights = used_weights(state.q_params, masks, args)
+    acting_weights = used_weights(state.q_params, masks, agent.heads, args)
     probe_batch, wsr_reference = None, None  # fixed probe batch; (weights, gradient, shrinking set) of the last measurement
     loop, pending = LoopState(), None  # pending: (loss, q mean) of the last update, logged at the next --log-freq step
     if resumed is not None:  # put everything back as it was after step N
@@ -442,10 +447,11 @@ def train(args, resumed: Optional[dict], stop) -> str:
         if loop.prune_due and trained:
             counts = cp.target_counts(agent.target_density, masks, global_step, args.prune_start, args.prune_end)
             state, masks = agent.prune(state, masks, counts, jax.random.fold_in(prune_key, global_step))
-            acting_weights = used_weights(state.q_params, masks, args)
+            acting_weights = used_weights(state.q_params, masks, agent.heads, args)
             flops = update_flops(args, agent, masks)
             loop.mask_updates += 1
             loop.prune_due = False
+            check_pruned_zero(state, masks, global_step)
 
         # TRY NOT TO MODIFY: the plasticity metrics of Section 4 (WSR, gradient shrinkage, overlap), every k steps;
         # the memory is needed only to draw the probe batch, once (a memory reset at a measurement's step skips nothing)
@@ -453,23 +459,23 @@ def train(args, resumed: Optional[dict], stop) -> str:
                 probe_batch is not None or rb.can_sample(args.probe_batch_size)):
             if probe_batch is None:
                 probe_batch = rb.sample(args.probe_batch_size)
-            weights = jax.device_get(used_weights(state.q_params, masks, args))
+            weights = jax.device_get(used_weights(state.q_params, masks, agent.heads, args))
             grads = jax.device_get(agent.probe_gradient(state, masks, probe_batch))
             shrinking = None
             if wsr_reference is not None:
                 old_weights, old_grads, old_shrinking = wsr_reference
-                layers, grad_layers = cp.layer_wsr(weights, old_weights), cp.layer_wsr(grads, old_grads)
-                writer.add_scalar("plasticity/wsr", cp.model_wsr(layers), global_step)
-                writer.add_scalar(cp.plasticity_tag("grown", "q_network"), cp.growing_fraction(weights, old_weights, masks),
+                layers, grad_layers = pl.layer_wsr(weights, old_weights), pl.layer_wsr(grads, old_grads)
+                writer.add_scalar("plasticity/wsr", pl.model_wsr(layers), global_step)
+                writer.add_scalar(pl.plasticity_tag("grown", "q_network"), pl.growing_fraction(weights, old_weights, masks),
                                   global_step)
                 writer.add_scalar("plasticity/wsr_mean", float(np.mean(list(layers.values()))), global_step)
-                writer.add_scalar("plasticity/grad_shrinkage", cp.model_wsr(grad_layers), global_step)
+                writer.add_scalar("plasticity/grad_shrinkage", pl.model_wsr(grad_layers), global_step)
                 writer.add_scalar("plasticity/grad_shrinkage_mean", float(np.mean(list(grad_layers.values()))), global_step)
                 for name, value in layers.items():
                     writer.add_scalar(f"plasticity/wsr/{name}", value, global_step)
-                shrinking = cp.shrinking_set(weights, old_weights)
+                shrinking = pl.shrinking_set(weights, old_weights)
                 if old_shrinking is not None:
-                    writer.add_scalar("plasticity/overlap", cp.overlap_coefficient(shrinking, old_shrinking), global_step)
+                    writer.add_scalar("plasticity/overlap", pl.overlap_coefficient(shrinking, old_shrinking), global_step)
             wsr_reference = (weights, grads, shrinking)
 
         # TRY NOT TO MODIFY: logging, checkpoints, progress
@@ -493,6 +499,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
                             state, masks, rb.sample(args.batch_size, rng=diagnostics_rng))).items():
                         writer.add_scalar(tag, value, global_step)
             if sparse or args.dwr:
+                check_pruned_zero(state, masks, global_step)
                 writer.add_scalar("sparsity/q_network", cp.sparsity_report(masks)["total"], global_step)
         if (args.checkpoint_freq and global_step % args.checkpoint_freq == 0) or stop.signum is not None:
             run.checkpoint(global_step, checkpoint_payload(args, loop, state, masks, acting_weights, probe_batch,
@@ -504,11 +511,11 @@ def train(args, resumed: Optional[dict], stop) -> str:
             elapsed = time.time() - start_time
             eta = elapsed / (global_step - start_step) * (args.total_timesteps - global_step)
             print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {(global_step - start_step) / elapsed:6.1f}  "
-                  f"elapsed {format_duration(elapsed)}  ETA {format_duration(eta)}  "
+                  f"elapsed {rp.format_duration(elapsed)}  ETA {rp.format_duration(eta)}  "
                   f"return {loop.last_return:7.1f}  epsilon {epsilon:.3f}  sparsity {sparsity:.3f}  memory {rb.size}  "
                   f"resets {loop.memory_resets}", flush=True)
 
-    run.finish(serialization.to_bytes(used_weights(state.q_params, masks, args)) if args.save_model else None)
+    run.finish(serialization.to_bytes(used_weights(state.q_params, masks, agent.heads, args)) if args.save_model else None)
     env.close()
     return run.dir
 
@@ -518,7 +525,7 @@ def evaluate_saved_model(args) -> str:
     """--eval-model: the saved Q-network's epsilon-greedy policy for --eval-episodes whole games of the run's env."""
     path = args.eval_model
     try:
-        run_dir, run_args, weights = read_saved_model(path)
+        run_dir, run_args, weights = rp.read_saved_model(path, Args)
         video_dir = os.path.join(run_dir, "videos", "eval-model") if args.capture_video else None
         env = make_env(run_args.env_id, run_args.seed + 20_000, video_dir)
         q_network = QNetwork(int(env.action_space.n), run_args.activation)
@@ -526,7 +533,7 @@ def evaluate_saved_model(args) -> str:
         obs, _ = env.reset(seed=run_args.seed + 20_000)  # games of their own seeds, unlike training's
         greedy_action(np.asarray(obs))
     except Exception as e:  # (a file of another script, or damaged: flax and the env raise many kinds)
-        fail(f"--eval-model {path!r}: not a saved model of this script beside its run's args.json ({type(e).__name__}: {e})")
+        rp.fail(f"--eval-model {path!r}: not a saved model of this script beside its run's args.json ({type(e).__name__}: {e})")
     rng = np.random.default_rng(run_args.seed + 20_000)
     returns = []
     while len(returns) < args.eval_episodes:
@@ -657,140 +664,102 @@ class FrameReplayMemory:
 
 
 # --- The flags: method defaults and checks (nothing is written before they pass) --------------------
+# Every flag of Args, one line each: (its allowed values, a run_plumbing.RANGES key or None; the part of the run
+# it belongs to, a key of PARTS or None), as in plad_sac_jax.py. A flag missing here fails tests/test_flags.py.
+FLAGS = {
+    "exp_name": (None, None), "seed": ("seed", None), "env_id": (None, None), "total_timesteps": ("int>0", None),
+    # DQN
+    "learning_rate": ("float>0", None), "buffer_size": ("int>0", None), "gamma": ("[0,1]", None),
+    "target_network_frequency": ("int>0", None), "batch_size": ("int>0", None), "start_e": ("[0,1]", None),
+    "end_e": ("[0,1]", None), "exploration_fraction": ("(0,1]", None), "exploration_steps": ("int>0", None),
+    "learning_starts": ("int>=0", None), "train_frequency": ("int>0", None), "activation": (None, None),
+    # the method, its sparsity and its schedule; PlaD's memory reset and DWR
+    "prune_method": (None, None), "target_sparsity": (None, None), "sparsity_distribution": (None, None),
+    "prune_start": (None, "pruning schedule"), "prune_end": (None, "pruning schedule"),
+    "prune_freq": ("int>0", "pruning schedule"),
+    "memory_reset": (None, None), "memory_reset_interval": ("int>0", "memory reset"),
+    "collection_after_reset": ("int>=0", "memory reset"),
+    "dwr": (None, None), "dwr_gain": (None, "DWR"), "dwr_eps": ("float>0", "DWR"), "dwr_heads": (None, "DWR"),
+    # logging, evaluating a saved model, checkpoints
+    "log_freq": ("int>0", None), "progress_freq": ("int>0", None), "track_wsr_freq": ("int>=0", None),
+    "probe_batch_size": ("int>0", None), "checkpoint_freq": ("int>=0", None), "track": (None, None),
+    "wandb_project_name": (None, "W&B"), "wandb_entity": (None, "W&B"), "save_model": (None, None),
+    "eval_model": (None, None), "eval_episodes": ("int>0", "evaluation games"),
+    "eval_epsilon": ("[0,1]", "evaluation games"), "capture_video": (None, None),
+    "keep_checkpoints": ("int>=0", None), "runs_dir": (None, None), "run_name": (None, None), "resume": (None, None),
+}
+PARTS = {  # a part of a run -> whether this run has it, and the line that refuses its flags when it has not
+    "pruning schedule": rp.Part(lambda a: a.prune_method != "dense", "{flags} set the pruning schedule of "
+                                f"--prune-method {', '.join(cp.PRUNE_RULES)}; {{method}} has none"),
+    "memory reset": rp.Part(lambda a: a.memory_reset, "{flags} set{s} PlaD's memory reset, which this run does not have "
+                            "(--prune-method {method} without --memory-reset); drop {it} or add --memory-reset"),
+    "DWR": rp.Part(lambda a: a.dwr, "{flags} set{s} PlaD's DWR, which this run does not have (--prune-method {method} "
+                   "without --dwr); drop {it} or add --dwr"),
+    "evaluation games": rp.Part(lambda a: a.eval_model is not None, "{flags} set{s} the games of --eval-model; this "
+                                "script runs no evaluation games while training"),
+    **rp.PLUMBING_PARTS,
+}
+
+
 def resolve_args(args: Args) -> Args:
     """Fill method-dependent defaults and reject bad input with one line naming the flag."""
-    args = dataclasses.replace(args)
-    given = cp.changed_flags(args, ("prune_start", "prune_end"))
-    if given and args.prune_method == "dense" and not args.resume:  # (a resumed run's stored flags are its own)
-        fail(f"{', '.join(given)} set the pruning schedule of --prune-method {', '.join(cp.PRUNE_RULES)}; dense has none")
+    given, args = args, dataclasses.replace(args)
+    if len(rp.given_flags(given, ["exploration_steps", "exploration_fraction"])) == 2 and not args.resume:
+        rp.fail("--exploration-steps and --exploration-fraction both set the epsilon decay's length; give one")
+    if args.exploration_steps is None and args.total_timesteps > 0:
+        args.exploration_steps = max(1, int(args.exploration_fraction * args.total_timesteps))
+    args.memory_reset = args.prune_method == "plad" if args.memory_reset is None else args.memory_reset
+    args.dwr = args.prune_method == "plad" if args.dwr is None else args.dwr
+    rp.check_flags(FLAGS, PARTS, given, args)
     try:
         spec = gym.spec(args.env_id)
     except gym.error.Error:
-        fail(f"--env-id {args.env_id!r} is not a registered gymnasium env (e.g. BreakoutNoFrameskip-v4, PongNoFrameskip-v4)")
+        rp.fail(f"--env-id {args.env_id!r} is not a registered gymnasium env (e.g. BreakoutNoFrameskip-v4, PongNoFrameskip-v4)")
     if "ale_py" not in str(spec.entry_point) or spec.kwargs.get("frameskip", 1) != 1:
-        fail(f"--env-id {args.env_id!r} is not an ale-py Atari id without frame skip; allowed: *NoFrameskip-v4 ids "
-             "such as BreakoutNoFrameskip-v4")
-    for name in ("total_timesteps", "buffer_size", "batch_size", "prune_freq", "memory_reset_interval", "train_frequency",
-                 "target_network_frequency", "log_freq", "progress_freq", "probe_batch_size", "eval_episodes"):
-        if getattr(args, name) <= 0:
-            fail(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
-    for name in ("learning_starts", "collection_after_reset", "track_wsr_freq", "checkpoint_freq", "keep_checkpoints"):
-        if getattr(args, name) < 0:
-            fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    if not 0.0 < args.exploration_fraction <= 1.0:
-        fail(f"--exploration-fraction must be in (0, 1], got {args.exploration_fraction}")
-    if cp.changed_flags(args, ["exploration_steps"]) and cp.changed_flags(args, ["exploration_fraction"]) \
-            and not args.resume:
-        fail("--exploration-steps and --exploration-fraction both set the epsilon decay's length; give one")
-    if args.exploration_steps is None:
-        args.exploration_steps = max(1, int(args.exploration_fraction * args.total_timesteps))
-    if args.exploration_steps <= 0:
-        fail(f"--exploration-steps must be a positive integer, got {args.exploration_steps}")
+        rp.fail(f"--env-id {args.env_id!r} is not an ale-py Atari id without frame skip; allowed: *NoFrameskip-v4 ids "
+                "such as BreakoutNoFrameskip-v4")
     if args.eval_model is not None and not os.path.isfile(args.eval_model):
-        fail(f"--eval-model {args.eval_model!r} is not a file (a run's {args.exp_name}.cleanrl_model, from --save-model)")
+        rp.fail(f"--eval-model {args.eval_model!r} is not a file (a run's {args.exp_name}.cleanrl_model, from --save-model)")
     if args.capture_video and args.eval_model is None:
-        fail("--capture-video records the games of --eval-model; this script runs no evaluation games while training")
-    for name in ("eval_episodes", "eval_epsilon"):  # (likewise: taken and unused by a training run)
-        if cp.changed_flags(args, [name]) and args.eval_model is None and not args.resume:
-            fail(f"--{name.replace('_', '-')} sets the games of --eval-model; this script runs no evaluation games "
-                 "while training")
-    if not 0.0 <= args.eval_epsilon <= 1.0:
-        fail(f"--eval-epsilon must be in [0, 1], got {args.eval_epsilon}")
+        rp.fail("--capture-video records the games of --eval-model; this script runs no evaluation games while training")
     try:
         args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
             args.prune_method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end, resumed=bool(args.resume))
     except ValueError as e:
-        fail(str(e))
-    args.memory_reset = args.prune_method == "plad" if args.memory_reset is None else args.memory_reset
-    args.dwr = args.prune_method == "plad" if args.dwr is None else args.dwr
-    # a component of PlaD that is off: its flags, not at their defaults, would change nothing
-    problem = cp.flags_of_components_off(args, args.prune_method, {
-        "memory reset": ("--memory-reset", args.memory_reset, ("memory_reset_interval", "collection_after_reset")),
-        "DWR": ("--dwr", args.dwr, ("dwr_eps", "dwr_gain", "dwr_heads"))})
-    if problem and not args.resume:
-        fail(problem)
+        rp.fail(str(e))
     if args.memory_reset and args.memory_reset_interval <= args.collection_after_reset:
-        fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
-             f"({args.collection_after_reset})")
+        rp.fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
+                f"({args.collection_after_reset})")
     if args.batch_size > args.buffer_size:
-        fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
-    if not (0.0 <= args.end_e <= args.start_e <= 1.0):
-        fail(f"--start-e and --end-e need 0 <= end <= start <= 1, got {args.start_e} and {args.end_e}")
-    if not 0.0 <= args.gamma <= 1.0:
-        fail(f"--gamma must be in [0, 1], got {args.gamma}")
-    positive = {"learning-rate": args.learning_rate, "dwr-eps": args.dwr_eps}
-    periodic = {"checkpoint-freq": args.checkpoint_freq, "track-wsr-freq": args.track_wsr_freq}
-    try:
-        for warning in cp.check_run_flags(args.seed, args.total_timesteps, args.learning_starts, args.buffer_size,
-                                          args.memory_reset, args.collection_after_reset, positive, periodic):
-            print(warning)
-    except ValueError as e:
-        fail(str(e))
+        rp.fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
+    if args.end_e > args.start_e:
+        rp.fail(f"--start-e and --end-e need 0 <= end <= start <= 1, got {args.start_e} and {args.end_e}")
+    for warning in rp.check_run_flags(args.total_timesteps, args.learning_starts, args.buffer_size, args.memory_reset,
+                                      args.collection_after_reset, {"checkpoint_freq": args.checkpoint_freq,
+                                                                    "track_wsr_freq": args.track_wsr_freq}):
+        print(warning)
     return args
 
 
-# --- What a DQN checkpoint holds besides the plumbing's (the memory's rows) --------------------------
-ALGORITHM, CHECKPOINT_FORMAT, ROWS_DIR = "dqn", 3, "memory"  # 3: one loop state (2: counters and loop apart)
-RESUMABLE_FLAGS = ("total_timesteps", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
-                   "keep_checkpoints", "save_model", "track", "wandb_project_name", "wandb_entity")  # the rest must match the run's
-
-
+# --- What the run plumbing needs of this script, and what a DQN checkpoint holds -------------------------
 def run_label(args: Args) -> str:
     """The method part of the default run name: dense, or the method and its target sparsity."""
     return args.prune_method if args.prune_method == "dense" else f"{args.prune_method}{args.target_sparsity:g}"
 
 
-ENV_STATE = {  # wrapper -> the attributes its next steps depend on
-    gym.wrappers.RecordEpisodeStatistics: ("episode_returns", "episode_lengths"),
-    gym.wrappers.AtariPreprocessing: ("obs_buffer", "lives", "game_over"),
-    "EpisodicLife": ("lives", "game_over"),
-    gym.wrappers.FrameStackObservation: ("obs_queue",),
-}
-
-
-def _env_chain(env):
-    while True:
-        yield env
-        if not hasattr(env, "env"):
-            return
-        env = env.env
-
-
-def _state_attrs(wrapper) -> tuple:
-    for kind, attrs in ENV_STATE.items():
-        if (isinstance(kind, str) and type(wrapper).__name__ == kind) or (not isinstance(kind, str) and isinstance(wrapper, kind)):
-            return attrs
-    return ()
-
-
-def host_state(env) -> bytes:
-    """The training env (ALE's state with its RNG, the env's and its action space's RNGs, each
-    wrapper's episode state: frame stack, max-pool buffer, lives) and Python's `random` (epsilon-
-    greedy), pickled: written and read only by this script."""
-    u = env.unwrapped
-    wrappers = [{a: getattr(w, a) for a in _state_attrs(w)} for w in _env_chain(env)]
-    return pickle.dumps({"ale": u.ale.cloneState(include_rng=True), "np_random": u.np_random.bit_generator.state,
-                         "action_space": u.action_space.np_random.bit_generator.state, "wrappers": wrappers,
-                         "random": random.getstate()})
-
-
-def restore_host_state(env, blob: bytes):
-    saved = pickle.loads(blob)
-    u = env.unwrapped
-    u.ale.restoreState(saved["ale"])
-    u.np_random.bit_generator.state = saved["np_random"]
-    u.action_space.np_random.bit_generator.state = saved["action_space"]
-    for w, attrs in zip(_env_chain(env), saved["wrappers"]):
-        for a, v in attrs.items():
-            setattr(w, a, v)
-    random.setstate(saved["random"])
+SCRIPT = rp.Script(
+    file=os.path.basename(__file__), algorithm="dqn", checkpoint_format=4,  # 4: the env state as plain data (3: a pickle)
+    rows_dir="memory", args_type=Args, resolve_args=resolve_args, run_label=run_label,
+    resumable_flags=("total_timesteps", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
+                     "keep_checkpoints", "save_model", "track", "wandb_project_name", "wandb_entity"),
+    eval_model_flags=("eval_episodes", "capture_video", "eval_epsilon"))
 
 
 def checkpoint_payload(args, loop, state, masks, acting_weights, probe_batch, wsr_reference, obs, pending, rb,
                        diagnostics_rng, env) -> dict:
     to_dict = serialization.to_state_dict
     return {
-        "format_version": CHECKPOINT_FORMAT, "algorithm": ALGORITHM, "step": loop.global_step,
+        "format_version": SCRIPT.checkpoint_format, "algorithm": SCRIPT.algorithm, "step": loop.global_step,
         "args": json.dumps(asdict(args)), "state": to_dict(state._asdict()), "masks": {"q_network": to_dict(masks)},
         "acting_weights": to_dict(acting_weights), "loop": vars(loop), "obs": np.asarray(obs),
         "pending": None if pending is None else {"loss": np.asarray(pending[0]), "q_mean": np.asarray(pending[1])},
@@ -798,7 +767,7 @@ def checkpoint_payload(args, loop, state, masks, acting_weights, probe_batch, ws
         "wsr_reference": None if wsr_reference is None else to_dict(
             {"weights": wsr_reference[0], "grads": wsr_reference[1], "shrinking": wsr_reference[2]}),
         "probe_gradients": None if wsr_reference is None else to_dict(wsr_reference[1]),  # (for wsr_probe.py)
-        "numpy_rng": rng_state(rb.rng), "diagnostics_rng": rng_state(diagnostics_rng), "host_state": host_state(env),
+        "numpy_rng": rp.rng_state(rb.rng), "diagnostics_rng": rp.rng_state(diagnostics_rng), "env": rp.ale_env_state(env),
         "buffer": {"next_slot": rb.next_slot, "oldest": rb.oldest, "current_start": rb.current_start},
     }
 
@@ -819,10 +788,10 @@ def restore_checkpoint(ckpt, agent, acting_weights, loop, rb, diagnostics_rng, e
         ref, like = ckpt["wsr_reference"], jax.device_get(acting_weights)
         wsr_reference = (serialization.from_state_dict(like, ref["weights"]), serialization.from_state_dict(like, ref["grads"]),
                          None if ref["shrinking"] is None else np.asarray(ref["shrinking"]))
-    set_rng_state(rb.rng, ckpt["numpy_rng"])
+    rp.set_rng_state(rb.rng, ckpt["numpy_rng"])
     if "diagnostics_rng" in ckpt:  # (format-3 checkpoints written before the plasticity metrics have none)
-        set_rng_state(diagnostics_rng, ckpt["diagnostics_rng"])
-    restore_host_state(env, ckpt["host_state"])
+        rp.set_rng_state(diagnostics_rng, ckpt["diagnostics_rng"])
+    rp.restore_ale_env_state(env, ckpt["env"])
     run.restore_buffer(rb)
     mem = ckpt["buffer"]
     rb.next_slot, rb.oldest, rb.current_start = int(mem["next_slot"]), int(mem["oldest"]), int(mem["current_start"])
@@ -830,448 +799,10 @@ def restore_checkpoint(ckpt, agent, acting_weights, loop, rb, diagnostics_rng, e
     return state, masks, acting_weights, probe_batch, wsr_reference, np.asarray(ckpt["obs"]), pending
 
 
-# ======================================================================================
-# RUN PLUMBING: the run folder, TensorBoard events, checkpoints, resume and stop signals.
-# TRY NOT TO MODIFY. The same text in plad_sac_jax.py and plad_dqn_jax.py (tests/test_plumbing.py
-# compares the two). Each script defines ALGORITHM, CHECKPOINT_FORMAT, ROWS_DIR, RESUMABLE_FLAGS,
-# Args, resolve_args(args) and run_label(args), and a buffer with `capacity`, `live_rows()`,
-# `rows(first, last)` and `write_rows(rows)`.
-# ======================================================================================
-EXIT_STOPPED = 75  # stopped by a signal after writing a checkpoint: resume it (EX_TEMPFAIL)
-EXIT_NONFINITE = 3  # a loss or a parameter became NaN or infinite: the last good checkpoint is kept
-
-
-def fail(msg: str):
-    """A user's mistake or a damaged file: one line, exit status 1."""
-    raise SystemExit(f"error: {msg}")
-
-
-def read_saved_model(path: str):
-    """--eval-model: (run folder, the run's Args from its args.json, the saved weights); raises what reading raises."""
-    run_dir = os.path.dirname(os.path.abspath(path))
-    with open(os.path.join(run_dir, "args.json")) as f:
-        stored = json.load(f)
-    with open(path, "rb") as f:
-        weights = serialization.msgpack_restore(f.read())
-    known = {f.name for f in dataclasses.fields(Args)}
-    return run_dir, Args(**{k: v for k, v in stored.items() if k in known}), weights
-
-
-class SummaryWriter:
-    """TensorBoard events, written in this process (tensorboard's record format, torch's SummaryWriter's
-    method names): a full disk is one line and exit 1, never a writer thread's traceback or a hang."""
-
-    wandb_run = None  # --track: a W&B run that gets every scalar too (start_wandb)
-
-    def __init__(self, log_dir: str, purge_step: Optional[int] = None):
-        self.path = os.path.join(log_dir, f"events.out.tfevents.{time.time():.6f}.{socket.gethostname()}.{os.getpid()}")
-        try:
-            os.makedirs(log_dir, exist_ok=True)
-            self._records = RecordWriter(open(self.path, "ab"))
-        except OSError as e:
-            fail(f"the event file {self.path} cannot be written ({e.strerror})")
-        self._add(event_pb2.Event(file_version="brain.Event:2"))
-        if purge_step is not None:  # resumed: TensorBoard drops the earlier sessions' events from this step on
-            self._add(event_pb2.Event(step=purge_step, session_log=event_pb2.SessionLog(status=event_pb2.SessionLog.START)))
-
-    def _add(self, event):
-        event.wall_time = time.time()
-        self._io(self._records.write, event.SerializeToString())
-
-    def _io(self, operation, *data):
-        try:
-            operation(*data)
-        except OSError as e:
-            fail(f"the event file {self.path} cannot be written ({e.strerror})")
-
-    def add_scalar(self, tag: str, value: float, step: int):
-        summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag=tag, simple_value=float(value))])
-        self._add(event_pb2.Event(step=int(step), summary=summary))
-        if self.wandb_run is not None:  # --track: the same scalar, against global_step as CleanRL's runs plot it
-            self.wandb_run.log({tag: float(value), "global_step": int(step)})
-
-    def add_text(self, tag: str, text: str, step: int = 0):
-        value = summary_pb2.Summary.Value(
-            tag=tag, metadata=text_metadata.create_summary_metadata(display_name=None, description=None),
-            tensor=tensor_util.make_tensor_proto(np.array(text, dtype=object)))
-        self._add(event_pb2.Event(step=step, summary=summary_pb2.Summary(value=[value])))
-
-    def flush(self):
-        self._io(self._records.flush)
-
-    def close(self):
-        if not self._records.closed:
-            self._io(self._records.close)
-
-
-def format_duration(seconds: float) -> str:
-    """'1h02m03s' (or '2m03s') for the progress line."""
-    m, s = divmod(int(seconds), 60)
-    h, m = divmod(m, 60)
-    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
-
-
-def save_atomic(path: str, data):
-    """Write `data` (bytes, or a function that writes to a file object) to a temporary file in the
-    same folder, fsync, then rename: never a half-written file. On failure (disk full, unwritable
-    folder) the temporary file is removed and whatever `path` held before is left as it was."""
-    tmp = f"{path}.tmp"
-    try:
-        with open(tmp, "wb") as f:
-            data(f) if callable(data) else f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
-def rng_state(generator: np.random.Generator) -> str:
-    return json.dumps(generator.bit_generator.state)
-
-
-def set_rng_state(generator: np.random.Generator, state: str):
-    generator.bit_generator.state = json.loads(state)
-
-
-# A checkpoint is checkpoints/step_{N:08d}.msgpack (everything but the buffer) plus the buffer's
-# rows added since the previous checkpoint, checkpoints/{ROWS_DIR}/rows_{first}_{last}.npz,
-# written first: a checkpoint's cost grows with the steps since the last one, not with the buffer.
-# A checkpoint is complete when its msgpack reads and every row file it lists exists.
-def ring_pieces(first: int, last: int, capacity: int) -> list:
-    """[first, last) split where it wraps around a ring of `capacity` slots: each piece is one
-    contiguous slice of the arrays (written without a copy)."""
-    pieces = []
-    while first < last:
-        end = min(last, (first // capacity + 1) * capacity)
-        pieces.append((first, end))
-        first = end
-    return pieces
-
-
-def rows_range(name: str) -> tuple:
-    """(first, last) of a buffer file rows_{first}_{last}.npz: the rows first..last-1 ever added."""
-    first, last = name[len("rows_"):-len(".npz")].split("_")
-    return int(first), int(last)
-
-
-class DamagedCheckpoint(ValueError):
-    """A checkpoint that cannot be used as it is on disk (truncated, corrupt, a buffer file missing or
-    damaged): resuming a run folder falls back to the next older one."""
-
-
-def checkpoint_bytes(payload: dict) -> bytes:
-    """A checkpoint file: the msgpack of `payload` wrapped with its CRC-32, so that a damaged file is
-    found on reading (the buffer's .npz files carry zip's own CRC-32 of every array)."""
-    body = serialization.msgpack_serialize(payload)
-    return serialization.msgpack_serialize({"crc32": zlib.crc32(body), "checkpoint": body})
-
-
-def read_checkpoint(path: str) -> dict:
-    """The payload of a checkpoint file (older formats: the file as it is); DamagedCheckpoint if it
-    is truncated or its checksum does not match."""
-    try:
-        with open(path, "rb") as f:
-            outer = serialization.msgpack_restore(f.read())
-        if "crc32" not in outer:
-            return outer
-        if zlib.crc32(outer["checkpoint"]) != outer["crc32"]:
-            raise ValueError("checksum mismatch")
-        return serialization.msgpack_restore(outer["checkpoint"])
-    except Exception as e:  # noqa: BLE001 - a truncated or corrupt file: the same one-line answer
-        raise DamagedCheckpoint(f"checkpoint {path} cannot be read ({type(e).__name__}: truncated or corrupt)")
-
-
-def load_checkpoint_file(path: str) -> dict:
-    """A checkpoint's dict. DamagedCheckpoint if it or a buffer file it lists is missing, truncated or
-    corrupt; one line (SystemExit) if it is another script's or another format's."""
-    ckpt = read_checkpoint(path)
-    if ckpt.get("algorithm") != ALGORITHM or ckpt.get("format_version") != CHECKPOINT_FORMAT:
-        fail(f"--resume: checkpoint {path} is format {ckpt.get('format_version')!r} of {ckpt.get('algorithm')!r}; "
-             f"this script resumes format {CHECKPOINT_FORMAT} of {ALGORITHM!r}")
-    for f in ckpt["buffer"]["files"]:
-        rows = os.path.join(os.path.dirname(path), ROWS_DIR, f)
-        try:
-            with zipfile.ZipFile(rows) as z:
-                bad = z.testzip()  # reads every array and checks its CRC-32
-        except (OSError, zipfile.BadZipFile) as e:
-            raise DamagedCheckpoint(f"checkpoint {path}: its {ROWS_DIR} file {f} is missing or truncated ({type(e).__name__})")
-        if bad is not None:
-            raise DamagedCheckpoint(f"checkpoint {path}: its {ROWS_DIR} file {f} is corrupt ({bad} fails its CRC-32)")
-    return ckpt
-
-
-def newest_complete_checkpoint(resume: str):
-    """(path, checkpoint) of --resume: that file, or the newest complete checkpoint of a run
-    folder (a damaged newer one is skipped with a warning). One line if there is none."""
-    if os.path.isfile(resume):
-        try:
-            return resume, load_checkpoint_file(resume)
-        except DamagedCheckpoint as e:
-            fail(f"--resume: {e}")
-    for path in sorted(glob.glob(os.path.join(resume, "checkpoints", "step_*.msgpack")), reverse=True):
-        try:
-            return path, load_checkpoint_file(path)
-        except DamagedCheckpoint as e:
-            print(f"warning: skipping {e}; trying the previous checkpoint", flush=True)
-    fail(f"--resume {resume!r}: no complete checkpoint (a run folder with checkpoints/step_*.msgpack "
-         "written with --checkpoint-freq, or one checkpoint file)")
-
-
-def flags_given(argv: list) -> set:
-    """The Args fields named on a command line (--flag, --flag=value, --no-flag), so that a flag given
-    at its default value is told from one not given."""
-    fields = {f.name for f in dataclasses.fields(Args)}
-    names = set()
-    for arg in argv:
-        name = arg[2:].split("=", 1)[0].replace("-", "_") if arg.startswith("--") else ""
-        names.add(name[3:] if name.startswith("no_") and name not in fields else name)
-    return names & fields
-
-
-def resume_args(given: Args, stored: dict, named: Optional[set] = None) -> Args:
-    """The run's own arguments from its checkpoint. Of the flags given now (`named`: those on the
-    command line; None: those not at their default), only RESUMABLE_FLAGS may differ from the run's."""
-    defaults = asdict(Args())
-    unknown = set(stored) - set(defaults)
-    if unknown:
-        fail(f"--resume: the checkpoint was written by a version with other flags ({', '.join(sorted(unknown))})")
-    merged = dict(stored)
-    for name, value in asdict(given).items():
-        if name == "resume" or (name not in named if named is not None else value == defaults[name]):
-            continue
-        if name in ("run_name", "runs_dir"):
-            fail(f"--resume continues the run in its own folder; drop --{name.replace('_', '-')}")
-        if value == merged.get(name, defaults[name]):
-            continue
-        if name not in RESUMABLE_FLAGS:
-            fail(f"--resume: --{name.replace('_', '-')} {value} differs from the run's {merged.get(name)!r}; "
-                 "only --total-timesteps and logging/output flags may change")
-        merged[name] = value
-    merged["resume"] = given.resume
-    return Args(**merged)
-
-
-def check_run_name(args: Args):
-    """--run-name and --exp-name name one folder inside --runs-dir."""
-    for flag, name in (("--run-name", args.run_name), ("--exp-name", args.exp_name)):
-        if name is not None and (name in ("", ".", "..") or "/" in name or os.sep in name):
-            fail(f"{flag} {name!r} must be one folder name (no '/', not '.' or '..')")
-
-
-def make_run_dir(args: Args) -> str:
-    """Create the run's folder: --run-name exactly (refused if it exists), or
-    {env}__{exp}__{run_label}__{seed}__{unix time} (a "/" of the env id as "-"), with -2, -3, ... appended while
-    that exists (mkdir is atomic, so parallel launches never clash)."""
-    env = args.env_id.replace("/", "-")  # (dm_control/cheetah-run-v0: one folder, not two)
-    base = os.path.join(args.runs_dir, f"{env}__{args.exp_name}__{run_label(args)}__{args.seed}__{int(time.time())}")
-    try:
-        os.makedirs(args.runs_dir, exist_ok=True)
-        if args.run_name:
-            run_dir = os.path.join(args.runs_dir, args.run_name)
-            try:
-                os.mkdir(run_dir)
-            except FileExistsError:
-                fail(f"--run-name {args.run_name!r}: {run_dir} exists; continue it with --resume {shlex.quote(run_dir)}")
-            return run_dir
-        for i in range(1, 10_000):
-            run_dir = base if i == 1 else f"{base}-{i}"
-            try:
-                os.mkdir(run_dir)
-                return run_dir
-            except FileExistsError:
-                continue
-    except OSError as e:
-        fail(f"--runs-dir {args.runs_dir!r} is not a writable folder ({e.strerror})")
-    fail(f"--runs-dir {args.runs_dir!r}: no free run folder name for {base}")
-
-
-class StopRequest:
-    """SIGTERM, SIGINT (Ctrl-C), SIGUSR1 and SIGUSR2 (what SLURM and submitit send before a time
-    limit or a preemption) ask the run to stop after the current step, with a checkpoint; a second
-    signal exits at once."""
-
-    SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1, signal.SIGUSR2)
-
-    def __init__(self):
-        self.signum = None
-        self.previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
-
-    def _handle(self, signum, frame):
-        if self.signum is not None:
-            os._exit(128 + signum)
-        self.signum = signum
-
-    def restore(self):
-        for sig, handler in self.previous.items():
-            signal.signal(sig, handler)
-
-
-def start_run(args: Args, named: Optional[set] = None):
-    """(args, checkpoint or None): --resume's checkpoint and the run's own arguments, resolved and
-    checked (`named`: the flags on the command line). Nothing is written."""
-    resumed = None
-    check_run_name(args)
-    if args.resume:
-        path, resumed = newest_complete_checkpoint(args.resume)
-        args = resume_args(args, json.loads(resumed["args"]), named)
-        resumed["path"] = path
-        if args.total_timesteps < resumed["step"]:
-            fail(f"--total-timesteps {args.total_timesteps} is below the step of the checkpoint resumed, "
-                 f"{resumed['step']} ({path})")
-    args = resolve_args(args)
-    check_wandb(args)
-    return args, resumed
-
-
-class Run:
-    """One run's folder: runs/{run_name} with args.json, the TensorBoard events, checkpoints/ and,
-    at the end, done.json. Made (or, resuming, reopened) only after every check has passed."""
-
-    def __init__(self, args: Args, resumed: Optional[dict]):
-        self.args = args
-        if resumed is None:
-            self.dir = make_run_dir(args)
-        else:
-            self.dir = os.path.dirname(os.path.dirname(os.path.abspath(resumed["path"])))
-        self.ckpt_dir = os.path.join(self.dir, "checkpoints")
-        for tmp in glob.glob(os.path.join(self.ckpt_dir, "**", "*.tmp"), recursive=True):
-            os.remove(tmp)  # left by a run killed inside save_atomic (a second stop signal, SIGKILL)
-        try:
-            # resumed: TensorBoard drops every event of an earlier session from the step after the checkpoint's on
-            self.writer = SummaryWriter(self.dir, purge_step=None if resumed is None else int(resumed["step"]) + 1)
-            if resumed is None:
-                self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
-                    f"|{k}|{v}|" for k, v in vars(args).items()))
-            save_atomic(os.path.join(self.dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
-            self.writer.flush()
-            if args.track:
-                start_wandb(args, self.dir, self.writer)
-        except OSError as e:
-            fail(f"the run folder {self.dir} cannot be written ({e.strerror})")
-        # buffer files of the newest and of the previous checkpoint (a row file is deleted when neither lists it)
-        self.saved_rows = [] if resumed is None else list(resumed["buffer"]["files"])
-        self.previous_rows = list(self.saved_rows)
-
-    def checkpoint(self, step: int, payload: dict, buffer, finite: tuple):
-        """Write checkpoint step_{N}: the buffer rows added since the last one, then `payload` with
-        the list of row files (atomically, last). One line and a non-zero exit if a tree in `finite`
-        holds a NaN or inf, or if the disk refuses (the previous checkpoint is left as it was)."""
-        for tree in finite:
-            if not all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(tree)):
-                self.stop_nonfinite("a parameter", step)
-        rows_dir = os.path.join(self.ckpt_dir, ROWS_DIR)
-        try:
-            self.writer.flush()  # every event up to this step is on disk before the checkpoint is
-            os.makedirs(rows_dir, exist_ok=True)
-            floor, end = buffer.live_rows()
-            first = max(floor, max((rows_range(f)[1] for f in self.saved_rows), default=0))
-            new = []
-            for a, b in ring_pieces(first, end, buffer.capacity):
-                new.append(f"rows_{a:012d}_{b:012d}.npz")
-                save_atomic(os.path.join(rows_dir, new[-1]), lambda f: np.savez(f, **buffer.rows(a, b)))
-            files = [f for f in self.saved_rows if rows_range(f)[1] > floor] + new
-            payload["buffer"]["files"] = files
-            save_atomic(os.path.join(self.ckpt_dir, f"step_{step:08d}.msgpack"), checkpoint_bytes(payload))
-            for f in os.listdir(rows_dir):  # keep what this and the previous checkpoint list
-                if f.endswith(".npz") and f not in files and f not in self.previous_rows:
-                    os.remove(os.path.join(rows_dir, f))
-            self.saved_rows = self.previous_rows = files
-            if self.args.keep_checkpoints:
-                for old in sorted(glob.glob(os.path.join(self.ckpt_dir, "step_*.msgpack")))[:-self.args.keep_checkpoints]:
-                    os.remove(old)
-        except OSError as e:
-            kept = "the previous checkpoint is intact" if glob.glob(os.path.join(self.ckpt_dir, "step_*.msgpack")) \
-                else "no earlier checkpoint exists"
-            fail(f"step {step}: checkpoint not written to {self.ckpt_dir} ({e.strerror}); {kept}")
-
-    def restore_buffer(self, buffer):
-        """Put back the rows of the checkpoint this run resumed from."""
-        for f in self.saved_rows:
-            with np.load(os.path.join(self.ckpt_dir, ROWS_DIR, f)) as rows:
-                buffer.write_rows(dict(rows))
-
-    def stop_nonfinite(self, what: str, step: int):
-        self.writer.close()
-        print(f"error: step {step}: {what} is not finite (NaN or inf); stopping. The last good "
-              f"checkpoint is kept: resume from it with --resume {shlex.quote(self.dir)}", file=sys.stderr, flush=True)
-        raise SystemExit(EXIT_NONFINITE)
-
-    def stop_if_asked(self, stop: StopRequest, step: int):
-        """After a stop signal (and the checkpoint written for it): exit with EXIT_STOPPED."""
-        if stop.signum is not None:
-            self.writer.close()
-            print(f"stopped by {signal.Signals(stop.signum).name} after step {step}; checkpoint written. "
-                  f"Continue with: python {os.path.basename(__file__)} --resume {shlex.quote(self.dir)}", flush=True)
-            raise SystemExit(EXIT_STOPPED)
-
-    def finish(self, model: Optional[bytes]):
-        """The end of --total-timesteps: the saved model (--save-model), done.json (sweep.py skips the
-        run, report.py counts it as finished), the event file closed."""
-        if model is not None:
-            path = os.path.join(self.dir, f"{self.args.exp_name}.cleanrl_model")
-            save_atomic(path, model)
-            print(f"model saved to {path}")
-        save_atomic(os.path.join(self.dir, "done.json"), json.dumps({"total_timesteps": self.args.total_timesteps}).encode())
-        self.writer.close()
-        if self.writer.wandb_run is not None:
-            self.writer.wandb_run.finish()
-
-
-def check_wandb(args: Args):
-    """--track needs wandb and, unless WANDB_MODE is offline or disabled, a login: checked before anything is written."""
-    if not args.track:
-        given = cp.changed_flags(args, ("wandb_project_name", "wandb_entity"))
-        if given and not args.resume:  # (taken and unused: the run would not be logged to W&B)
-            fail(f"{', '.join(given)} {'names' if len(given) == 1 else 'name'} the W&B project of --track; add --track")
-        return
-    try:
-        import wandb
-    except ImportError:
-        fail("--track needs wandb (pip install -r requirements.txt)")
-    if os.environ.get("WANDB_MODE") in ("offline", "disabled", "dryrun"):
-        return
-    try:  # (at a terminal, wandb asks for the key, as in CleanRL)
-        logged_in = wandb.login(anonymous="never", verify=False)
-    except wandb.errors.UsageError:
-        logged_in = False
-    if not logged_in:
-        fail("--track: not logged in to Weights & Biases; run `wandb login`, or set WANDB_MODE=offline")
-
-
-def start_wandb(args: Args, run_dir: str, writer: SummaryWriter):
-    """--track: the W&B run of this run folder (its id kept in wandb_id, so --resume continues the same W&B run),
-    with every scalar the writer logs. CleanRL passes sync_tensorboard=True, which mirrors the writers wandb
-    patches (tensorboardX, TensorFlow); this writer is not one of them, so it logs each scalar to W&B itself."""
-    import wandb
-
-    id_path = os.path.join(run_dir, "wandb_id")
-    run_id = open(id_path).read().strip() if os.path.exists(id_path) else wandb.util.generate_id()
-    save_atomic(id_path, run_id.encode())
-    writer.wandb_run = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args),
-                                  name=os.path.basename(run_dir), id=run_id, resume="allow", save_code=True, dir=run_dir)
-    writer.wandb_run.define_metric("*", step_metric="global_step")
-
-
 def main(args: Args, named: Optional[set] = None) -> str:
     """Train one run (or continue one with --resume; `named`: the flags on its command line); returns its folder."""
-    if args.eval_model:  # evaluate a saved model instead of training
-        fields = {f.name for f in dataclasses.fields(Args)}
-        allowed = [f for f in ("eval_episodes", "capture_video", "eval_epsilon") if f in fields]
-        ignored = sorted((named or set()) - {"eval_model", *allowed})
-        if ignored:  # (the model's run gives every other setting: given, they would do nothing)
-            fail(f"--eval-model takes the settings of the model's run (its args.json); drop "
-                 f"{', '.join('--' + n.replace('_', '-') for n in ignored)} (allowed with it: "
-                 f"{', '.join('--' + n.replace('_', '-') for n in allowed)})")
-        return evaluate_saved_model(resolve_args(args))
-    stop = StopRequest()  # from here on, a stop signal ends the run after a step, with a checkpoint
-    try:
-        return train(*start_run(args, named), stop)
-    finally:
-        stop.restore()
+    return rp.main(SCRIPT, args, named, train, evaluate_saved_model)
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args), flags_given(sys.argv[1:]))
+    main(tyro.cli(Args), rp.flags_given(sys.argv[1:], Args))

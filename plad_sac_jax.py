@@ -15,17 +15,11 @@ the training loop; after it the replay buffer, the checks of the flags and the r
 """
 
 import dataclasses
-import glob
 import json
 import os
 import random
-import shlex
-import signal
-import socket
 import sys
 import time
-import zipfile
-import zlib
 from dataclasses import asdict, dataclass
 from typing import Literal, NamedTuple, Optional
 
@@ -37,12 +31,10 @@ import numpy as np
 import optax
 import tyro
 from flax import serialization
-from tensorboard.compat.proto import event_pb2, summary_pb2
-from tensorboard.plugins.text import metadata as text_metadata
-from tensorboard.summary.writer.record_writer import RecordWriter
-from tensorboard.util import tensor_util
 
 import common_prune as cp
+import plasticity as pl
+import run_plumbing as rp
 import sparse_actor
 
 PruneMethod = Literal[  # the choices of --prune-method (and of the SPS benchmark's --methods)
@@ -268,8 +260,6 @@ def make_env(env_id: str, seed: int) -> gym.Env:
 # --- Networks (Table 7: two hidden layers of 256, ReLU) ----------------------------------
 ACTIVATIONS = {"relu": nn.relu, "leaky_relu": nn.leaky_relu, "sigmoid": nn.sigmoid}
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-ACTOR_HEADS = ("fc_mean", "fc_logstd")  # output layers, left out of DWR unless --dwr-heads
-CRITIC_HEADS = ("qf1/fc3", "qf2/fc3")
 WSR_MEMBERS = {"actor": (), "critic": ("qf1", "qf2")}  # the critic's model WSR: averaged over the twins
 
 
@@ -334,8 +324,9 @@ class PerNetwork(NamedTuple):
 # --- PlaD, part 1: periodic memory reset (Section 5; when: common_prune.memory_reset_due) ---------
 def buffer_ready(buffer_size: int, memory_resets: int, args) -> bool:
     """Gradient steps need --learning-starts transitions at first, and --collection-after-reset after
-    a memory reset: Table 7's counted collection pauses the updates until the buffer holds them."""
-    return buffer_size >= max(args.collection_after_reset if memory_resets else args.learning_starts, 1)
+    a memory reset: Table 7's counted collection pauses the updates until the buffer holds them; and
+    always at least a batch (as the DQN's memory_ready)."""
+    return buffer_size >= max(args.collection_after_reset if memory_resets else args.learning_starts, args.batch_size)
 
 
 def memory_reset(rb, collect_step, args) -> int:
@@ -361,6 +352,19 @@ def prune(state: SACState, masks: PerNetwork, counts: PerNetwork, key: jax.Array
     return state._replace(actor_params=cp.apply_masks(state.actor_params, new_masks.actor),
                           critic_params=cp.apply_masks(state.critic_params, new_masks.critic),
                           target_params=cp.apply_masks(state.target_params, new_masks.critic)), new_masks
+
+
+def check_pruned_zero(state: SACState, masks: PerNetwork, step: int):
+    """Eq. 3's invariant, checked after every mask change and every --log-freq steps: each raw tree is exactly 0
+    where its mask is (used_weights relies on it). A writer of parameters that does not re-mask un-prunes the
+    network silently; this stops the run in one line naming the tensor instead."""
+    for what, params, net_masks in (("actor", state.actor_params, masks.actor), ("critic", state.critic_params, masks.critic),
+                                    ("target critic", state.target_params, masks.critic)):
+        leaks = cp.unmasked_kernels(params, net_masks)
+        if leaks:
+            rp.fail(f"step {step}: the {what}'s {leaks[0]} holds nonzero weights where it is pruned: a writer of its "
+                    "parameters did not re-mask them (every write of raw weights, an optimizer step, the Polyak update, "
+                    "a prune, a topology update or one of yours, must end with cp.apply_masks)")
 
 
 # --- PlaD, part 3: dynamic weight rescaling (DWR) ------------------------------------------
@@ -399,8 +403,8 @@ def rigl_drop_and_grow(sac, state, masks, batch, drop_fraction, key):
     gradient of this batch's losses w.r.t. the dense weights, as the networks use them, is largest."""
     key, next_key, pi_key = jax.random.split(key, 3)
     args = sac.args
-    actor_used = used_weights(state.actor_params, masks.actor, ACTOR_HEADS, args)
-    critic_used = used_weights(state.critic_params, masks.critic, CRITIC_HEADS, args)
+    actor_used = used_weights(state.actor_params, masks.actor, sac.heads.actor, args)
+    critic_used = used_weights(state.critic_params, masks.critic, sac.heads.critic, args)
     td_target = soft_td_target(sac, state, masks, batch, next_key)
     critic_grads = jax.grad(lambda p: critic_loss(sac, p, batch, td_target)[0])(critic_used)
     actor_grads = jax.grad(lambda p: actor_loss(sac, p, critic_used, batch, jnp.exp(state.log_alpha), pi_key)[0])(actor_used)
@@ -431,7 +435,7 @@ def topology_update(sac, state: SACState, masks: PerNetwork, batch, drop_fractio
         actor_opt_state=cp.restart_moments(sac.actor_tx, state.actor_opt_state, actor_keep),
         critic_opt_state=cp.restart_moments(sac.critic_tx, state.critic_opt_state, critic_keep))
     new_masks = PerNetwork(actor_masks, critic_masks)
-    return state, new_masks, used_weights(state.actor_params, new_masks.actor, ACTOR_HEADS, sac.args)
+    return state, new_masks, used_weights(state.actor_params, new_masks.actor, sac.heads.actor, sac.args)
 
 
 # --- SAC (Haarnoja et al. 2018; the jaxrl/CleanRL update, Table 7) ------------------------------
@@ -450,6 +454,7 @@ class SAC(NamedTuple):
     state: SACState
     masks: PerNetwork
     target_density: PerNetwork  # each network's per-kernel density at the target sparsity
+    heads: PerNetwork  # each network's output layers (left out of DWR unless --dwr-heads): network_heads
     act: callable = None
     act_deterministic: callable = None
     update: callable = None
@@ -488,10 +493,10 @@ def soft_td_target(sac: SAC, state: SACState, masks: PerNetwork, batch, key: jax
     end, then the bootstrap from the last state reached."""
     args, qf = sac.args, sac.qf
     alpha = jnp.exp(state.log_alpha)
-    next_mean, next_log_std = sac.actor.apply(used_weights(state.actor_params, masks.actor, ACTOR_HEADS, args),
+    next_mean, next_log_std = sac.actor.apply(used_weights(state.actor_params, masks.actor, sac.heads.actor, args),
                                               batch.next_obs)
     next_actions, next_log_prob = sample_action(sac, next_mean, next_log_std, key)
-    target_p = used_weights(state.target_params, masks.critic, CRITIC_HEADS, args)
+    target_p = used_weights(state.target_params, masks.critic, sac.heads.critic, args)
     min_q = lambda o, a: jnp.minimum(qf.apply(target_p["qf1"], o, a), qf.apply(target_p["qf2"], o, a))  # noqa: E731
     if batch.rewards.ndim == 1:
         next_q = min_q(batch.next_obs, next_actions)
@@ -528,16 +533,16 @@ def update(sac: SAC, state: SACState, masks: PerNetwork, batch):
     # Critics: regress both on the soft Bellman target
     td_target = soft_td_target(sac, state, masks, batch, next_key)
     (_, (qf1_loss, qf2_loss, q1_mean, q2_mean)), grads = jax.value_and_grad(
-        lambda raw: critic_loss(sac, used_weights(raw, masks.critic, CRITIC_HEADS, args), batch, td_target), has_aux=True
+        lambda raw: critic_loss(sac, used_weights(raw, masks.critic, sac.heads.critic, args), batch, td_target), has_aux=True
     )(state.critic_params)
     updates, critic_opt_state = sac.critic_tx.update(grads, state.critic_opt_state)
     # Pruned weights stay exactly 0 after every optimizer step (Adam moments may not be 0)
     critic_params = cp.apply_masks(optax.apply_updates(state.critic_params, updates), masks.critic)
 
     # Actor, under the updated critics
-    critic_used = used_weights(critic_params, masks.critic, CRITIC_HEADS, args)
+    critic_used = used_weights(critic_params, masks.critic, sac.heads.critic, args)
     (actor_loss_value, log_prob), grads = jax.value_and_grad(
-        lambda raw: actor_loss(sac, used_weights(raw, masks.actor, ACTOR_HEADS, args), critic_used, batch, alpha, pi_key),
+        lambda raw: actor_loss(sac, used_weights(raw, masks.actor, sac.heads.actor, args), critic_used, batch, alpha, pi_key),
         has_aux=True,
     )(state.actor_params)
     updates, actor_opt_state = sac.actor_tx.update(grads, state.actor_opt_state)
@@ -560,12 +565,12 @@ def update(sac: SAC, state: SACState, masks: PerNetwork, batch):
             "losses/qf2_values": q2_mean, "losses/actor_loss": actor_loss_value, "losses/alpha": jnp.exp(log_alpha),
             "losses/alpha_loss": alpha_loss}
     # Acting uses these, computed once per update (masking in the batch-1 forward is slow)
-    return new_state, used_weights(actor_params, masks.actor, ACTOR_HEADS, args), info
+    return new_state, used_weights(actor_params, masks.actor, sac.heads.actor, args), info
 
 
 def used_weights_of(sac: SAC, state: SACState, masks: PerNetwork):
-    return (used_weights(state.actor_params, masks.actor, ACTOR_HEADS, sac.args),
-            used_weights(state.critic_params, masks.critic, CRITIC_HEADS, sac.args))
+    return (used_weights(state.actor_params, masks.actor, sac.heads.actor, sac.args),
+            used_weights(state.critic_params, masks.critic, sac.heads.critic, sac.args))
 
 
 # Training FLOPs as the sparse-training papers count them (RigL App. H, RLx2): forward passes of each
@@ -579,6 +584,16 @@ def network_flops(state: SACState, masks: PerNetwork) -> PerNetwork:
 
 def update_flops(args, flops: PerNetwork, weight_grads: PerNetwork, nstep: int) -> float:
     return args.batch_size * ((nstep + 2) * flops.actor + weight_grads.actor + 5 * flops.critic + weight_grads.critic)
+
+
+def network_heads(actor: Actor, qf: QNetwork, obs_dim: int, action_dim: int) -> PerNetwork:
+    """The output layers of actor and critics (kernel names), found from the networks' computation
+    (cp.output_layers), so that a layer added or renamed in Actor or QNetwork is still told from a head."""
+    obs, action = jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))
+    actor_params = jax.eval_shape(actor.init, jax.random.PRNGKey(0), obs)
+    qf_params = jax.eval_shape(qf.init, jax.random.PRNGKey(0), obs, action)
+    critic = cp.output_layers(qf.apply, qf_params, obs, action)
+    return PerNetwork(cp.output_layers(actor.apply, actor_params, obs), tuple(f"{m}/{k}" for m in ("qf1", "qf2") for k in critic))
 
 
 def has_layer_norm(args) -> bool:
@@ -617,7 +632,8 @@ def make_sac(args, obs_dim: int, action_dim: int, action_scale: np.ndarray, acti
                      critic_tx.init(critic_params), log_alpha, alpha_tx.init(log_alpha), key)
 
     sac = SAC(args, actor, qf, actor_tx, critic_tx, alpha_tx, jnp.asarray(action_scale, jnp.float32),
-              jnp.asarray(action_bias, jnp.float32), -args.target_entropy_scale * action_dim, state, masks, target_density)
+              jnp.asarray(action_bias, jnp.float32), -args.target_entropy_scale * action_dim, state, masks, target_density,
+              network_heads(actor, qf, obs_dim, action_dim))
     bind = lambda fn: jax.jit(lambda *a: fn(sac, *a))  # noqa: E731
     return sac._replace(act=bind(act), act_deterministic=bind(act_deterministic), update=bind(update),
                         prune=jax.jit(lambda *a: prune(*a, args)), topology_update=bind(topology_update),
@@ -646,11 +662,11 @@ def train(args, resumed: Optional[dict], stop) -> str:
     np.random.seed(args.seed)
     env = make_env(args.env_id, args.seed)
     if not isinstance(env.action_space, gym.spaces.Box):
-        fail(f"--env-id {args.env_id!r} has a discrete action space; SAC needs a continuous (Box) one")
+        rp.fail(f"--env-id {args.env_id!r} has a discrete action space; SAC needs a continuous (Box) one")
     obs_dim, action_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     if args.capture_video:
         check_rendering(args.env_id)
-    run = Run(args, resumed)
+    run = rp.Run(SCRIPT, args, resumed)
     writer = run.writer
     video = {"due": False}  # --capture-video: record the next evaluation episode of eval env 0
     eval_envs = make_eval_envs(args, os.path.join(run.dir, "videos"), video)
@@ -738,6 +754,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
                 state, masks, rb.sample(args.batch_size), jnp.float32(drop_fraction), jax.random.fold_in(prune_key, global_step))
             flops = network_flops(state, masks)
             loop.mask_updates += 1
+            check_pruned_zero(state, masks, global_step)
         elif learning:
             nstep = args.nstep if loop.grad_steps >= args.nstep_delay else 1  # RLx2's delayed multi-step target
             state, acting_weights, info = agent.update(state, masks, rb.sample(args.batch_size, nstep))
@@ -766,6 +783,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
             flops = network_flops(state, masks)
             loop.mask_updates += 1
             loop.prune_due = False
+            check_pruned_zero(state, masks, global_step)
 
         # TRY NOT TO MODIFY: logging, the plasticity metrics, evaluation, checkpoints, progress
         if global_step % args.log_freq == 0:
@@ -785,14 +803,15 @@ def train(args, resumed: Optional[dict], stop) -> str:
                     writer.add_scalar(tag, value, global_step)
                 info = None
             if use_masks:
+                check_pruned_zero(state, masks, global_step)
                 writer.add_scalar("sparsity/actor", cp.sparsity_report(masks.actor)["total"], global_step)
                 writer.add_scalar("sparsity/critic", cp.sparsity_report(masks.critic)["total"], global_step)
         if args.track_wsr_freq and global_step % args.track_wsr_freq == 0:
             current = agent.used_weights_of(state, masks)
             for net, new, old, net_masks in zip(("actor", "critic"), current, wsr_reference, masks):  # Eq. 2, k = --track-wsr-freq
-                layers = cp.layer_wsr(new, old)
-                writer.add_scalar(f"plasticity/wsr_{net}", cp.model_wsr(layers, members=WSR_MEMBERS[net]), global_step)
-                writer.add_scalar(cp.plasticity_tag("grown", net), cp.growing_fraction(new, old, net_masks), global_step)
+                layers = pl.layer_wsr(new, old)
+                writer.add_scalar(f"plasticity/wsr_{net}", pl.model_wsr(layers, members=WSR_MEMBERS[net]), global_step)
+                writer.add_scalar(pl.plasticity_tag("grown", net), pl.growing_fraction(new, old, net_masks), global_step)
                 for name, value in layers.items():
                     writer.add_scalar(f"plasticity/wsr_{net}/{name}", value, global_step)
             wsr_reference = current
@@ -815,7 +834,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
             elapsed = time.time() - start_time
             eta = elapsed / (global_step - start_step) * (args.total_timesteps - global_step)
             print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {(global_step - start_step) / elapsed:6.1f}  "
-                  f"elapsed {format_duration(elapsed)}  ETA {format_duration(eta)}  "
+                  f"elapsed {rp.format_duration(elapsed)}  ETA {rp.format_duration(eta)}  "
                   f"return {loop.last_return:8.1f}  eval {loop.last_eval:8.1f}  sparsity(actor) {sparsity:.3f}  "
                   f"buffer {rb.size}  resets {loop.memory_resets}", flush=True)
 
@@ -841,7 +860,7 @@ def check_rendering(env_id: str):
         probe.render()
         probe.close()
     except Exception as e:  # (the GL backends raise many kinds)
-        fail(f"--capture-video: {env_id} cannot render with MUJOCO_GL={os.environ['MUJOCO_GL']} ({type(e).__name__}: {e}); "
+        rp.fail(f"--capture-video: {env_id} cannot render with MUJOCO_GL={os.environ['MUJOCO_GL']} ({type(e).__name__}: {e}); "
              "try another MUJOCO_GL (egl, osmesa, glfw) or drop --capture-video")
 
 
@@ -876,7 +895,7 @@ def evaluate_saved_model(args) -> str:
     """--eval-model: the saved actor's deterministic policy for --eval-episodes episodes of the run's env."""
     path = args.eval_model
     try:
-        run_dir, run_args, model = read_saved_model(path)
+        run_dir, run_args, model = rp.read_saved_model(path, Args)
         actor_params = model["actor"]
         probe = gym_make(run_args.env_id)
         space = probe.action_space
@@ -886,7 +905,7 @@ def evaluate_saved_model(args) -> str:
         policy = jax.jit(lambda p, o: jnp.tanh(actor.apply(p, o)[0]) * scale + bias)
         policy(actor_params, np.zeros((1, *probe.observation_space.shape), np.float32))  # (the model fits the env)
     except Exception as e:  # (a file of another script, or damaged: flax and the env raise many kinds)
-        fail(f"--eval-model {path!r}: not a saved model of this script beside its run's args.json ({type(e).__name__}: {e})")
+        rp.fail(f"--eval-model {path!r}: not a saved model of this script beside its run's args.json ({type(e).__name__}: {e})")
     if args.capture_video:
         check_rendering(run_args.env_id)
     video = {"due": args.capture_video}
@@ -903,11 +922,13 @@ def evaluate_saved_model(args) -> str:
 
 
 # --- Diagnostics, logged every --log-freq steps on a batch of their own RNG ------------------------
-def preactivations(module, params, layer_norm: bool, *inputs) -> dict:
-    """Each hidden layer's input to its activation (after the LayerNorm, if any), by layer."""
+def preactivations(module, params, heads: tuple, layer_norm: bool, *inputs) -> dict:
+    """Each hidden layer's input to its activation (after its LayerNorm, if any), by layer: every kernel's layer
+    but the output layers `heads` (network_heads)."""
     _, inter = module.apply(params, *inputs, capture_intermediates=True, mutable=["intermediates"])
     inter = inter["intermediates"]
-    return {f"fc{i}": inter[f"ln{i}" if layer_norm else f"fc{i}"]["__call__"][0] for i in (1, 2)}
+    hidden = [name.split("/")[0] for name in cp.named_kernels(params) if name not in heads]
+    return {name: inter[name.replace("fc", "ln", 1) if layer_norm else name]["__call__"][0] for name in hidden}
 
 
 def diagnostics(sac: SAC, state: SACState, masks: PerNetwork, batch) -> dict:
@@ -919,23 +940,24 @@ def diagnostics(sac: SAC, state: SACState, masks: PerNetwork, batch) -> dict:
     actor_used, critic_used = used_weights_of(sac, state, masks)
     activation = ACTIVATIONS[args.activation]
     out = {}
-    nets = {"actor": [preactivations(sac.actor, actor_used, sac.actor.layer_norm, batch.obs)],
-            "critic": [preactivations(sac.qf, critic_used[m], sac.qf.layer_norm, batch.obs, batch.actions)
+    member_heads = tuple(h.split("/", 1)[1] for h in sac.heads.critic)  # (qf1/fc3/kernel -> fc3/kernel)
+    nets = {"actor": [preactivations(sac.actor, actor_used, sac.heads.actor, sac.actor.layer_norm, batch.obs)],
+            "critic": [preactivations(sac.qf, critic_used[m], member_heads, sac.qf.layer_norm, batch.obs, batch.actions)
                        for m in ("qf1", "qf2")]}
     for net, members in nets.items():
         for name, z in members[0].items():
             out[f"diagnostics/preact_rms/{net}/{name}"] = jnp.sqrt(jnp.mean(jnp.square(z)))
-        out.update(cp.activation_metrics([{name: activation(z) for name, z in m.items()} for m in members], net))
+        out.update(pl.activation_metrics([{name: activation(z) for name, z in m.items()} for m in members], net))
     mean, log_std = sac.actor.apply(actor_used, batch.obs)
     out["diagnostics/entropy"] = -jnp.mean(sample_action(sac, mean, log_std, state.key)[1])
     td_key, pi_key = jax.random.split(jax.random.fold_in(state.key, 1))
     td_target = soft_td_target(sac, state, masks, batch, td_key)
-    critic_grads = jax.grad(lambda raw: critic_loss(sac, used_weights(raw, masks.critic, CRITIC_HEADS, args),
+    critic_grads = jax.grad(lambda raw: critic_loss(sac, used_weights(raw, masks.critic, sac.heads.critic, args),
                                                     batch, td_target)[0])(state.critic_params)
-    actor_grads = jax.grad(lambda raw: actor_loss(sac, used_weights(raw, masks.actor, ACTOR_HEADS, args), critic_used,
+    actor_grads = jax.grad(lambda raw: actor_loss(sac, used_weights(raw, masks.actor, sac.heads.actor, args), critic_used,
                                                   batch, jnp.exp(state.log_alpha), pi_key)[0])(state.actor_params)
-    out.update(cp.norm_metrics(state.actor_params, actor_grads, "actor"))
-    out.update(cp.norm_metrics(state.critic_params, critic_grads, "critic"))
+    out.update(pl.norm_metrics(state.actor_params, actor_grads, "actor"))
+    out.update(pl.norm_metrics(state.critic_params, critic_grads, "critic"))
     return out
 
 
@@ -1119,56 +1141,116 @@ def gradient_steps_in_run(args) -> int:
     return steps
 
 
+# Every flag of Args, one line each: (its allowed values, a run_plumbing.RANGES key or None; the part of the run
+# it belongs to, a key of PARTS or None). run_plumbing.check_flags refuses a value out of range, and a flag given
+# to a part this run does not have (it would change nothing). A flag missing here fails tests/test_flags.py.
+FLAGS = {
+    "exp_name": (None, None), "seed": ("seed", None), "env_id": (None, None), "total_timesteps": ("int>0", None),
+    # SAC
+    "buffer_size": ("int>0", None), "gamma": ("[0,1]", None), "tau": ("(0,1]", None), "batch_size": ("int>0", None),
+    "learning_starts": ("int>=0", None), "policy_lr": ("float>0", None), "q_lr": ("float>0", None),
+    "hidden_dim": ("int>0", None), "activation": (None, None), "autotune": (None, None),
+    "alpha": ("float>0", "fixed temperature"), "target_entropy_scale": ("float>=0", "autotuned temperature"),
+    # the method, its sparsity and its schedule
+    "prune_method": (None, None), "target_sparsity": (None, None), "sparsity_distribution": (None, None),
+    "plad_reading": (None, None), "prune_start": (None, "pruning schedule"), "prune_end": (None, "pruning schedule"),
+    "prune_freq": ("int>0", "pruning schedule"), "schedule_clock": (None, "pruning schedule"),
+    "mask_update_freq": ("int>0", "topology updates"), "drop_fraction": ("(0,1)", "topology updates"),
+    "mask_update_end": (None, "topology updates"),
+    # RLx2
+    "nstep": ("int>0", "RLx2"), "nstep_delay": ("int>=0", "RLx2"), "dynamic_buffer": (None, "RLx2"),
+    "buffer_min_size": ("int>0", "dynamic buffer"), "buffer_threshold": (None, "dynamic buffer"),
+    "buffer_adjust_interval": ("int>0", "dynamic buffer"), "buffer_drop_fraction": ("(0,1)", "dynamic buffer"),
+    # PlaD's memory reset and DWR
+    "memory_reset": (None, None), "memory_reset_interval": ("int>0", "memory reset"),
+    "collection_after_reset": ("int>=0", "memory reset"), "collection_counts_steps": (None, "memory reset"),
+    "dwr": (None, None), "dwr_form": (None, "DWR"), "dwr_eps": ("float>0", "DWR"),
+    "dwr_gain": (None, "Eq. 4"), "dwr_heads": (None, "Eq. 4"),
+    # evaluation, logging, checkpoints
+    "eval_freq": ("int>=0", None), "eval_episodes": ("int>0", "evaluations"), "capture_video": (None, None),
+    "video_freq": ("int>0", "videos"), "eval_model": (None, None), "log_freq": ("int>0", None),
+    "progress_freq": ("int>0", None), "track_wsr_freq": ("int>=0", None), "checkpoint_freq": ("int>=0", None),
+    "track": (None, None), "wandb_project_name": (None, "W&B"), "wandb_entity": (None, "W&B"),
+    "save_model": (None, None), "keep_checkpoints": ("int>=0", None), "runs_dir": (None, None),
+    "run_name": (None, None), "resume": (None, None),
+}
+PARTS = {  # a part of a run -> whether this run has it, and the line that refuses its flags when it has not
+    "pruning schedule": rp.Part(lambda a: a.prune_method in DENSE_TO_SPARSE, "{flags} set the pruning schedule of "
+                                f"--prune-method {', '.join(DENSE_TO_SPARSE)}; {{method}} has none"),
+    "topology updates": rp.Part(lambda a: a.prune_method in DROP_AND_GROW, "{flags} set the topology updates of "
+                                f"--prune-method {', '.join(DROP_AND_GROW)}; {{method}} has none"),
+    "RLx2": rp.Part(lambda a: a.prune_method == "rlx2", "{flags} set{s} RLx2's multi-step target or dynamic buffer; "
+                    "use {it} with --prune-method rlx2"),
+    "dynamic buffer": rp.Part(lambda a: a.dynamic_buffer, "{flags} set{s} RLx2's dynamic buffer (--prune-method rlx2 "
+                              "--dynamic-buffer), which this run does not have; drop {it}"),
+    "memory reset": rp.Part(lambda a: a.memory_reset, "{flags} set{s} PlaD's memory reset, which this run does not have "
+                            "(--prune-method {method} without --memory-reset); drop {it} or add --memory-reset"),
+    "DWR": rp.Part(lambda a: a.dwr, "{flags} set{s} PlaD's DWR, which this run does not have (--prune-method {method} "
+                   "without --dwr); drop {it} or add --dwr"),
+    "Eq. 4": rp.Part(lambda a: a.dwr and a.dwr_form == "weights", "{flags} set{s} Eq. 4's rescaled weights "
+                     "(--dwr --dwr-form weights), which this run does not have (the LayerNorm form has no gain and "
+                     "rescales no head); drop {it}"),
+    "fixed temperature": rp.Part(lambda a: not a.autotune, "{flags} set{s} a fixed temperature (--no-autotune), which "
+                                 "this run does not have; drop {it}"),
+    "autotuned temperature": rp.Part(lambda a: a.autotune, "{flags} set{s} the autotuned temperature (--autotune), "
+                                     "which this run does not have; drop {it}"),
+    "evaluations": rp.Part(lambda a: a.eval_freq or a.eval_model, "{flags} set{s} the evaluations; --eval-freq 0 runs none"),
+    "videos": rp.Part(lambda a: a.capture_video, "{flags} set{s} which evaluations --capture-video records; "
+                      "add --capture-video"),
+    **rp.PLUMBING_PARTS,
+}
+
+
+def method_defaults(args: Args) -> dict:
+    """The values each method gives its flags left unset (after the reading's, PLAD_READINGS)."""
+    rlx2, plad = args.prune_method == "rlx2", args.prune_method == "plad"
+    return dict(memory_reset=plad, dwr=plad, mask_update_freq=10_000 if rlx2 else 1000,
+                mask_update_end=args.total_timesteps - args.learning_starts if rlx2 else int(0.8 * args.total_timesteps),
+                dynamic_buffer=rlx2, nstep=3 if rlx2 else 1, nstep_delay=300_000 if rlx2 else 0)
+
+
 def resolve_args(args: Args) -> Args:
-    """Fill the method's and the reading's defaults, then refuse bad input with one line naming the flag."""
-    args = dataclasses.replace(args)  # the caller's object is left as it was
-    warnings = []  # printed once every check has passed: a refused run prints only its error
-    method, rlx2, plad = args.prune_method, args.prune_method == "rlx2", args.prune_method == "plad"
-    if method not in ("dense", *DENSE_TO_SPARSE, *SPARSE_TO_SPARSE):
-        fail(f"--prune-method must be one of dense, {', '.join(DENSE_TO_SPARSE + SPARSE_TO_SPARSE)}; got {method!r}")
-    if args.plad_reading not in (None, *PLAD_READINGS):
-        fail(f"--plad-reading must be text or reference, got {args.plad_reading!r}")
+    """Fill the reading's and the method's defaults, then refuse bad input with one line naming the flag."""
+    given, args = args, dataclasses.replace(args)  # the caller's object is left as it was
+    method = args.prune_method
+    if method not in PruneMethod.__args__ or args.plad_reading not in (None, *PLAD_READINGS):  # (tyro checks both)
+        rp.fail(f"--prune-method must be one of {', '.join(PruneMethod.__args__)} and --plad-reading text or reference; "
+                f"got {method!r} and {args.plad_reading!r}")
     if args.plad_reading == "reference" and method not in DENSE_TO_SPARSE + ("dense",):
-        fail(f"--plad-reading reference sets a pruning schedule and PlaD's components, for --prune-method "
+        rp.fail(f"--plad-reading reference sets a pruning schedule and PlaD's components, for --prune-method "
              f"{', '.join(DENSE_TO_SPARSE)} or dense, not {method}")
-    # a flag of another kind of method, given, would change nothing: refused (a resumed run's stored flags are its own)
-    uses = {"pruning schedule": (("prune_start", "prune_end", "prune_freq", "schedule_clock"), DENSE_TO_SPARSE),
-            "topology updates": (("mask_update_freq", "mask_update_end", "drop_fraction"), tuple(DROP_AND_GROW))}
-    for what, (flags, methods) in uses.items():
-        unused = cp.changed_flags(args, flags)
-        if unused and method not in methods and not args.resume:
-            fail(f"{', '.join(unused)} set the {what} of --prune-method {', '.join(methods)}; {method} has none")
-    # the same for a component of PlaD that is off: its flags, given (or not at their defaults), would change nothing
-    components = {"memory reset": ("--memory-reset", plad if args.memory_reset is None else args.memory_reset,
-                                   ("memory_reset_interval", "collection_after_reset", "collection_counts_steps")),
-                  "DWR": ("--dwr", plad if args.dwr is None else args.dwr, ("dwr_form", "dwr_gain", "dwr_eps", "dwr_heads"))}
-    problem = cp.flags_of_components_off(args, method, components)
-    if problem and not args.resume:
-        fail(problem)
-    args.plad_reading = args.plad_reading or (DEFAULT_PLAD_READING if plad else "text")
-    if args.total_timesteps > 0:  # (a bad value is refused below)
-        for name, value in plad_reading_defaults(args.plad_reading, args.total_timesteps).items():
+    args.plad_reading = args.plad_reading or (DEFAULT_PLAD_READING if method == "plad" else "text")
+    if args.total_timesteps > 0:  # (a bad value is refused by the table)
+        defaults = {**plad_reading_defaults(args.plad_reading, args.total_timesteps), **method_defaults(args)}
+        for name, value in defaults.items():
             if getattr(args, name) is None:
                 setattr(args, name, value)
-    if not rlx2 and (args.nstep not in (None, 1) or args.nstep_delay not in (None, 0) or args.dynamic_buffer):
-        fail("--nstep, --nstep-delay and --dynamic-buffer are RLx2's; use them with --prune-method rlx2")
-    method_defaults = dict(memory_reset=plad, dwr=plad, mask_update_freq=10_000 if rlx2 else 1000,
-                           mask_update_end=args.total_timesteps - args.learning_starts if rlx2 else int(0.8 * args.total_timesteps),
-                           dynamic_buffer=rlx2, nstep=3 if rlx2 else 1, nstep_delay=300_000 if rlx2 else 0)
-    for name, value in method_defaults.items():
-        if getattr(args, name) is None:
-            setattr(args, name, value)
-    # likewise RLx2's dynamic buffer without one, and the temperature's flags that the other setting of --autotune uses
-    unused = {"RLx2's dynamic buffer (--prune-method rlx2 --dynamic-buffer)": (not args.dynamic_buffer, (
-                  "buffer_min_size", "buffer_threshold", "buffer_adjust_interval", "buffer_drop_fraction")),
-              "a fixed temperature (--no-autotune)": (args.autotune, ("alpha",)),
-              "the autotuned temperature (--autotune)": (not args.autotune, ("target_entropy_scale",))}
-    for what, (off, names) in unused.items():
-        given = cp.changed_flags(args, names)
-        if off and given and not args.resume:
-            fail(f"{', '.join(given)} {'sets' if len(given) == 1 else 'set'} {what}, which this run does not have; "
-                 f"drop {'it' if len(given) == 1 else 'them'}")
+    rp.check_flags(FLAGS, PARTS, given, args)
+    check_env_id(args)
+    if args.capture_video and not args.eval_freq and not args.eval_model:
+        rp.fail("--capture-video records evaluation episodes; --eval-freq 0 runs none")
+    if args.eval_model is not None and not os.path.isfile(args.eval_model):
+        rp.fail(f"--eval-model {args.eval_model!r} is not a file (a run's {args.exp_name}.cleanrl_model, from --save-model)")
+    try:
+        args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
+            method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end, resumed=bool(args.resume))
+    except ValueError as e:
+        rp.fail(str(e))
+    if method in DROP_AND_GROW and not 0 < args.mask_update_end <= args.total_timesteps:
+        rp.fail(f"--mask-update-end must be in (0, --total-timesteps={args.total_timesteps}], got {args.mask_update_end}")
+    if args.batch_size > args.buffer_size:
+        rp.fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
+    warnings = check_memory_reset(args) + rp.check_run_flags(
+        args.total_timesteps, args.learning_starts, args.buffer_size, args.memory_reset, args.collection_after_reset,
+        {"eval_freq": args.eval_freq, "checkpoint_freq": args.checkpoint_freq, "track_wsr_freq": args.track_wsr_freq})
+    if args.schedule_clock == "grad" and method in DENSE_TO_SPARSE:
+        warnings += check_grad_clock(args)
+    for warning in warnings:  # printed once every check has passed: a refused run prints only its error
+        print(warning)
+    return args
 
+
+def check_env_id(args: Args):
     if args.capture_video:  # before a renderer is imported: dm_control picks its OpenGL backend at import
         os.environ.setdefault("MUJOCO_GL", "egl")
     if args.env_id.startswith(DM_CONTROL):
@@ -1176,196 +1258,75 @@ def resolve_args(args: Args) -> Args:
     try:
         spec = gym.spec(args.env_id)
     except gym.error.Error:
-        fail(f"--env-id {args.env_id!r} is not a registered gymnasium env (e.g. HalfCheetah-v4, Hopper-v4, Walker2d-v4, Ant-v4, "
+        rp.fail(f"--env-id {args.env_id!r} is not a registered gymnasium env (e.g. HalfCheetah-v4, Hopper-v4, Walker2d-v4, Ant-v4, "
              f"{DM_CONTROL}cheetah-run-v0)")
     if "mujoco" not in str(spec.entry_point) and not (args.env_id.startswith(DM_CONTROL) and "suite_env" in str(spec.entry_point)):
-        fail(f"--env-id {args.env_id!r} is not a MuJoCo env; allowed: gymnasium MuJoCo ids such as Hopper-v4, Ant-v4, and "
+        rp.fail(f"--env-id {args.env_id!r} is not a MuJoCo env; allowed: gymnasium MuJoCo ids such as Hopper-v4, Ant-v4, and "
              f"the DeepMind Control Suite's tasks such as {DM_CONTROL}cheetah-run-v0")
-    for name in ("total_timesteps", "buffer_size", "batch_size", "prune_freq", "memory_reset_interval", "hidden_dim",
-                 "eval_episodes", "log_freq", "progress_freq", "mask_update_freq", "video_freq", "nstep",
-                 "buffer_adjust_interval", "buffer_min_size"):
-        if getattr(args, name) <= 0:
-            fail(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
-    for name in ("learning_starts", "collection_after_reset", "eval_freq", "track_wsr_freq", "checkpoint_freq",
-                 "keep_checkpoints", "nstep_delay"):
-        if getattr(args, name) < 0:
-            fail(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    if args.capture_video and not args.eval_freq and not args.eval_model:
-        fail("--capture-video records evaluation episodes; --eval-freq 0 runs none")
-    if cp.changed_flags(args, ["video_freq"]) and not args.capture_video and not args.resume:
-        fail("--video-freq sets which evaluations --capture-video records; add --capture-video")
-    if cp.changed_flags(args, ["eval_episodes"]) and not args.eval_freq and not args.eval_model \
-            and not args.resume:
-        fail("--eval-episodes sets the evaluations; --eval-freq 0 runs none")
-    if args.eval_model is not None and not os.path.isfile(args.eval_model):
-        fail(f"--eval-model {args.eval_model!r} is not a file (a run's {args.exp_name}.cleanrl_model, from --save-model)")
-    for name, low, high, value in (("tau", 0.0, 1.0, args.tau), ("drop-fraction", 0.0, 1.0, args.drop_fraction),
-                                   ("buffer-drop-fraction", 0.0, 1.0, args.buffer_drop_fraction)):
-        if not (low < value < high or (name == "tau" and value == 1.0)):
-            fail(f"--{name} must be in ({low:g}, {high:g}{']' if name == 'tau' else ')'}, got {value}")
-    if not 0.0 <= args.gamma <= 1.0:
-        fail(f"--gamma must be in [0, 1], got {args.gamma}")
-    try:
-        args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
-            method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end, resumed=bool(args.resume))
-    except ValueError as e:
-        fail(str(e))
-    if method in DROP_AND_GROW and not 0 < args.mask_update_end <= args.total_timesteps:
-        fail(f"--mask-update-end must be in (0, --total-timesteps={args.total_timesteps}], got {args.mask_update_end}")
+
+
+def check_memory_reset(args: Args) -> list:
+    """The memory reset's interval against its collection: refused if the counted collection cannot fit, warned if
+    the uncounted refills outnumber the run's own steps; and a collection of at least a batch."""
+    warnings = []
     if args.memory_reset and args.memory_reset_interval <= args.collection_after_reset:
         if args.collection_counts_steps:
-            fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
+            rp.fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
                  f"({args.collection_after_reset})")
         warnings.append(f"warning: --collection-after-reset ({args.collection_after_reset}) is not below "
                         f"--memory-reset-interval ({args.memory_reset_interval}): every reset refills more transitions "
                         f"than the run takes between resets (the reference reading's interval is 20% of "
                         f"--total-timesteps; give a smaller --collection-after-reset or a longer run)")
     if args.memory_reset and args.collection_after_reset < max(args.batch_size, args.nstep):
-        fail(f"--collection-after-reset ({args.collection_after_reset}) must be at least --batch-size ({args.batch_size})"
+        rp.fail(f"--collection-after-reset ({args.collection_after_reset}) must be at least --batch-size ({args.batch_size})"
              f"{f' and --nstep ({args.nstep})' if args.nstep > 1 else ''}: updates resume after a memory reset once the "
              "buffer holds that many transitions, and every batch would sample a handful of them again and again")
-    if not (np.isfinite(args.target_entropy_scale) and args.target_entropy_scale >= 0.0):
-        fail(f"--target-entropy-scale must be a finite number >= 0, got {args.target_entropy_scale}")
-    if args.dwr_heads and args.dwr_form != "weights":
-        fail("--dwr-heads rescales output kernels, which only --dwr-form weights does; drop it with --dwr-form layernorm")
-    if cp.changed_flags(args, ["dwr_gain"]) and args.dwr_form != "weights" and not args.resume:
-        fail("--dwr-gain scales Eq. 4's standardized weights (--dwr-form weights); the LayerNorm form has no gain")
-    if args.batch_size > args.buffer_size:
-        fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
-    positive = {"policy-lr": args.policy_lr, "q-lr": args.q_lr, "dwr-eps": args.dwr_eps, "alpha": args.alpha}
-    periodic = {"eval-freq": args.eval_freq, "checkpoint-freq": args.checkpoint_freq, "track-wsr-freq": args.track_wsr_freq}
-    try:
-        warnings += cp.check_run_flags(args.seed, args.total_timesteps, args.learning_starts, args.buffer_size,
-                                       args.memory_reset, args.collection_after_reset, positive, periodic)
-    except ValueError as e:
-        fail(str(e))
-    if args.schedule_clock == "grad" and method in DENSE_TO_SPARSE:
-        most = gradient_steps_in_run(args)
-        last = cp.last_prune_step(args.prune_start, args.prune_end, args.prune_freq, most)
-        if last is None:
-            fail(f"--schedule-clock grad: {most} gradient steps happen, before --prune-start ({args.prune_start}): "
-                 f"the run would never prune; give a smaller --prune-start or a longer run")
-        reached = cp.polynomial_sparsity(last, args.target_sparsity, args.prune_start, args.prune_end)
-        if reached < args.target_sparsity - 5e-4:  # (the reference reading at 1M: 0.9 to four decimals, no warning)
-            paused = most < args.total_timesteps - args.learning_starts
-            warnings.append(f"warning: --schedule-clock grad: {most} gradient steps happen"
-                            f"{' (updates pause after each memory reset while the buffer refills)' if paused else ''}, "
-                            f"before --prune-end ({args.prune_end}); the last mask update, at gradient step {last}, reaches "
-                            f"sparsity {reached:.4f} of the target {args.target_sparsity}")
-    for warning in warnings:
-        print(warning)
-    return args
+    return warnings
 
 
-# --- What a SAC checkpoint holds besides the plumbing's (the buffer's rows) --------------------------
-ALGORITHM, CHECKPOINT_FORMAT, ROWS_DIR = "sac", 3, "buffer"  # 3: one loop state (2: counters and loop apart)
-RESUMABLE_FLAGS = ("total_timesteps", "eval_freq", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
-                   "keep_checkpoints", "save_model", "track", "wandb_project_name", "wandb_entity",
-                   "capture_video", "video_freq")  # the rest must match the run's
+def check_grad_clock(args: Args) -> list:
+    """--schedule-clock grad: the schedule must start within the run's gradient steps; warned if it ends short."""
+    most = gradient_steps_in_run(args)
+    last = cp.last_prune_step(args.prune_start, args.prune_end, args.prune_freq, most)
+    if last is None:
+        rp.fail(f"--schedule-clock grad: {most} gradient steps happen, before --prune-start ({args.prune_start}): "
+             f"the run would never prune; give a smaller --prune-start or a longer run")
+    reached = cp.polynomial_sparsity(last, args.target_sparsity, args.prune_start, args.prune_end)
+    if reached >= args.target_sparsity - 5e-4:  # (the reference reading at 1M: 0.9 to four decimals, no warning)
+        return []
+    paused = most < args.total_timesteps - args.learning_starts
+    return [f"warning: --schedule-clock grad: {most} gradient steps happen"
+            f"{' (updates pause after each memory reset while the buffer refills)' if paused else ''}, "
+            f"before --prune-end ({args.prune_end}); the last mask update, at gradient step {last}, reaches "
+            f"sparsity {reached:.4f} of the target {args.target_sparsity}"]
 
 
+# --- What the run plumbing needs of this script, and what a SAC checkpoint holds -------------------------
 def run_label(args: Args) -> str:
     """The method part of the default run name: dense, or the method and its target sparsity."""
     return args.prune_method if args.prune_method == "dense" else f"{args.prune_method}{args.target_sparsity:g}"
 
 
-def find_wrapper(env: gym.Env, kind: type):
-    while not isinstance(env, kind):
-        env = env.env
-    return env
-
-
-def env_rng_state(random) -> str:
-    """An env's RNG as text: gymnasium's Generator, or the RandomState of a DeepMind Control Suite task."""
-    if isinstance(random, np.random.Generator):
-        return rng_state(random)
-    state = random.get_state(legacy=False)
-    return json.dumps({**state, "state": {"key": state["state"]["key"].tolist(), "pos": state["state"]["pos"]}})
-
-
-def set_env_rng_state(random, state: str):
-    if isinstance(random, np.random.Generator):
-        return set_rng_state(random, state)
-    saved = json.loads(state)
-    saved["state"]["key"] = np.asarray(saved["state"]["key"], np.uint32)
-    random.set_state(saved)
-
-
-def is_control_suite(env: gym.Env) -> bool:
-    """A DeepMind Control Suite task through shimmy (its MuJoCo structs are in a dm_control Physics), not a
-    gymnasium MuJoCo env."""
-    return not hasattr(env.unwrapped, "model")
-
-
-def mujoco_structs(env: gym.Env) -> tuple:
-    """(MjModel, MjData) of a gymnasium MuJoCo env or of a DeepMind Control Suite task (its Physics)."""
-    u = env.unwrapped
-    if is_control_suite(env):
-        return u._env.physics.model.ptr, u._env.physics.data.ptr
-    return u.model, u.data
-
-
-def model_arrays(model) -> dict:
-    """The arrays of an MjModel: a DeepMind Control Suite task moves its targets in the model at each
-    episode's start (reacher's target, fish's, the quadruped's terrain), so the model is part of the state;
-    all but the textures (about 12 MB, for rendering only, and no task changes them): 20-200 kB."""
-    return {name: np.array(value) for name in dir(model) if not name.startswith("_") and name != "tex_data"
-            and isinstance(value := getattr(model, name), np.ndarray)}
-
-
-def mujoco_env_state(env: gym.Env) -> dict:
-    """All that the next steps of a (wrapped) MuJoCo env depend on: MuJoCo's full integration state
-    (qpos, qvel, act, warm start, time, ...), the env's and its action space's RNGs, the episode's step
-    count (gymnasium's time limit, or the Control Suite's own) and the episode statistics of the
-    episode in progress; for a Control Suite task also its model's arrays."""
-    import mujoco
-
-    u = env.unwrapped
-    model, data = mujoco_structs(env)
-    spec = mujoco.mjtState.mjSTATE_INTEGRATION
-    physics = np.empty(mujoco.mj_stateSize(model, spec))
-    mujoco.mj_getState(model, data, physics, spec)
-    stats = find_wrapper(env, gym.wrappers.RecordEpisodeStatistics)
-    saved = {"physics": physics, "np_random": env_rng_state(u.np_random), "action_space": rng_state(u.action_space.np_random),
-             "episode_return": float(stats.episode_returns), "episode_length": int(stats.episode_lengths)}
-    if is_control_suite(env):
-        return {**saved, "elapsed_steps": u._env._step_count, "reset_next_step": u._env._reset_next_step,
-                "model": model_arrays(model)}
-    return {**saved, "elapsed_steps": find_wrapper(env, gym.wrappers.TimeLimit)._elapsed_steps}
-
-
-def restore_mujoco_env_state(env: gym.Env, saved: dict):
-    import mujoco
-
-    u = env.unwrapped
-    model, data = mujoco_structs(env)
-    if is_control_suite(env):  # its model, then the state, then what its next step expects computed
-        for name, value in saved["model"].items():
-            getattr(model, name)[...] = np.asarray(value)
-    mujoco.mj_setState(model, data, np.asarray(saved["physics"]), mujoco.mjtState.mjSTATE_INTEGRATION)
-    set_env_rng_state(u.np_random, saved["np_random"])
-    set_rng_state(u.action_space.np_random, saved["action_space"])
-    if is_control_suite(env):
-        mujoco.mj_step1(model, data)  # (dm_control steps as mj_step2 then mj_step1: the positions' stage is current)
-        u._env._step_count, u._env._reset_next_step = int(saved["elapsed_steps"]), bool(saved["reset_next_step"])
-    else:
-        find_wrapper(env, gym.wrappers.TimeLimit)._elapsed_steps = int(saved["elapsed_steps"])
-    stats = find_wrapper(env, gym.wrappers.RecordEpisodeStatistics)
-    stats.episode_returns, stats.episode_lengths = np.float64(saved["episode_return"]), int(saved["episode_length"])
+SCRIPT = rp.Script(
+    file=os.path.basename(__file__), algorithm="sac", checkpoint_format=3,  # 3: one loop state (2: counters and loop apart)
+    rows_dir="buffer", args_type=Args, resolve_args=resolve_args, run_label=run_label,
+    resumable_flags=("total_timesteps", "eval_freq", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
+                     "keep_checkpoints", "save_model", "track", "wandb_project_name", "wandb_entity",
+                     "capture_video", "video_freq"))  # the rest must match the run's
 
 
 def checkpoint_payload(args, loop, state, masks, acting_weights, wsr_reference, obs, info, rb, diagnostics_rng, env,
                        eval_envs) -> dict:
     to_dict = serialization.to_state_dict
     return {
-        "format_version": CHECKPOINT_FORMAT, "algorithm": ALGORITHM, "step": loop.global_step,
+        "format_version": SCRIPT.checkpoint_format, "algorithm": SCRIPT.algorithm, "step": loop.global_step,
         "args": json.dumps(asdict(args)), "state": to_dict(state._asdict()), "masks": to_dict(masks._asdict()),
         "acting_weights": to_dict(acting_weights),
         "wsr_reference": None if wsr_reference is None else to_dict(wsr_reference),
         "loop": vars(loop), "obs": obs,
         "pending_info": None if info is None else {k: np.asarray(v) for k, v in jax.device_get(info).items()},
-        "numpy_rng": rng_state(rb.rng), "diagnostics_rng": rng_state(diagnostics_rng), "env": mujoco_env_state(env),
-        "eval_envs": [env_rng_state(e.unwrapped.np_random) for e in eval_envs.envs],
+        "numpy_rng": rp.rng_state(rb.rng), "diagnostics_rng": rp.rng_state(diagnostics_rng), "env": rp.mujoco_env_state(env),
+        "eval_envs": [rp.env_rng_state(e.unwrapped.np_random) for e in eval_envs.envs],
         "buffer": {"written": rb.written, "size": rb.size},
     }
 
@@ -1382,459 +1343,21 @@ def restore_checkpoint(ckpt, agent, acting_weights, wsr_reference, loop, rb, dia
     if "train_flops" not in ckpt["loop"]:  # a checkpoint from before the FLOPs count
         loop.train_flops = float("nan")
     info = None if ckpt["pending_info"] is None else {k: jnp.asarray(v) for k, v in ckpt["pending_info"].items()}
-    set_rng_state(rb.rng, ckpt["numpy_rng"])
-    set_rng_state(diagnostics_rng, ckpt["diagnostics_rng"])
-    restore_mujoco_env_state(env, ckpt["env"])
+    rp.set_rng_state(rb.rng, ckpt["numpy_rng"])
+    rp.set_rng_state(diagnostics_rng, ckpt["diagnostics_rng"])
+    rp.restore_mujoco_env_state(env, ckpt["env"])
     for e, saved in zip(eval_envs.envs, ckpt["eval_envs"]):
-        set_env_rng_state(e.unwrapped.np_random, saved)
+        rp.set_env_rng_state(e.unwrapped.np_random, saved)
     run.restore_buffer(rb)
     rb.written, rb.size = int(ckpt["buffer"]["written"]), int(ckpt["buffer"]["size"])
     print(f"resumed from {ckpt['path']} at step {loop.global_step} (of {run.args.total_timesteps})", flush=True)
     return state, masks, acting_weights, wsr_reference, np.asarray(ckpt["obs"]), info
 
 
-# ======================================================================================
-# RUN PLUMBING: the run folder, TensorBoard events, checkpoints, resume and stop signals.
-# TRY NOT TO MODIFY. The same text in plad_sac_jax.py and plad_dqn_jax.py (tests/test_plumbing.py
-# compares the two). Each script defines ALGORITHM, CHECKPOINT_FORMAT, ROWS_DIR, RESUMABLE_FLAGS,
-# Args, resolve_args(args) and run_label(args), and a buffer with `capacity`, `live_rows()`,
-# `rows(first, last)` and `write_rows(rows)`.
-# ======================================================================================
-EXIT_STOPPED = 75  # stopped by a signal after writing a checkpoint: resume it (EX_TEMPFAIL)
-EXIT_NONFINITE = 3  # a loss or a parameter became NaN or infinite: the last good checkpoint is kept
-
-
-def fail(msg: str):
-    """A user's mistake or a damaged file: one line, exit status 1."""
-    raise SystemExit(f"error: {msg}")
-
-
-def read_saved_model(path: str):
-    """--eval-model: (run folder, the run's Args from its args.json, the saved weights); raises what reading raises."""
-    run_dir = os.path.dirname(os.path.abspath(path))
-    with open(os.path.join(run_dir, "args.json")) as f:
-        stored = json.load(f)
-    with open(path, "rb") as f:
-        weights = serialization.msgpack_restore(f.read())
-    known = {f.name for f in dataclasses.fields(Args)}
-    return run_dir, Args(**{k: v for k, v in stored.items() if k in known}), weights
-
-
-class SummaryWriter:
-    """TensorBoard events, written in this process (tensorboard's record format, torch's SummaryWriter's
-    method names): a full disk is one line and exit 1, never a writer thread's traceback or a hang."""
-
-    wandb_run = None  # --track: a W&B run that gets every scalar too (start_wandb)
-
-    def __init__(self, log_dir: str, purge_step: Optional[int] = None):
-        self.path = os.path.join(log_dir, f"events.out.tfevents.{time.time():.6f}.{socket.gethostname()}.{os.getpid()}")
-        try:
-            os.makedirs(log_dir, exist_ok=True)
-            self._records = RecordWriter(open(self.path, "ab"))
-        except OSError as e:
-            fail(f"the event file {self.path} cannot be written ({e.strerror})")
-        self._add(event_pb2.Event(file_version="brain.Event:2"))
-        if purge_step is not None:  # resumed: TensorBoard drops the earlier sessions' events from this step on
-            self._add(event_pb2.Event(step=purge_step, session_log=event_pb2.SessionLog(status=event_pb2.SessionLog.START)))
-
-    def _add(self, event):
-        event.wall_time = time.time()
-        self._io(self._records.write, event.SerializeToString())
-
-    def _io(self, operation, *data):
-        try:
-            operation(*data)
-        except OSError as e:
-            fail(f"the event file {self.path} cannot be written ({e.strerror})")
-
-    def add_scalar(self, tag: str, value: float, step: int):
-        summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag=tag, simple_value=float(value))])
-        self._add(event_pb2.Event(step=int(step), summary=summary))
-        if self.wandb_run is not None:  # --track: the same scalar, against global_step as CleanRL's runs plot it
-            self.wandb_run.log({tag: float(value), "global_step": int(step)})
-
-    def add_text(self, tag: str, text: str, step: int = 0):
-        value = summary_pb2.Summary.Value(
-            tag=tag, metadata=text_metadata.create_summary_metadata(display_name=None, description=None),
-            tensor=tensor_util.make_tensor_proto(np.array(text, dtype=object)))
-        self._add(event_pb2.Event(step=step, summary=summary_pb2.Summary(value=[value])))
-
-    def flush(self):
-        self._io(self._records.flush)
-
-    def close(self):
-        if not self._records.closed:
-            self._io(self._records.close)
-
-
-def format_duration(seconds: float) -> str:
-    """'1h02m03s' (or '2m03s') for the progress line."""
-    m, s = divmod(int(seconds), 60)
-    h, m = divmod(m, 60)
-    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
-
-
-def save_atomic(path: str, data):
-    """Write `data` (bytes, or a function that writes to a file object) to a temporary file in the
-    same folder, fsync, then rename: never a half-written file. On failure (disk full, unwritable
-    folder) the temporary file is removed and whatever `path` held before is left as it was."""
-    tmp = f"{path}.tmp"
-    try:
-        with open(tmp, "wb") as f:
-            data(f) if callable(data) else f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
-def rng_state(generator: np.random.Generator) -> str:
-    return json.dumps(generator.bit_generator.state)
-
-
-def set_rng_state(generator: np.random.Generator, state: str):
-    generator.bit_generator.state = json.loads(state)
-
-
-# A checkpoint is checkpoints/step_{N:08d}.msgpack (everything but the buffer) plus the buffer's
-# rows added since the previous checkpoint, checkpoints/{ROWS_DIR}/rows_{first}_{last}.npz,
-# written first: a checkpoint's cost grows with the steps since the last one, not with the buffer.
-# A checkpoint is complete when its msgpack reads and every row file it lists exists.
-def ring_pieces(first: int, last: int, capacity: int) -> list:
-    """[first, last) split where it wraps around a ring of `capacity` slots: each piece is one
-    contiguous slice of the arrays (written without a copy)."""
-    pieces = []
-    while first < last:
-        end = min(last, (first // capacity + 1) * capacity)
-        pieces.append((first, end))
-        first = end
-    return pieces
-
-
-def rows_range(name: str) -> tuple:
-    """(first, last) of a buffer file rows_{first}_{last}.npz: the rows first..last-1 ever added."""
-    first, last = name[len("rows_"):-len(".npz")].split("_")
-    return int(first), int(last)
-
-
-class DamagedCheckpoint(ValueError):
-    """A checkpoint that cannot be used as it is on disk (truncated, corrupt, a buffer file missing or
-    damaged): resuming a run folder falls back to the next older one."""
-
-
-def checkpoint_bytes(payload: dict) -> bytes:
-    """A checkpoint file: the msgpack of `payload` wrapped with its CRC-32, so that a damaged file is
-    found on reading (the buffer's .npz files carry zip's own CRC-32 of every array)."""
-    body = serialization.msgpack_serialize(payload)
-    return serialization.msgpack_serialize({"crc32": zlib.crc32(body), "checkpoint": body})
-
-
-def read_checkpoint(path: str) -> dict:
-    """The payload of a checkpoint file (older formats: the file as it is); DamagedCheckpoint if it
-    is truncated or its checksum does not match."""
-    try:
-        with open(path, "rb") as f:
-            outer = serialization.msgpack_restore(f.read())
-        if "crc32" not in outer:
-            return outer
-        if zlib.crc32(outer["checkpoint"]) != outer["crc32"]:
-            raise ValueError("checksum mismatch")
-        return serialization.msgpack_restore(outer["checkpoint"])
-    except Exception as e:  # noqa: BLE001 - a truncated or corrupt file: the same one-line answer
-        raise DamagedCheckpoint(f"checkpoint {path} cannot be read ({type(e).__name__}: truncated or corrupt)")
-
-
-def load_checkpoint_file(path: str) -> dict:
-    """A checkpoint's dict. DamagedCheckpoint if it or a buffer file it lists is missing, truncated or
-    corrupt; one line (SystemExit) if it is another script's or another format's."""
-    ckpt = read_checkpoint(path)
-    if ckpt.get("algorithm") != ALGORITHM or ckpt.get("format_version") != CHECKPOINT_FORMAT:
-        fail(f"--resume: checkpoint {path} is format {ckpt.get('format_version')!r} of {ckpt.get('algorithm')!r}; "
-             f"this script resumes format {CHECKPOINT_FORMAT} of {ALGORITHM!r}")
-    for f in ckpt["buffer"]["files"]:
-        rows = os.path.join(os.path.dirname(path), ROWS_DIR, f)
-        try:
-            with zipfile.ZipFile(rows) as z:
-                bad = z.testzip()  # reads every array and checks its CRC-32
-        except (OSError, zipfile.BadZipFile) as e:
-            raise DamagedCheckpoint(f"checkpoint {path}: its {ROWS_DIR} file {f} is missing or truncated ({type(e).__name__})")
-        if bad is not None:
-            raise DamagedCheckpoint(f"checkpoint {path}: its {ROWS_DIR} file {f} is corrupt ({bad} fails its CRC-32)")
-    return ckpt
-
-
-def newest_complete_checkpoint(resume: str):
-    """(path, checkpoint) of --resume: that file, or the newest complete checkpoint of a run
-    folder (a damaged newer one is skipped with a warning). One line if there is none."""
-    if os.path.isfile(resume):
-        try:
-            return resume, load_checkpoint_file(resume)
-        except DamagedCheckpoint as e:
-            fail(f"--resume: {e}")
-    for path in sorted(glob.glob(os.path.join(resume, "checkpoints", "step_*.msgpack")), reverse=True):
-        try:
-            return path, load_checkpoint_file(path)
-        except DamagedCheckpoint as e:
-            print(f"warning: skipping {e}; trying the previous checkpoint", flush=True)
-    fail(f"--resume {resume!r}: no complete checkpoint (a run folder with checkpoints/step_*.msgpack "
-         "written with --checkpoint-freq, or one checkpoint file)")
-
-
-def flags_given(argv: list) -> set:
-    """The Args fields named on a command line (--flag, --flag=value, --no-flag), so that a flag given
-    at its default value is told from one not given."""
-    fields = {f.name for f in dataclasses.fields(Args)}
-    names = set()
-    for arg in argv:
-        name = arg[2:].split("=", 1)[0].replace("-", "_") if arg.startswith("--") else ""
-        names.add(name[3:] if name.startswith("no_") and name not in fields else name)
-    return names & fields
-
-
-def resume_args(given: Args, stored: dict, named: Optional[set] = None) -> Args:
-    """The run's own arguments from its checkpoint. Of the flags given now (`named`: those on the
-    command line; None: those not at their default), only RESUMABLE_FLAGS may differ from the run's."""
-    defaults = asdict(Args())
-    unknown = set(stored) - set(defaults)
-    if unknown:
-        fail(f"--resume: the checkpoint was written by a version with other flags ({', '.join(sorted(unknown))})")
-    merged = dict(stored)
-    for name, value in asdict(given).items():
-        if name == "resume" or (name not in named if named is not None else value == defaults[name]):
-            continue
-        if name in ("run_name", "runs_dir"):
-            fail(f"--resume continues the run in its own folder; drop --{name.replace('_', '-')}")
-        if value == merged.get(name, defaults[name]):
-            continue
-        if name not in RESUMABLE_FLAGS:
-            fail(f"--resume: --{name.replace('_', '-')} {value} differs from the run's {merged.get(name)!r}; "
-                 "only --total-timesteps and logging/output flags may change")
-        merged[name] = value
-    merged["resume"] = given.resume
-    return Args(**merged)
-
-
-def check_run_name(args: Args):
-    """--run-name and --exp-name name one folder inside --runs-dir."""
-    for flag, name in (("--run-name", args.run_name), ("--exp-name", args.exp_name)):
-        if name is not None and (name in ("", ".", "..") or "/" in name or os.sep in name):
-            fail(f"{flag} {name!r} must be one folder name (no '/', not '.' or '..')")
-
-
-def make_run_dir(args: Args) -> str:
-    """Create the run's folder: --run-name exactly (refused if it exists), or
-    {env}__{exp}__{run_label}__{seed}__{unix time} (a "/" of the env id as "-"), with -2, -3, ... appended while
-    that exists (mkdir is atomic, so parallel launches never clash)."""
-    env = args.env_id.replace("/", "-")  # (dm_control/cheetah-run-v0: one folder, not two)
-    base = os.path.join(args.runs_dir, f"{env}__{args.exp_name}__{run_label(args)}__{args.seed}__{int(time.time())}")
-    try:
-        os.makedirs(args.runs_dir, exist_ok=True)
-        if args.run_name:
-            run_dir = os.path.join(args.runs_dir, args.run_name)
-            try:
-                os.mkdir(run_dir)
-            except FileExistsError:
-                fail(f"--run-name {args.run_name!r}: {run_dir} exists; continue it with --resume {shlex.quote(run_dir)}")
-            return run_dir
-        for i in range(1, 10_000):
-            run_dir = base if i == 1 else f"{base}-{i}"
-            try:
-                os.mkdir(run_dir)
-                return run_dir
-            except FileExistsError:
-                continue
-    except OSError as e:
-        fail(f"--runs-dir {args.runs_dir!r} is not a writable folder ({e.strerror})")
-    fail(f"--runs-dir {args.runs_dir!r}: no free run folder name for {base}")
-
-
-class StopRequest:
-    """SIGTERM, SIGINT (Ctrl-C), SIGUSR1 and SIGUSR2 (what SLURM and submitit send before a time
-    limit or a preemption) ask the run to stop after the current step, with a checkpoint; a second
-    signal exits at once."""
-
-    SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1, signal.SIGUSR2)
-
-    def __init__(self):
-        self.signum = None
-        self.previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
-
-    def _handle(self, signum, frame):
-        if self.signum is not None:
-            os._exit(128 + signum)
-        self.signum = signum
-
-    def restore(self):
-        for sig, handler in self.previous.items():
-            signal.signal(sig, handler)
-
-
-def start_run(args: Args, named: Optional[set] = None):
-    """(args, checkpoint or None): --resume's checkpoint and the run's own arguments, resolved and
-    checked (`named`: the flags on the command line). Nothing is written."""
-    resumed = None
-    check_run_name(args)
-    if args.resume:
-        path, resumed = newest_complete_checkpoint(args.resume)
-        args = resume_args(args, json.loads(resumed["args"]), named)
-        resumed["path"] = path
-        if args.total_timesteps < resumed["step"]:
-            fail(f"--total-timesteps {args.total_timesteps} is below the step of the checkpoint resumed, "
-                 f"{resumed['step']} ({path})")
-    args = resolve_args(args)
-    check_wandb(args)
-    return args, resumed
-
-
-class Run:
-    """One run's folder: runs/{run_name} with args.json, the TensorBoard events, checkpoints/ and,
-    at the end, done.json. Made (or, resuming, reopened) only after every check has passed."""
-
-    def __init__(self, args: Args, resumed: Optional[dict]):
-        self.args = args
-        if resumed is None:
-            self.dir = make_run_dir(args)
-        else:
-            self.dir = os.path.dirname(os.path.dirname(os.path.abspath(resumed["path"])))
-        self.ckpt_dir = os.path.join(self.dir, "checkpoints")
-        for tmp in glob.glob(os.path.join(self.ckpt_dir, "**", "*.tmp"), recursive=True):
-            os.remove(tmp)  # left by a run killed inside save_atomic (a second stop signal, SIGKILL)
-        try:
-            # resumed: TensorBoard drops every event of an earlier session from the step after the checkpoint's on
-            self.writer = SummaryWriter(self.dir, purge_step=None if resumed is None else int(resumed["step"]) + 1)
-            if resumed is None:
-                self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
-                    f"|{k}|{v}|" for k, v in vars(args).items()))
-            save_atomic(os.path.join(self.dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
-            self.writer.flush()
-            if args.track:
-                start_wandb(args, self.dir, self.writer)
-        except OSError as e:
-            fail(f"the run folder {self.dir} cannot be written ({e.strerror})")
-        # buffer files of the newest and of the previous checkpoint (a row file is deleted when neither lists it)
-        self.saved_rows = [] if resumed is None else list(resumed["buffer"]["files"])
-        self.previous_rows = list(self.saved_rows)
-
-    def checkpoint(self, step: int, payload: dict, buffer, finite: tuple):
-        """Write checkpoint step_{N}: the buffer rows added since the last one, then `payload` with
-        the list of row files (atomically, last). One line and a non-zero exit if a tree in `finite`
-        holds a NaN or inf, or if the disk refuses (the previous checkpoint is left as it was)."""
-        for tree in finite:
-            if not all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(tree)):
-                self.stop_nonfinite("a parameter", step)
-        rows_dir = os.path.join(self.ckpt_dir, ROWS_DIR)
-        try:
-            self.writer.flush()  # every event up to this step is on disk before the checkpoint is
-            os.makedirs(rows_dir, exist_ok=True)
-            floor, end = buffer.live_rows()
-            first = max(floor, max((rows_range(f)[1] for f in self.saved_rows), default=0))
-            new = []
-            for a, b in ring_pieces(first, end, buffer.capacity):
-                new.append(f"rows_{a:012d}_{b:012d}.npz")
-                save_atomic(os.path.join(rows_dir, new[-1]), lambda f: np.savez(f, **buffer.rows(a, b)))
-            files = [f for f in self.saved_rows if rows_range(f)[1] > floor] + new
-            payload["buffer"]["files"] = files
-            save_atomic(os.path.join(self.ckpt_dir, f"step_{step:08d}.msgpack"), checkpoint_bytes(payload))
-            for f in os.listdir(rows_dir):  # keep what this and the previous checkpoint list
-                if f.endswith(".npz") and f not in files and f not in self.previous_rows:
-                    os.remove(os.path.join(rows_dir, f))
-            self.saved_rows = self.previous_rows = files
-            if self.args.keep_checkpoints:
-                for old in sorted(glob.glob(os.path.join(self.ckpt_dir, "step_*.msgpack")))[:-self.args.keep_checkpoints]:
-                    os.remove(old)
-        except OSError as e:
-            kept = "the previous checkpoint is intact" if glob.glob(os.path.join(self.ckpt_dir, "step_*.msgpack")) \
-                else "no earlier checkpoint exists"
-            fail(f"step {step}: checkpoint not written to {self.ckpt_dir} ({e.strerror}); {kept}")
-
-    def restore_buffer(self, buffer):
-        """Put back the rows of the checkpoint this run resumed from."""
-        for f in self.saved_rows:
-            with np.load(os.path.join(self.ckpt_dir, ROWS_DIR, f)) as rows:
-                buffer.write_rows(dict(rows))
-
-    def stop_nonfinite(self, what: str, step: int):
-        self.writer.close()
-        print(f"error: step {step}: {what} is not finite (NaN or inf); stopping. The last good "
-              f"checkpoint is kept: resume from it with --resume {shlex.quote(self.dir)}", file=sys.stderr, flush=True)
-        raise SystemExit(EXIT_NONFINITE)
-
-    def stop_if_asked(self, stop: StopRequest, step: int):
-        """After a stop signal (and the checkpoint written for it): exit with EXIT_STOPPED."""
-        if stop.signum is not None:
-            self.writer.close()
-            print(f"stopped by {signal.Signals(stop.signum).name} after step {step}; checkpoint written. "
-                  f"Continue with: python {os.path.basename(__file__)} --resume {shlex.quote(self.dir)}", flush=True)
-            raise SystemExit(EXIT_STOPPED)
-
-    def finish(self, model: Optional[bytes]):
-        """The end of --total-timesteps: the saved model (--save-model), done.json (sweep.py skips the
-        run, report.py counts it as finished), the event file closed."""
-        if model is not None:
-            path = os.path.join(self.dir, f"{self.args.exp_name}.cleanrl_model")
-            save_atomic(path, model)
-            print(f"model saved to {path}")
-        save_atomic(os.path.join(self.dir, "done.json"), json.dumps({"total_timesteps": self.args.total_timesteps}).encode())
-        self.writer.close()
-        if self.writer.wandb_run is not None:
-            self.writer.wandb_run.finish()
-
-
-def check_wandb(args: Args):
-    """--track needs wandb and, unless WANDB_MODE is offline or disabled, a login: checked before anything is written."""
-    if not args.track:
-        given = cp.changed_flags(args, ("wandb_project_name", "wandb_entity"))
-        if given and not args.resume:  # (taken and unused: the run would not be logged to W&B)
-            fail(f"{', '.join(given)} {'names' if len(given) == 1 else 'name'} the W&B project of --track; add --track")
-        return
-    try:
-        import wandb
-    except ImportError:
-        fail("--track needs wandb (pip install -r requirements.txt)")
-    if os.environ.get("WANDB_MODE") in ("offline", "disabled", "dryrun"):
-        return
-    try:  # (at a terminal, wandb asks for the key, as in CleanRL)
-        logged_in = wandb.login(anonymous="never", verify=False)
-    except wandb.errors.UsageError:
-        logged_in = False
-    if not logged_in:
-        fail("--track: not logged in to Weights & Biases; run `wandb login`, or set WANDB_MODE=offline")
-
-
-def start_wandb(args: Args, run_dir: str, writer: SummaryWriter):
-    """--track: the W&B run of this run folder (its id kept in wandb_id, so --resume continues the same W&B run),
-    with every scalar the writer logs. CleanRL passes sync_tensorboard=True, which mirrors the writers wandb
-    patches (tensorboardX, TensorFlow); this writer is not one of them, so it logs each scalar to W&B itself."""
-    import wandb
-
-    id_path = os.path.join(run_dir, "wandb_id")
-    run_id = open(id_path).read().strip() if os.path.exists(id_path) else wandb.util.generate_id()
-    save_atomic(id_path, run_id.encode())
-    writer.wandb_run = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args),
-                                  name=os.path.basename(run_dir), id=run_id, resume="allow", save_code=True, dir=run_dir)
-    writer.wandb_run.define_metric("*", step_metric="global_step")
-
-
 def main(args: Args, named: Optional[set] = None) -> str:
     """Train one run (or continue one with --resume; `named`: the flags on its command line); returns its folder."""
-    if args.eval_model:  # evaluate a saved model instead of training
-        fields = {f.name for f in dataclasses.fields(Args)}
-        allowed = [f for f in ("eval_episodes", "capture_video", "eval_epsilon") if f in fields]
-        ignored = sorted((named or set()) - {"eval_model", *allowed})
-        if ignored:  # (the model's run gives every other setting: given, they would do nothing)
-            fail(f"--eval-model takes the settings of the model's run (its args.json); drop "
-                 f"{', '.join('--' + n.replace('_', '-') for n in ignored)} (allowed with it: "
-                 f"{', '.join('--' + n.replace('_', '-') for n in allowed)})")
-        return evaluate_saved_model(resolve_args(args))
-    stop = StopRequest()  # from here on, a stop signal ends the run after a step, with a checkpoint
-    try:
-        return train(*start_run(args, named), stop)
-    finally:
-        stop.restore()
+    return rp.main(SCRIPT, args, named, train, evaluate_saved_model)
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args), flags_given(sys.argv[1:]))
+    main(tyro.cli(Args), rp.flags_given(sys.argv[1:], Args))

@@ -29,7 +29,7 @@ from typing import Dict, List, Literal, Optional, Tuple
 import numpy as np
 import tyro
 
-import common_prune as cp
+import plasticity as pl
 from sweep import METHODS, read_status, save_atomic
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -37,7 +37,7 @@ PAPER_RESULTS = os.path.join(HERE, "paper_results.csv")
 EVAL_TAG = "eval/episodic_return"
 EXTRA_TAG = "charts/extra_env_steps"  # env steps taken outside the step counter (cumulative)
 FLOPS_TAG = "charts/train_flops"  # the training scripts' training FLOPs so far (their update_flops)
-PLASTICITY_METRICS = (cp.dormant_tag(0.025), cp.dormant_tag(0.0), "srank", "effective_rank", "feature_norm",
+PLASTICITY_METRICS = (pl.dormant_tag(0.025), pl.dormant_tag(0.0), "srank", "effective_rank", "feature_norm",
                       "param_norm", "grad_norm", "grown")  # the report's plasticity section, in this order
 # The training signals of Fig. 4 (critic loss, Q-value) and Fig. 24 (App. B.2's policy distance of the
 # buffer's oldest data): name -> the tags averaged, per script (the first set a run logged all of): SAC's
@@ -125,7 +125,7 @@ def read_scalars(run_dir: str) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
 
 def plasticity_metric(tag: str) -> Optional[Tuple[str, str]]:
     """(metric, network) of a network-level plasticity scalar the report tabulates, else None."""
-    parsed = cp.split_plasticity_tag(tag)
+    parsed = pl.split_plasticity_tag(tag)
     if parsed is None or parsed[2] or parsed[0] not in PLASTICITY_METRICS:
         return None
     return parsed[0], parsed[1]
@@ -288,7 +288,7 @@ def final_performance(steps: np.ndarray, returns: np.ndarray, last_evals: int, a
 def final_plasticity(r: "RunRecord", metric: Tuple[str, str], last_k: int, step: int) -> float:
     """A plasticity metric at the end (or at `step`): the mean of its last `last_k` logged values at or
     before it, as final_performance does for the return. NaN if the run never logged it."""
-    series = r.scalars.get(cp.plasticity_tag(*metric))
+    series = r.scalars.get(pl.plasticity_tag(*metric))
     if series is None:
         return float("nan")
     return final_performance(series[0], series[1], last_k, step)
@@ -526,7 +526,7 @@ def env_data_table(cells: Dict[tuple, Cell]) -> str:
     return "\n".join(out) + "\n"
 
 
-PLASTICITY_NAMES = {cp.dormant_tag(0.025): "dormant τ=0.025", cp.dormant_tag(0.0): "dormant τ=0", "srank": "srank",
+PLASTICITY_NAMES = {pl.dormant_tag(0.025): "dormant τ=0.025", pl.dormant_tag(0.0): "dormant τ=0", "srank": "srank",
                     "effective_rank": "eff. rank", "feature_norm": "feature norm", "param_norm": "param norm",
                     "grad_norm": "grad norm", "grown": "grown"}
 
@@ -534,7 +534,7 @@ PLASTICITY_NAMES = {cp.dormant_tag(0.025): "dormant τ=0.025", cp.dormant_tag(0.
 def plasticity_tables(cells: Dict[tuple, Cell], last_k: int) -> str:
     """Per network, each plasticity metric of each cell at the step scored (the mean of its last K logged
     values), mean ± std over seeds."""
-    nets = [n for n in cp.NETWORKS if any(m[1] == n for c in cells.values() for m in c.plasticity)]
+    nets = [n for n in pl.NETWORKS if any(m[1] == n for c in cells.values() for m in c.plasticity)]
     if not nets:
         return ""
     out = [f"## Plasticity\n\nThe field's plasticity metrics (docs/implementation-notes.md#plasticity-metrics) at the "
@@ -758,7 +758,7 @@ def plot_plasticity(records: List[RunRecord], path: str, at_step: Optional[int],
     import matplotlib.pyplot as plt
 
     rows = sorted({(r.env, m[1]) for r in records for m in map(plasticity_metric, r.scalars) if m},
-                  key=lambda en: (en[0], cp.NETWORKS.index(en[1])))
+                  key=lambda en: (en[0], pl.NETWORKS.index(en[1])))
     if not rows:
         return False
     fig, axes = plt.subplots(len(rows), len(PLASTICITY_METRICS), figsize=(3.6 * len(PLASTICITY_METRICS), 2.8 * len(rows)),
@@ -766,7 +766,7 @@ def plot_plasticity(records: List[RunRecord], path: str, at_step: Optional[int],
     for (env, net), axrow in zip(rows, axes):
         groups = method_groups(records, env)
         for ax, metric in zip(axrow, PLASTICITY_METRICS):
-            tag = cp.plasticity_tag(metric, net)
+            tag = pl.plasticity_tag(metric, net)
             draw_methods(ax, groups, lambda r: r.scalars.get(tag), at_step, x)
             ax.set_title(f"{env} {net}\n{PLASTICITY_NAMES[metric]}", fontsize=8)
             ax.tick_params(labelsize=7)

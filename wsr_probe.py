@@ -11,6 +11,7 @@ DWR), the same weights the training script's online `plasticity/wsr_*` scalars u
 """
 
 import csv
+import functools
 import glob
 import json
 import math
@@ -30,11 +31,13 @@ from flax import serialization
 from tyro.conf import Positional
 
 import common_prune as cp
+import plasticity as pl
 import plad_dqn_jax as dqn
 import plad_sac_jax as sac
+import run_plumbing as rp
 
 SCRIPTS = {"sac": sac, "dqn": dqn}  # the checkpoint's "algorithm" -> the script that wrote it
-SUPPORTED_FORMATS = {"sac": (1, 2, sac.CHECKPOINT_FORMAT), "dqn": (1, 2, dqn.CHECKPOINT_FORMAT)}  # 1: before the buffer; 2: before one loop state
+SUPPORTED_FORMATS = {"sac": (1, 2, sac.SCRIPT.checkpoint_format), "dqn": (1, 2, dqn.SCRIPT.checkpoint_format)}  # 1: before the buffer; 2: before one loop state
 POLICY = {"sac": "actor", "dqn": "q_network"}  # the network `feasible` prunes
 WSR_MEMBERS = {"actor": (), "critic": sac.WSR_MEMBERS["critic"], "q_network": ()}
 
@@ -78,9 +81,33 @@ def check_checkpoints(paths: List[str]):
 
 def read_raw(path: str) -> dict:
     try:
-        return sac.read_checkpoint(path)  # (the two scripts' readers are one text: either reads both)
-    except sac.DamagedCheckpoint as e:
+        return rp.read_checkpoint(path)  # (the two scripts' readers are one text: either reads both)
+    except rp.DamagedCheckpoint as e:
         fail(str(e))
+
+
+def sac_heads(args) -> "sac.PerNetwork":
+    """The output layers of a SAC run's networks (left out of its DWR), as the script finds them."""
+    return _sac_heads(args.env_id, args.hidden_dim, args.activation, sac.has_layer_norm(args))
+
+
+@functools.lru_cache(maxsize=None)
+def _sac_heads(env_id: str, hidden_dim: int, activation: str, layer_norm: bool) -> "sac.PerNetwork":
+    env = sac.gym_make(env_id)
+    obs_dim, action_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
+    env.close()
+    return sac.network_heads(sac.Actor(action_dim, hidden_dim, activation, layer_norm),
+                             sac.QNetwork(hidden_dim, activation, layer_norm), obs_dim, action_dim)
+
+
+@functools.lru_cache(maxsize=None)
+def _dqn_heads(env_id: str, activation: str) -> tuple:
+    """The output layer of a DQN run's Q-network (left out of its DWR), as the script finds it."""
+    env = dqn.make_env(env_id, 0)
+    obs = np.zeros((1, *env.observation_space.shape), np.uint8)
+    q_network = dqn.QNetwork(int(env.action_space.n), activation)
+    env.close()
+    return cp.output_layers(q_network.apply, jax.eval_shape(q_network.init, jax.random.PRNGKey(0), obs), obs)
 
 
 def load_checkpoint(path: str, raw: Optional[dict] = None) -> Checkpoint:
@@ -101,11 +128,12 @@ def load_checkpoint(path: str, raw: Optional[dict] = None) -> Checkpoint:
     state, masks = raw["state"], raw["masks"]
     if algorithm == "sac":
         networks = {
-            "actor": sac.used_weights(state["actor_params"], masks["actor"], sac.ACTOR_HEADS, args),
-            "critic": sac.used_weights(state["critic_params"], masks["critic"], sac.CRITIC_HEADS, args),
+            "actor": sac.used_weights(state["actor_params"], masks["actor"], sac_heads(args).actor, args),
+            "critic": sac.used_weights(state["critic_params"], masks["critic"], sac_heads(args).critic, args),
         }
     else:
-        networks = {"q_network": dqn.used_weights(state["q_params"], masks["q_network"], args)}
+        heads = _dqn_heads(args.env_id, args.activation)
+        networks = {"q_network": dqn.used_weights(state["q_params"], masks["q_network"], heads, args)}
     grads = raw.get("probe_gradients")  # (DQN's, stored by the run; SAC's are computed here: probe_gradients)
     return Checkpoint(int(raw["step"]), algorithm, args, jax.tree_util.tree_map(np.asarray, networks),
                       None if grads is None else {"q_network": grads})
@@ -148,24 +176,24 @@ def run_curves(run_dir: str, k: int, batch_size: int = 256, seed: int = 0) -> Li
     if ckpts[-1].algorithm == "sac":
         probe_gradients(run_dir, ckpts, batch_size, seed)
     rows = []
-    final = {net: cp.shrinking_set(ckpts[-1].networks[net], ckpts[-1 - k].networks[net]) for net in ckpts[-1].networks}
+    final = {net: pl.shrinking_set(ckpts[-1].networks[net], ckpts[-1 - k].networks[net]) for net in ckpts[-1].networks}
     for i in range(k, len(ckpts)):
         new, old = ckpts[i], ckpts[i - k]
         for net in new.networks:
-            layers = cp.layer_wsr(new.networks[net], old.networks[net])
+            layers = pl.layer_wsr(new.networks[net], old.networks[net])
             for name, value in layers.items():
                 rows.append(dict(step=new.step, network=net, layer=name, metric="wsr", value=value))
             rows.append(dict(step=new.step, network=net, layer="model", metric="wsr_sum",
-                             value=cp.model_wsr(layers, members=WSR_MEMBERS[net])))
+                             value=pl.model_wsr(layers, members=WSR_MEMBERS[net])))
             rows.append(dict(step=new.step, network=net, layer="model", metric="wsr_mean",
                              value=float(np.mean(list(layers.values())))))
-            overlap = cp.overlap_coefficient(cp.shrinking_set(new.networks[net], old.networks[net]), final[net])
+            overlap = pl.overlap_coefficient(pl.shrinking_set(new.networks[net], old.networks[net]), final[net])
             rows.append(dict(step=new.step, network=net, layer="model", metric="overlap", value=overlap))
         if new.probe_gradients is not None and old.probe_gradients is not None:  # Eq. 2 on gradients (App. A)
             for net in new.probe_gradients:
-                grads = cp.layer_wsr(new.probe_gradients[net], old.probe_gradients[net])
+                grads = pl.layer_wsr(new.probe_gradients[net], old.probe_gradients[net])
                 rows.append(dict(step=new.step, network=net, layer="model", metric="grad_shrinkage",
-                                 value=cp.model_wsr(grads, members=WSR_MEMBERS[net])))
+                                 value=pl.model_wsr(grads, members=WSR_MEMBERS[net])))
                 rows.append(dict(step=new.step, network=net, layer="model", metric="grad_shrinkage_mean",
                                  value=float(np.mean(list(grads.values())))))
     return rows
@@ -289,7 +317,7 @@ def curves(runs: Positional[List[str]], k: int = 1, out: Optional[str] = None, b
     all_rows = [run_curves(r, k, batch_size, seed) for r in runs]  # everything is read before anything is written
     for run_dir, rows in zip(runs, all_rows):
         write_csv(os.path.join(run_dir, "curves.csv"), rows, ["step", "network", "layer", "metric", "value"])
-        writer = sac.SummaryWriter(os.path.join(run_dir, "probe"))
+        writer = rp.SummaryWriter(os.path.join(run_dir, "probe"))
         for r in rows:
             suffix = "" if r["layer"] == "model" else f"/{r['layer']}"
             tag = "wsr" if r["metric"] == "wsr_sum" else r["metric"]
@@ -337,7 +365,7 @@ def fixed_batch(raw: dict, run_dir: str, algorithm: str, size: int, seed: int):
         fail(f"run folder {run_dir!r}: the newest checkpoint's buffer is empty")
     rows = {}
     for f in files:
-        with np.load(os.path.join(run_dir, "checkpoints", sac.ROWS_DIR, f)) as saved:
+        with np.load(os.path.join(run_dir, "checkpoints", sac.SCRIPT.rows_dir, f)) as saved:
             for k in sac.Batch._fields:
                 rows.setdefault(k, []).append(saved[k])
     rows = {k: np.concatenate(v) for k, v in rows.items()}
@@ -378,7 +406,7 @@ def run_plasticity(run_dir: str, batch_size: int, seed: int) -> List[dict]:
         raw = read_raw(path)
         state, masks = agent_state(agent, raw, algorithm)
         for tag, value in jax.device_get(agent.diagnostics(state, masks, batch)).items():
-            parsed = cp.split_plasticity_tag(tag)
+            parsed = pl.split_plasticity_tag(tag)
             if parsed:
                 metric, net, layer = parsed
                 rows.append(dict(step=int(raw["step"]), network=net, layer=layer or "model", metric=metric,
@@ -388,13 +416,13 @@ def run_plasticity(run_dir: str, batch_size: int, seed: int) -> List[dict]:
         if previous is not None:
             for net, weights in ckpt.networks.items():
                 rows.append(dict(step=ckpt.step, network=net, layer="model", metric="grown",
-                                 value=cp.growing_fraction(weights, previous.networks[net], net_masks[net])))
+                                 value=pl.growing_fraction(weights, previous.networks[net], net_masks[net])))
         previous = ckpt
     return rows
 
 
-PLASTICITY_PANELS = [(cp.dormant_tag(0.025), "Dormant units, tau = 0.025 (ReDo)", "fraction of hidden units"),
-                     (cp.dormant_tag(0.0), "Units that never fire (tau = 0)", "fraction of hidden units"),
+PLASTICITY_PANELS = [(pl.dormant_tag(0.025), "Dormant units, tau = 0.025 (ReDo)", "fraction of hidden units"),
+                     (pl.dormant_tag(0.0), "Units that never fire (tau = 0)", "fraction of hidden units"),
                      ("srank", "Stable rank (delta = 0.01) of the features", "srank"),
                      ("effective_rank", "Effective rank of the features", "effective rank"),
                      ("feature_norm", "Feature norm", "mean L2 norm"),
@@ -425,9 +453,9 @@ def plasticity(runs: Positional[List[str]], batch_size: int = 256, seed: int = 0
     all_rows = [run_plasticity(r, batch_size, seed) for r in runs]  # everything is read before anything is written
     for run_dir, rows in zip(runs, all_rows):
         write_csv(os.path.join(run_dir, "plasticity.csv"), rows, ["step", "network", "layer", "metric", "value"])
-        writer = sac.SummaryWriter(os.path.join(run_dir, "probe"))
+        writer = rp.SummaryWriter(os.path.join(run_dir, "probe"))
         for r in rows:
-            writer.add_scalar("probe/" + cp.plasticity_tag(r["metric"], r["network"], "" if r["layer"] == "model"
+            writer.add_scalar("probe/" + pl.plasticity_tag(r["metric"], r["network"], "" if r["layer"] == "model"
                                                            else r["layer"])[len("plasticity/"):], r["value"], r["step"])
         writer.close()
     os.makedirs(out_dir, exist_ok=True)
@@ -436,7 +464,7 @@ def plasticity(runs: Positional[List[str]], batch_size: int = 256, seed: int = 0
     for run_dir, rows in zip(runs, all_rows):
         for net in sorted({r["network"] for r in rows}):
             series = lambda m: [r["value"] for r in rows if r["network"] == net and r["metric"] == m and r["layer"] == "model"]  # noqa: E731
-            dormant, srank = series(cp.dormant_tag(0.025)), series("srank")
+            dormant, srank = series(pl.dormant_tag(0.025)), series("srank")
             print(f"{run_dir} {net}: dormant(0.025) {dormant[0]:.3f} -> {dormant[-1]:.3f}; srank {srank[0]:.0f} -> {srank[-1]:.0f}")
     print(f"wrote plasticity.csv and probe/ TensorBoard scalars per run; plasticity.png in {out_dir}")
 
@@ -609,7 +637,7 @@ def gaussian_demo(sigmas: Tuple[float, ...] = (0.6, 0.8, 1.0), samples: int = 10
           f"~{100 * math.sqrt(0.25 / samples):.1f} points)")
     results = []
     for (s_old, x_old), (s_new, x_new) in zip(zip(sigmas, draws), zip(sigmas[1:], draws[1:])):
-        sampled = cp.weight_shrinkage_ratio(x_new, x_old)
+        sampled = pl.weight_shrinkage_ratio(x_new, x_old)
         exact = closed_form_wsr(s_old, s_new)
         results.append((s_old, s_new, sampled, exact))
         print(f"{s_old:>5.2f} -> {s_new:<5.2f}  {100 * sampled:10.1f}%  {100 * exact:10.1f}%")

@@ -26,6 +26,7 @@ from flax import serialization
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import plad_dqn_jax as dqn  # noqa: E402
 import plad_sac_jax as sac  # noqa: E402
+import run_plumbing as rp  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -46,7 +47,7 @@ class Bench:
 
 def time_write(path: str, data: bytes) -> float:
     t0 = time.perf_counter()
-    sac.save_atomic(path, data)
+    rp.save_atomic(path, data)
     return time.perf_counter() - t0
 
 
@@ -71,7 +72,7 @@ def main(b: Bench):
             for n in b.rows:
                 t0 = time.perf_counter()
                 path = os.path.join(tmp, f"rows_{n}.npz")
-                sac.save_atomic(path, lambda f: np.savez(f, **rb.rows(rb.written - n, rb.written)))
+                rp.save_atomic(path, lambda f: np.savez(f, **rb.rows(rb.written - n, rb.written)))
                 t_rows = time.perf_counter() - t0
                 total = t_params + t_rows
                 line = f"{env_id}: {n:>9,d} buffer rows: {os.path.getsize(path) / 1e6:7.1f} MB, written in {t_rows:.2f} s"
@@ -95,9 +96,9 @@ def dqn_memory(b: Bench):
         with tempfile.TemporaryDirectory(dir=".") as tmp:
             for n in sorted({min(b.checkpoint_freq, capacity), capacity}):
                 t0, size = time.perf_counter(), 0
-                for a, c in dqn.ring_pieces(rb.next_slot - n, rb.next_slot, capacity):
+                for a, c in rp.ring_pieces(rb.next_slot - n, rb.next_slot, capacity):
                     path = os.path.join(tmp, f"rows_{a}_{c}.npz")
-                    dqn.save_atomic(path, lambda f: np.savez(f, **rb.rows(a, c)))
+                    rp.save_atomic(path, lambda f: np.savez(f, **rb.rows(a, c)))
                     size += os.path.getsize(path)
                     os.remove(path)
                 print(f"DQN frame memory of {capacity:,d} ({rb.nbytes / 1e9:.2f} GB, peak RSS {rss:.2f} GB): "

@@ -16,7 +16,7 @@ import jax
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import common_prune as cp  # noqa: E402
+import plasticity as pl  # noqa: E402
 import plad_sac_jax as sac  # noqa: E402
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -59,7 +59,7 @@ for _ in range(flags.rounds):
         old, new = agent.used_weights_of(state, masks), agent.used_weights_of(s, masks)
         t = time.perf_counter()
         for o, n, m in zip(old, new, masks):
-            cp.growing_fraction(jax.device_get(n), jax.device_get(o), m)
+            pl.growing_fraction(jax.device_get(n), jax.device_get(o), m)
         times[key]["grown"].append(time.perf_counter() - t)
 
 print(f"{'env':<11} {'method':<6} {'update ms':>9} {'diagnostics ms':>14} {'grown ms':>8} {'share of the run':>17}  "

@@ -10,6 +10,7 @@ import optax
 import pytest
 
 import common_prune as cp
+import plasticity as pl
 
 
 def net(shapes, seed=0):
@@ -301,7 +302,7 @@ def test_dwr_tree_skips_excluded_heads_and_biases():
 def test_weight_shrinkage_ratio_on_known_arrays():
     old = jnp.array([1.0, -2.0, 0.5, 0.0, 3.0])
     new = jnp.array([0.5, 2.5, -0.1, 0.0, -2.9])  # shrank: 1.0, 0.5, 3.0; grew: -2; equal: 0
-    assert cp.weight_shrinkage_ratio(new, old) == pytest.approx(3 / 5)
+    assert pl.weight_shrinkage_ratio(new, old) == pytest.approx(3 / 5)
 
 
 def test_layer_and_model_wsr():
@@ -309,19 +310,19 @@ def test_layer_and_model_wsr():
                       "b": {"kernel": jnp.ones((2, 1)), "bias": jnp.ones(1)}}}
     new = {"params": {"a": {"kernel": jnp.array([[0.5, 2.0], [2.0, 2.0]]), "bias": jnp.zeros(2)},
                       "b": {"kernel": jnp.array([[0.0], [0.1]]), "bias": jnp.zeros(1)}}}
-    layers = cp.layer_wsr(new, old)
+    layers = pl.layer_wsr(new, old)
     assert layers == {"a/kernel": 0.25, "b/kernel": 1.0}
-    assert cp.model_wsr(layers) == pytest.approx(1.25)
+    assert pl.model_wsr(layers) == pytest.approx(1.25)
     twins = {"qf1/a": 0.2, "qf1/b": 0.4, "qf2/a": 0.6, "qf2/b": 0.8}
-    assert cp.model_wsr(twins, members=("qf1", "qf2")) == pytest.approx((0.6 + 1.4) / 2)
+    assert pl.model_wsr(twins, members=("qf1", "qf2")) == pytest.approx((0.6 + 1.4) / 2)
 
 
 def test_overlap_coefficient_on_known_sets():
     x = np.array([1, 1, 1, 0, 0, 0], bool)
     y = np.array([0, 1, 1, 1, 1, 0], bool)
-    assert cp.overlap_coefficient(x, y) == pytest.approx(2 / 3)
-    assert cp.overlap_coefficient(x, x) == 1.0
-    assert cp.overlap_coefficient(x, np.zeros(6, bool)) == 0.0
+    assert pl.overlap_coefficient(x, y) == pytest.approx(2 / 3)
+    assert pl.overlap_coefficient(x, x) == 1.0
+    assert pl.overlap_coefficient(x, np.zeros(6, bool)) == 0.0
 
 
 # --- Dynamic sparse training (SET, RigL) ----------------------------------------------
@@ -393,16 +394,16 @@ def layer_with_two_dead_units():
 
 def test_dormant_ratio_of_a_layer_with_two_dead_units():
     layer = layer_with_two_dead_units()
-    np.testing.assert_allclose(cp.unit_scores(layer), [0.0, 0.0, 0.02, 3.98], rtol=1e-6)
-    assert float(cp.dormant_ratio(layer, 0.0)) == 0.5
-    assert float(cp.dormant_ratio(layer, 0.025)) == 0.75
-    assert float(cp.dormant_ratio(jnp.zeros((3, 4)), 0.0)) == 1.0  # an all-zero layer is all dormant, not NaN
+    np.testing.assert_allclose(pl.unit_scores(layer), [0.0, 0.0, 0.02, 3.98], rtol=1e-6)
+    assert float(pl.dormant_ratio(layer, 0.0)) == 0.5
+    assert float(pl.dormant_ratio(layer, 0.025)) == 0.75
+    assert float(pl.dormant_ratio(jnp.zeros((3, 4)), 0.0)) == 1.0  # an all-zero layer is all dormant, not NaN
 
 
 def test_dormant_ratio_of_a_conv_layer_averages_over_positions():
     """(batch, h, w, channels): a channel is a unit; its positions count like batch rows."""
     conv = jnp.zeros((2, 3, 3, 4)).at[:, 0, 0, :].set(layer_with_two_dead_units())
-    assert float(cp.dormant_ratio(conv, 0.0)) == 0.5 and float(cp.dormant_ratio(conv, 0.025)) == 0.75
+    assert float(pl.dormant_ratio(conv, 0.0)) == 0.5 and float(pl.dormant_ratio(conv, 0.025)) == 0.75
 
 
 def known_features(singular_values, rows=6, seed=0):
@@ -417,11 +418,11 @@ def test_stable_and_effective_rank_of_matrices_of_known_spectrum():
     # s = (3, 1, 0, 0): partial sums 0.75, 1.0 of the total; srank_0.01 = 2, srank_0.3 = 1;
     # p = (0.75, 0.25): erank = exp(-(0.75 ln 0.75 + 0.25 ln 0.25)) = exp(0.5623) = 1.7548
     phi = known_features([3.0, 1.0, 0.0, 0.0])
-    assert int(cp.stable_rank(phi)) == 2 and int(cp.stable_rank(phi, delta=0.3)) == 1
-    assert float(cp.effective_rank(phi)) == pytest.approx(1.7548, abs=1e-3)
+    assert int(pl.stable_rank(phi)) == 2 and int(pl.stable_rank(phi, delta=0.3)) == 1
+    assert float(pl.effective_rank(phi)) == pytest.approx(1.7548, abs=1e-3)
     equal = known_features([2.0, 2.0, 2.0, 0.0])  # rank 3, a flat spectrum: both ranks are 3
-    assert int(cp.stable_rank(equal)) == 3 and float(cp.effective_rank(equal)) == pytest.approx(3.0, abs=1e-3)
-    assert int(cp.stable_rank(jnp.zeros((5, 4)))) == 0 and float(cp.effective_rank(jnp.zeros((5, 4)))) == 0.0
+    assert int(pl.stable_rank(equal)) == 3 and float(pl.effective_rank(equal)) == pytest.approx(3.0, abs=1e-3)
+    assert int(pl.stable_rank(jnp.zeros((5, 4)))) == 0 and float(pl.effective_rank(jnp.zeros((5, 4)))) == 0.0
 
 
 def test_activation_metrics_pool_the_members_and_name_the_tags():
@@ -429,7 +430,7 @@ def test_activation_metrics_pool_the_members_and_name_the_tags():
     dead = layer_with_two_dead_units()
     alive = jnp.array([[1.0, 2.0, 3.0, 4.0], [1.0, 2.0, 3.0, 4.0]])
     feats = jnp.array([[3.0, 4.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])  # row norms 5 and 0
-    out = cp.activation_metrics([{"fc1": dead, "fc2": feats}, {"fc1": alive, "fc2": feats}], "critic")
+    out = pl.activation_metrics([{"fc1": dead, "fc2": feats}, {"fc1": alive, "fc2": feats}], "critic")
     assert float(out["plasticity/dormant_tau0_critic/fc1"]) == 2 / 8
     assert float(out["plasticity/dormant_tau0.025_critic/fc1"]) == 3 / 8
     # feats: units 3 and 4 never fire in either member: 4 of 8 in fc2; the network: (2 + 4) of 16
@@ -444,6 +445,6 @@ def test_growing_fraction_counts_the_unpruned_weights_that_grew():
     new = {"params": {"fc": {"kernel": jnp.array([[-1.5, 1.0], [0.5, 0.0]]), "bias": jnp.array([0.0, 0.0])}}}
     # grew: 1 -> -1.5 only; shrank: -2 -> 1; unchanged: 0.5, and the pruned 0 -> 0
     masks = {"params": {"fc": {"kernel": jnp.array([[1.0, 1.0], [1.0, 0.0]]), "bias": None}}}
-    assert cp.growing_fraction(new, old, masks) == pytest.approx(1 / 3)
+    assert pl.growing_fraction(new, old, masks) == pytest.approx(1 / 3)
     dense = jax.tree_util.tree_map(lambda _: None, old)  # no masks: every kernel weight counts (biases never)
-    assert cp.growing_fraction(new, old, dense) == pytest.approx(1 / 4)
+    assert pl.growing_fraction(new, old, dense) == pytest.approx(1 / 4)

@@ -11,6 +11,7 @@ from flax import serialization
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import plad_dqn_jax as dqn
+import run_plumbing as rp
 
 
 def collect(env, rb, steps, seed=0):
@@ -128,10 +129,10 @@ def test_end_to_end_trains_prunes_and_logs_plasticity(tmp_path):
     assert zeros / sum(k.size for k in kernels) == pytest.approx(0.9, abs=0.002)
     ckpts = sorted(glob.glob(os.path.join(run_dir, "checkpoints", "*.msgpack")))
     assert [os.path.basename(c) for c in ckpts] == [f"step_{s:08d}.msgpack" for s in (175, 350, 525, 700)]
-    ckpt = dqn.read_checkpoint(ckpts[-1])
+    ckpt = rp.read_checkpoint(ckpts[-1])
     assert ckpt["algorithm"] == "dqn" and ckpt["probe_gradients"] is not None
     # the online WSR at 700 (k = 175) against Eq. 2 computed here from the two checkpoints' weights
-    old = dqn.read_checkpoint(ckpts[-2])
+    old = rp.read_checkpoint(ckpts[-2])
     kernels = lambda c: [v["kernel"] for v in c["state"]["q_params"]["params"].values()]  # noqa: E731
     per_layer = [np.mean(np.abs(new) < np.abs(prev)) for new, prev in zip(kernels(ckpt), kernels(old))]
     # every k steps after the first (the reference), the memory reset's step at 350 included: it was skipped,

@@ -13,6 +13,7 @@ import pytest
 
 import plad_dqn_jax as dqn
 import plad_sac_jax as sac
+import run_plumbing as rp
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPTS = {"sac": ("plad_sac_jax.py", sac, ["--env-id", "Hopper-v4", "--prune-method", "dense", "--total-timesteps", "1500",
@@ -46,9 +47,9 @@ def fake_run(tmp_path, module, step: int, **args) -> str:
     stored = dataclasses.asdict(module.resolve_args(module.Args(**args)))
     ckpt_dir = tmp_path / "run" / "checkpoints"
     ckpt_dir.mkdir(parents=True)
-    payload = {"format_version": module.CHECKPOINT_FORMAT, "algorithm": module.ALGORITHM, "step": step,
+    payload = {"format_version": module.SCRIPT.checkpoint_format, "algorithm": module.SCRIPT.algorithm, "step": step,
                "args": json.dumps(stored), "buffer": {"files": []}}
-    (ckpt_dir / f"step_{step:08d}.msgpack").write_bytes(module.checkpoint_bytes(payload))
+    (ckpt_dir / f"step_{step:08d}.msgpack").write_bytes(rp.checkpoint_bytes(payload))
     return str(tmp_path / "run")
 
 
@@ -81,7 +82,7 @@ def test_resume_accepts_the_runs_own_values_and_resumable_flags():
     stored = dataclasses.asdict(sac.resolve_args(sac.Args(env_id="Hopper-v4", prune_method="dense", total_timesteps=1500,
                                                           learning_starts=200)))
     given = sac.Args(resume="r", prune_method="dense", total_timesteps=3000, log_freq=50)
-    merged = sac.resume_args(given, stored, named={"resume", "prune_method", "total_timesteps", "log_freq"})
+    merged = rp.resume_args(sac.SCRIPT, given, stored, named={"resume", "prune_method", "total_timesteps", "log_freq"})
     assert (merged.prune_method, merged.total_timesteps, merged.log_freq, merged.learning_starts) == ("dense", 3000, 50, 200)
 
 
@@ -96,7 +97,7 @@ def test_a_run_stored_at_target_sparsity_0_still_resumes(which, method):
 
 
 def test_flags_given_tells_a_flag_at_its_default_from_one_not_given():
-    assert sac.flags_given(["--prune-method", "plad", "--no-dwr", "--seed=3", "--resume", "r"]) == \
+    assert rp.flags_given(["--prune-method", "plad", "--no-dwr", "--seed=3", "--resume", "r"], sac.Args) == \
         {"prune_method", "dwr", "seed", "resume"}
 
 

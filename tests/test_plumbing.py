@@ -1,8 +1,7 @@
-"""The run plumbing both training scripts carry (run folder, checkpoints, resume, signals): one text,
-one behaviour. Bugs caught: a fix made to one script's copy and not the other's (the copies had
-drifted before: the rule for skipping a bad checkpoint differed, and in the SAC script it hung on
-the word "format" in an error message); a damaged newest checkpoint that stops a resume instead of
-falling back; another script's checkpoint taken as this one's."""
+"""The run plumbing both training scripts import (run_plumbing.py: run folder, checkpoints, resume,
+signals), run as each script uses it. Bugs caught: a damaged newest checkpoint that stops a resume instead
+of falling back; another script's checkpoint taken as this one's; a plumbing that reads a global of one
+script (it was one text copied into both, reading ALGORITHM, ROWS_DIR, Args of whichever file held it)."""
 
 import os
 
@@ -11,29 +10,23 @@ import pytest
 
 import plad_dqn_jax as dqn
 import plad_sac_jax as sac
+import run_plumbing as rp
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-MARKER = "# RUN PLUMBING:"
 
 
-def plumbing_section(script: str) -> str:
-    with open(os.path.join(ROOT, script)) as f:
+def test_the_plumbing_imports_no_training_script():
+    """No circle of imports, and nothing of the algorithm in the plumbing."""
+    with open(os.path.join(ROOT, "run_plumbing.py")) as f:
         text = f.read()
-    assert text.count(MARKER) == 1, script
-    return text[text.index(MARKER):]
-
-
-def test_the_plumbing_sections_of_both_scripts_are_the_same_text():
-    a, b = plumbing_section("plad_sac_jax.py"), plumbing_section("plad_dqn_jax.py")
-    if a != b:
-        first = next(i for i, (x, y) in enumerate(zip(a.splitlines(), b.splitlines())) if x != y)
-        pytest.fail(f"the sections differ from their line {first + 1}: {a.splitlines()[first]!r}")
+    for name in ("plad_sac_jax", "plad_dqn_jax", "common_prune", "plasticity"):
+        assert f"import {name}" not in text, name
 
 
 def write_checkpoint(script, path, step, files=(), **extra):
-    payload = {"format_version": script.CHECKPOINT_FORMAT, "algorithm": script.ALGORITHM, "step": step,
+    payload = {"format_version": script.SCRIPT.checkpoint_format, "algorithm": script.SCRIPT.algorithm, "step": step,
                "buffer": {"files": list(files)}, "params": np.arange(1000, dtype=np.float32), **extra}
-    path.write_bytes(script.checkpoint_bytes(payload))
+    path.write_bytes(rp.checkpoint_bytes(payload))
 
 
 def flip(path, at):
@@ -58,15 +51,15 @@ def test_a_damaged_newest_checkpoint_falls_back_to_the_previous_one(tmp_path, sc
     """Before checksums a checkpoint with flipped bytes loaded (and the run took NaN actions), and a
     truncated buffer file ended the resume in zipfile's traceback."""
     ckpts = tmp_path / "checkpoints"
-    (ckpts / script.ROWS_DIR).mkdir(parents=True)
+    (ckpts / script.SCRIPT.rows_dir).mkdir(parents=True)
     names = ["rows_000000000000_000000000500.npz", "rows_000000000500_000000001000.npz"]
     for name in names:
-        np.savez(ckpts / script.ROWS_DIR / name, obs=np.ones((500, 11), np.float32))
+        np.savez(ckpts / script.SCRIPT.rows_dir / name, obs=np.ones((500, 11), np.float32))
     write_checkpoint(script, ckpts / "step_00000100.msgpack", 100, files=names[:1])
     write_checkpoint(script, ckpts / "step_00000200.msgpack", 200, files=names)
-    assert script.newest_complete_checkpoint(str(tmp_path))[1]["step"] == 200
-    DAMAGE[damage](ckpts, ckpts / script.ROWS_DIR / names[1])
-    path, ckpt = script.newest_complete_checkpoint(str(tmp_path))
+    assert rp.newest_complete_checkpoint(str(tmp_path), script.SCRIPT)[1]["step"] == 200
+    DAMAGE[damage](ckpts, ckpts / script.SCRIPT.rows_dir / names[1])
+    path, ckpt = rp.newest_complete_checkpoint(str(tmp_path), script.SCRIPT)
     assert path.endswith("step_00000100.msgpack") and ckpt["step"] == 100
     np.testing.assert_array_equal(ckpt["params"], np.arange(1000, dtype=np.float32))
     out = capsys.readouterr().out
@@ -78,9 +71,9 @@ def test_another_scripts_checkpoint_is_refused_in_one_line(tmp_path, script, oth
     (tmp_path / "checkpoints").mkdir()
     write_checkpoint(other, tmp_path / "checkpoints" / "step_00000100.msgpack", 100)
     with pytest.raises(SystemExit) as exc:
-        script.newest_complete_checkpoint(str(tmp_path))
+        rp.newest_complete_checkpoint(str(tmp_path), script.SCRIPT)
     message = str(exc.value)
-    assert message.startswith("error: --resume") and repr(other.ALGORITHM) in message and "\n" not in message
+    assert message.startswith("error: --resume") and repr(other.SCRIPT.algorithm) in message and "\n" not in message
 
 
 @pytest.mark.parametrize("script", [sac, dqn], ids=["sac", "dqn"])
@@ -93,7 +86,7 @@ def test_a_failed_atomic_write_keeps_the_old_file_and_leaves_no_temporary(tmp_pa
         raise OSError(28, "No space left on device")
 
     with pytest.raises(OSError):
-        script.save_atomic(str(path), broken)
+        rp.save_atomic(str(path), broken)
     assert path.read_bytes() == b"old" and os.listdir(tmp_path) == ["args.json"]
 
 
@@ -101,24 +94,25 @@ def test_a_failed_atomic_write_keeps_the_old_file_and_leaves_no_temporary(tmp_pa
 def test_a_resume_removes_the_temporary_files_a_killed_run_left(tmp_path, script):
     """A second stop signal exits at once, inside save_atomic perhaps: its .tmp files were never cleaned."""
     ckpts = tmp_path / "run" / "checkpoints"
-    (ckpts / script.ROWS_DIR).mkdir(parents=True)
+    (ckpts / script.SCRIPT.rows_dir).mkdir(parents=True)
     write_checkpoint(script, ckpts / "step_00000100.msgpack", 100)
     (ckpts / "step_00000200.msgpack.tmp").write_bytes(b"half")
-    (ckpts / script.ROWS_DIR / "rows_000000000000_000000000200.npz.tmp").write_bytes(b"half")
+    (ckpts / script.SCRIPT.rows_dir / "rows_000000000000_000000000200.npz.tmp").write_bytes(b"half")
     args = script.resolve_args(script.Args(total_timesteps=1000, learning_starts=100, buffer_size=1000,
                                            **({"env_id": "Hopper-v4", "prune_method": "dense"} if script is sac else {})))
-    resumed = {**script.read_checkpoint(str(ckpts / "step_00000100.msgpack")), "path": str(ckpts / "step_00000100.msgpack")}
-    run = script.Run(args, resumed)
+    resumed = {**rp.read_checkpoint(str(ckpts / "step_00000100.msgpack")), "path": str(ckpts / "step_00000100.msgpack")}
+    run = rp.Run(script.SCRIPT, args, resumed)
     run.writer.close()
-    assert sorted(os.listdir(ckpts)) == [script.ROWS_DIR, "step_00000100.msgpack"]
-    assert os.listdir(ckpts / script.ROWS_DIR) == []
+    rp.release_lock(run.lock)
+    assert sorted(os.listdir(ckpts)) == [script.SCRIPT.rows_dir, "step_00000100.msgpack"]
+    assert os.listdir(ckpts / script.SCRIPT.rows_dir) == []
 
 
 @pytest.mark.parametrize("script", [sac, dqn], ids=["sac", "dqn"])
 def test_a_full_disk_under_the_event_writer_is_one_line(tmp_path, script, monkeypatch):
     """tensorboard's and tensorboardX's writers write from a thread: a full disk gave that thread's
     traceback (and with tensorboardX's bounded queue, a run that hung)."""
-    writer = script.SummaryWriter(str(tmp_path))
+    writer = rp.SummaryWriter(str(tmp_path))
 
     def full(data):
         raise OSError(28, "No space left on device")
@@ -134,7 +128,7 @@ def test_a_checkpoint_the_disk_refuses_says_whether_an_earlier_one_exists(tmp_pa
     args = script.resolve_args(script.Args(total_timesteps=1000, learning_starts=100, buffer_size=1000,
                                            runs_dir=str(tmp_path), run_name="r",
                                            **({"env_id": "Hopper-v4", "prune_method": "dense"} if script is sac else {})))
-    run = script.Run(args, None)
+    run = rp.Run(script.SCRIPT, args, None)
 
     class Empty:
         capacity = 10
@@ -145,7 +139,7 @@ def test_a_checkpoint_the_disk_refuses_says_whether_an_earlier_one_exists(tmp_pa
     def full(path, data):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(script, "save_atomic", full)
+    monkeypatch.setattr(rp, "save_atomic", full)
     with pytest.raises(SystemExit) as exc:
         run.checkpoint(100, {"buffer": {}}, Empty(), finite=())
     assert str(exc.value).endswith("no earlier checkpoint exists")
@@ -154,6 +148,7 @@ def test_a_checkpoint_the_disk_refuses_says_whether_an_earlier_one_exists(tmp_pa
         run.checkpoint(100, {"buffer": {}}, Empty(), finite=())
     assert str(exc.value).endswith("the previous checkpoint is intact")
     run.writer.close()
+    rp.release_lock(run.lock)
 
 
 @pytest.mark.parametrize("script", [sac, dqn], ids=["sac", "dqn"])

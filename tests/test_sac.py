@@ -16,6 +16,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import common_prune as cp
 import plad_sac_jax as sac
+import run_plumbing as rp
 
 
 def args_for(**kw) -> sac.Args:
@@ -74,7 +75,7 @@ def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> sac.Batch:
          "--collection-after-reset, --collection-counts-steps set PlaD's memory reset"),
         (dict(prune_method="magnitude", dwr_eps=1e-3), "--dwr-eps sets PlaD's DWR"),
         (dict(dwr=False, dwr_form="weights"), "--dwr-form sets PlaD's DWR"),
-        (dict(dwr_gain="none"), "--dwr-gain scales Eq. 4's standardized weights"),  # the LayerNorm form has none
+        (dict(dwr_gain="none"), "--dwr-gain sets Eq. 4's rescaled weights"),  # the LayerNorm form has none
         (dict(prune_method="static", drop_fraction=0.2), "--drop-fraction set the topology updates"),
         (dict(prune_method="rigl", buffer_threshold=0.5), "--buffer-threshold sets RLx2's dynamic buffer"),
         (dict(prune_method="rlx2", dynamic_buffer=False, buffer_min_size=10, buffer_drop_fraction=0.2),
@@ -345,7 +346,7 @@ def test_end_to_end_plad_on_hopper(tmp_path):
     assert sparsity[800] == sparsity[900] < sparsity[1000]
     # training FLOPs at the final masks (pruning ended at 1500): 100 updates in (2000, 2100], each per input
     # 4 actor and 6 critic forward passes (a backward counted as two), 2 FLOPs per unpruned weight
-    final = {net: sum(int(m.sum()) for m in cp.named_kernels(sac.read_checkpoint(
+    final = {net: sum(int(m.sum()) for m in cp.named_kernels(rp.read_checkpoint(
         os.path.join(run_dir, "checkpoints", "step_00002500.msgpack"))["masks"][net]).values()) for net in ("actor", "critic")}
     flops = dict(s["charts/train_flops"])
     assert flops[2100] - flops[2000] == pytest.approx(100 * 64 * (4 * 2 * final["actor"] + 6 * 2 * final["critic"]), rel=1e-6)
@@ -356,8 +357,8 @@ def test_end_to_end_plad_on_hopper(tmp_path):
     # checkpoints: raw params zero where pruned, counters and args to resume from
     ckpts = sorted(glob.glob(os.path.join(run_dir, "checkpoints", "step_*.msgpack")))
     assert [os.path.basename(c) for c in ckpts] == ["step_00001250.msgpack", "step_00002500.msgpack"]
-    ckpt = sac.read_checkpoint(ckpts[-1])
-    assert ckpt["format_version"] == sac.CHECKPOINT_FORMAT and ckpt["step"] == 2500
+    ckpt = rp.read_checkpoint(ckpts[-1])
+    assert ckpt["format_version"] == sac.SCRIPT.checkpoint_format and ckpt["step"] == 2500
     assert ckpt["loop"]["memory_resets"] == 3
     assert json.loads(ckpt["args"])["env_id"] == "Hopper-v4"
     for name, m in cp.named_kernels(ckpt["masks"]["actor"]).items():
@@ -466,7 +467,7 @@ def test_post_reset_collection_counted_or_extra_env_steps(tmp_path, monkeypatch,
                     batch_size=32, hidden_dim=16, eval_freq=0, log_freq=50, progress_freq=1000, track_wsr_freq=0,
                     checkpoint_freq=1000, runs_dir=str(tmp_path))
     run_dir = sac.main(args)
-    counters = sac.read_checkpoint(glob.glob(os.path.join(run_dir, "checkpoints", "*.msgpack"))[-1])["loop"]
+    counters = rp.read_checkpoint(glob.glob(os.path.join(run_dir, "checkpoints", "*.msgpack"))[-1])["loop"]
     s = scalars(run_dir)
     buffer = dict(s["charts/buffer_size"])
     assert counters["memory_resets"] == 2  # at 400 and 800
@@ -503,7 +504,7 @@ def test_buffer_rows_saved_in_ring_pieces_restore_the_live_data():
     with the wrong slots, or a piece left out)."""
     rb = sac.ReplayBuffer(8, 3, 2, seed=0)
     fill(rb, 13)  # live: transitions 5..12, in slots 5, 6, 7, 0, ..., 4
-    pieces = sac.ring_pieces(rb.written - rb.size, rb.written, rb.capacity)
+    pieces = rp.ring_pieces(rb.written - rb.size, rb.written, rb.capacity)
     assert pieces == [(5, 8), (8, 13)]
     restored = sac.ReplayBuffer(8, 3, 2, seed=0)
     for a, b in pieces:
@@ -546,7 +547,7 @@ def test_dm_control_env_state_restored_into_another_env_steps_the_same(task):
     rng = np.random.default_rng(0)
     for _ in range(1100):  # into the second episode: its target drawn at the reset
         a.step(rng.uniform(-1, 1, a.action_space.shape))
-    sac.restore_mujoco_env_state(b, sac.mujoco_env_state(a))
+    rp.restore_mujoco_env_state(b, rp.mujoco_env_state(a))
     ends = 0
     for _ in range(950):
         action = rng.uniform(-1, 1, a.action_space.shape)

@@ -17,6 +17,7 @@ from dataclasses import asdict
 import pytest
 
 import plad_sac_jax as psac
+import run_plumbing as rp
 import report
 import sweep
 
@@ -35,7 +36,7 @@ def write_run(root, name, env, method, seed, evals, total=3000, done=True, scala
     os.makedirs(run_dir)
     with open(os.path.join(run_dir, "args.json"), "w") as f:
         json.dump(asdict(args), f)
-    writer = psac.SummaryWriter(run_dir)
+    writer = rp.SummaryWriter(run_dir)
     for i, value in enumerate(evals):
         writer.add_scalar("eval/episodic_return", value, 750 * (i + 1))
     for tag, points in (scalars or {}).items():

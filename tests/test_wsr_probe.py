@@ -15,6 +15,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import plad_dqn_jax as dqn
 import plad_sac_jax as sac
+import run_plumbing as rp
 import wsr_probe
 
 
@@ -143,7 +144,7 @@ def test_prune_one_shot_reaches_the_ratio_by_magnitude():
     np.testing.assert_array_equal(pruned["b"], np.ones(5))
 
 
-def write_checkpoint(run_dir, step, actor_kernel, critic_kernel, version=sac.CHECKPOINT_FORMAT, env_id="Hopper-v4"):
+def write_checkpoint(run_dir, step, actor_kernel, critic_kernel, version=sac.SCRIPT.checkpoint_format, env_id="Hopper-v4"):
     """A hand-made checkpoint of a dense run: one kernel per network."""
     actor = {"params": {"fc1": {"kernel": actor_kernel, "bias": np.zeros(actor_kernel.shape[1])}}}
     critic = {"qf1": {"params": {"fc1": {"kernel": critic_kernel, "bias": np.zeros(1)}}},
@@ -260,7 +261,7 @@ def test_curves_and_feasible_read_dqn_checkpoints_with_gradient_shrinkage(tmp_pa
     # Eq. 2 on the probe gradients, computed here from the checkpoint files
     probe = {}
     for step in (200, 400, 600):
-        g = dqn.read_checkpoint(os.path.join(run, "checkpoints", f"step_{step:08d}.msgpack"))["probe_gradients"]["params"]
+        g = rp.read_checkpoint(os.path.join(run, "checkpoints", f"step_{step:08d}.msgpack"))["probe_gradients"]["params"]
         probe[step] = [g[layer]["kernel"] for layer in sorted(g)]
     for step, prev in ((400, 200), (600, 400)):
         expected = np.mean([np.mean(np.abs(a) < np.abs(b)) for a, b in zip(probe[step], probe[prev])])

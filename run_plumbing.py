@@ -1,0 +1,792 @@
+"""The run plumbing of the training scripts: what a copier of `plad_sac_jax.py` or `plad_dqn_jax.py`
+should not need to open (CleanRL's scripts import `cleanrl_utils` the same way).
+
+TRY NOT TO MODIFY. The run folder and its name, the TensorBoard event writer, W&B, checkpoints (format,
+checksums, the buffer's row files, keeping the last N), exact resume, the lock that makes one process the
+run folder's only writer, stop signals, the NaN stop, atomic writes, reading a saved model for
+--eval-model, the env state that exact resume needs (gymnasium MuJoCo, the DeepMind Control Suite, ALE),
+and the generic checks of the flags (one definition of a flag "given", the ranges of a script's table).
+
+A script gives what is its own as arguments, never as globals: a `Script` (its file, algorithm, checkpoint
+format, the folder of its buffer rows, its `Args`, `resolve_args`, `run_label` and the flags a resume may
+change), the payload of its checkpoints, and a buffer with `capacity`, `live_rows()`, `rows(first, last)`
+and `write_rows(rows)`. Nothing here imports a training script, and nothing here is the algorithm.
+No file a run reads can run code: checkpoints are msgpack (flax), buffer rows are .npz read without pickle.
+"""
+
+import collections
+import dataclasses
+import errno
+import fcntl
+import glob
+import json
+import math
+import os
+import random
+import shlex
+import signal
+import socket
+import sys
+import time
+import zipfile
+import zlib
+from dataclasses import asdict, dataclass
+from typing import Callable, Dict, Optional, Sequence
+
+import gymnasium as gym
+import jax
+import numpy as np
+from flax import serialization
+from tensorboard.compat.proto import event_pb2, summary_pb2
+from tensorboard.plugins.text import metadata as text_metadata
+from tensorboard.summary.writer.record_writer import RecordWriter
+from tensorboard.util import tensor_util
+
+
+@dataclass(frozen=True)
+class Script:
+    """What the plumbing needs of a training script; each script defines one, SCRIPT."""
+    file: str  # the script's file name as a user runs it ("plad_sac_jax.py"), for the messages that name it
+    algorithm: str  # "sac", "dqn": a checkpoint of another algorithm is refused
+    checkpoint_format: int  # raised when a checkpoint's content changes: another format is refused
+    rows_dir: str  # checkpoints/{rows_dir}/: the buffer's row files
+    args_type: type  # the script's Args dataclass
+    resolve_args: Callable  # Args -> Args: the defaults filled and every check passed (or one line, exit 1)
+    run_label: Callable  # Args -> the method part of the default run name ("plad0.9")
+    resumable_flags: tuple  # the flags a --resume may change; the rest must match the run's
+    eval_model_flags: tuple = ("eval_episodes", "capture_video")  # the flags --eval-model takes
+
+
+EXIT_STOPPED = 75  # stopped by a signal after writing a checkpoint: resume it (EX_TEMPFAIL)
+EXIT_NONFINITE = 3  # a loss or a parameter became NaN or infinite: the last good checkpoint is kept
+
+
+def fail(msg: str):
+    """A user's mistake or a damaged file: one line, exit status 1."""
+    raise SystemExit(f"error: {msg}")
+
+
+# --- The flags: one definition of "given", and the checker of a script's table ---------------------------
+SEED_RANGE = 2**31  # --seed in [0, 2**31): numpy's global seed takes [0, 2**32), and the eval envs add 20000 at most
+
+
+def flag(name: str) -> str:
+    """An Args field as a user spells it: prune_start -> --prune-start."""
+    return "--" + name.replace("_", "-")
+
+
+def given_flags(args, names: Optional[Sequence[str]] = None, named: Optional[set] = None) -> list:
+    """The fields among `names` (all of Args by default) that were given: those named on the command line
+    (`named`, from flags_given), or, without a command line (a call from Python), those not at their default.
+    The one definition both the checks of a script's table and --resume use."""
+    defaults = {f.name: f.default for f in dataclasses.fields(args)}
+    names = list(defaults) if names is None else names
+    if named is not None:
+        return [n for n in names if n in named]
+    return [n for n in names if getattr(args, n) != defaults[n]]
+
+
+def changed_flags(args, names: Sequence[str]) -> list:
+    """given_flags as a user spells them ("--prune-start")."""
+    return [flag(n) for n in given_flags(args, names)]
+
+
+@dataclass(frozen=True)
+class Part:
+    """A part of a run that some flags belong to (PlaD's memory reset, RLx2's dynamic buffer, --capture-video):
+    given while the run does not have it, they would change nothing, so they are refused."""
+    has: Callable  # the resolved Args -> whether this run has the part
+    refusal: str  # the line that refuses them: {flags}; {s} is "s" for one flag ("sets"), {it} "it" or "them"; {method}
+
+
+PLUMBING_PARTS = {  # the parts of a run that are the plumbing's, for the scripts' tables
+    "W&B": Part(lambda a: a.track, "{flags} name{s} the W&B project of --track; add --track"),
+}
+
+
+# A flag's allowed values: a name of this table, or None (its type's values; checked elsewhere if at all)
+RANGES = {
+    "int>0": (lambda v: v > 0, "must be a positive integer"),
+    "int>=0": (lambda v: v >= 0, "must be >= 0"),
+    "seed": (lambda v: 0 <= v < SEED_RANGE, f"must be in [0, {SEED_RANGE - 1}]"),
+    "float>0": (lambda v: math.isfinite(v) and v > 0, "must be a finite number > 0"),
+    "float>=0": (lambda v: math.isfinite(v) and v >= 0, "must be a finite number >= 0"),
+    "(0,1)": (lambda v: 0 < v < 1, "must be in (0, 1)"),
+    "(0,1]": (lambda v: 0 < v <= 1, "must be in (0, 1]"),
+    "[0,1]": (lambda v: 0 <= v <= 1, "must be in [0, 1]"),
+}
+
+
+def check_flags(table: Dict[str, tuple], parts: Dict[str, Part], given, resolved):
+    """A script's flag table, checked: `table` maps every field of its Args to (allowed values: a key of RANGES
+    or None, the name of the part in `parts` it belongs to or None). `given`: the Args as the user gave them;
+    `resolved`: with the defaults filled. One line (exit 1) for the first flag given to a part this run does
+    not have (not on --resume: a resumed run's stored flags are its own), then for the first value out of range."""
+    fields = [f.name for f in dataclasses.fields(given)]
+    unknown = sorted(set(fields) ^ set(table))
+    if unknown:  # (tests/test_flags.py catches this before any user does)
+        raise AssertionError(f"the flag table and Args disagree on {', '.join(unknown)}")
+    if not resolved.resume:
+        for name, part in parts.items():
+            names = [n for n, (_, owner) in table.items() if owner == name]
+            wrong = given_flags(given, names)
+            if wrong and not part.has(resolved):
+                one = len(wrong) == 1
+                fail(part.refusal.format(flags=", ".join(flag(n) for n in wrong), s="s" if one else "",
+                                         it="it" if one else "them", method=resolved.prune_method))
+    for name, (allowed, _) in table.items():
+        value = getattr(resolved, name)
+        if allowed is not None and value is not None:
+            ok, rule = RANGES[allowed]
+            if not ok(value):
+                fail(f"{flag(name)} {rule}, got {value}")
+
+
+def check_run_flags(total_timesteps: int, learning_starts: int, buffer_size: int, memory_reset: bool,
+                    collection_after_reset: int, periodic: Dict[str, int]) -> list:
+    """The two scripts' shared check that a run can train at all: one line naming the flags for a run that would
+    never take a gradient step; returns warnings for periodic outputs (`periodic`: flag -> frequency) that the
+    run would never reach."""
+    if learning_starts >= total_timesteps:
+        fail(f"--learning-starts ({learning_starts}) must be below --total-timesteps ({total_timesteps}): "
+             "no gradient step would ever happen")
+    if learning_starts > buffer_size:
+        fail(f"--learning-starts ({learning_starts}) must not exceed --buffer-size ({buffer_size}): the buffer "
+             "could never hold that many transitions, so no gradient step would ever happen")
+    if memory_reset and collection_after_reset > buffer_size:
+        fail(f"--collection-after-reset ({collection_after_reset}) must not exceed --buffer-size "
+             f"({buffer_size}): after the first memory reset no gradient step would ever happen")
+    return [f"warning: {flag(name)} {freq} is beyond --total-timesteps {total_timesteps}: it never happens"
+            for name, freq in periodic.items() if freq > total_timesteps]
+
+
+def read_saved_model(path: str, args_type: type):
+    """--eval-model: (run folder, the run's Args from its args.json, the saved weights); raises what reading raises."""
+    run_dir = os.path.dirname(os.path.abspath(path))
+    with open(os.path.join(run_dir, "args.json")) as f:
+        stored = json.load(f)
+    with open(path, "rb") as f:
+        weights = serialization.msgpack_restore(f.read())
+    known = {f.name for f in dataclasses.fields(args_type)}
+    return run_dir, args_type(**{k: v for k, v in stored.items() if k in known}), weights
+
+
+class SummaryWriter:
+    """TensorBoard events, written in this process (tensorboard's record format, torch's SummaryWriter's
+    method names): a full disk is one line and exit 1, never a writer thread's traceback or a hang."""
+
+    wandb_run = None  # --track: a W&B run that gets every scalar too (start_wandb)
+
+    def __init__(self, log_dir: str, purge_step: Optional[int] = None):
+        self.path = os.path.join(log_dir, f"events.out.tfevents.{time.time():.6f}.{socket.gethostname()}.{os.getpid()}")
+        try:
+            os.makedirs(log_dir, exist_ok=True)
+            self._records = RecordWriter(open(self.path, "ab"))
+        except OSError as e:
+            fail(f"the event file {self.path} cannot be written ({e.strerror})")
+        self._add(event_pb2.Event(file_version="brain.Event:2"))
+        if purge_step is not None:  # resumed: TensorBoard drops the earlier sessions' events from this step on
+            self._add(event_pb2.Event(step=purge_step, session_log=event_pb2.SessionLog(status=event_pb2.SessionLog.START)))
+
+    def _add(self, event):
+        event.wall_time = time.time()
+        self._io(self._records.write, event.SerializeToString())
+
+    def _io(self, operation, *data):
+        try:
+            operation(*data)
+        except OSError as e:
+            fail(f"the event file {self.path} cannot be written ({e.strerror})")
+
+    def add_scalar(self, tag: str, value: float, step: int):
+        summary = summary_pb2.Summary(value=[summary_pb2.Summary.Value(tag=tag, simple_value=float(value))])
+        self._add(event_pb2.Event(step=int(step), summary=summary))
+        if self.wandb_run is not None:  # --track: the same scalar, against global_step as CleanRL's runs plot it
+            self.wandb_run.log({tag: float(value), "global_step": int(step)})
+
+    def add_text(self, tag: str, text: str, step: int = 0):
+        value = summary_pb2.Summary.Value(
+            tag=tag, metadata=text_metadata.create_summary_metadata(display_name=None, description=None),
+            tensor=tensor_util.make_tensor_proto(np.array(text, dtype=object)))
+        self._add(event_pb2.Event(step=step, summary=summary_pb2.Summary(value=[value])))
+
+    def flush(self):
+        self._io(self._records.flush)
+
+    def close(self):
+        if not self._records.closed:
+            self._io(self._records.close)
+
+
+def format_duration(seconds: float) -> str:
+    """'1h02m03s' (or '2m03s') for the progress line."""
+    m, s = divmod(int(seconds), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
+
+
+def save_atomic(path: str, data):
+    """Write `data` (bytes, or a function that writes to a file object) to a temporary file in the
+    same folder, fsync, then rename: never a half-written file. On failure (disk full, unwritable
+    folder) the temporary file is removed and whatever `path` held before is left as it was."""
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, "wb") as f:
+            data(f) if callable(data) else f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def rng_state(generator: np.random.Generator) -> str:
+    return json.dumps(generator.bit_generator.state)
+
+
+def set_rng_state(generator: np.random.Generator, state: str):
+    generator.bit_generator.state = json.loads(state)
+
+
+# A checkpoint is checkpoints/step_{N:08d}.msgpack (everything but the buffer) plus the buffer's
+# rows added since the previous checkpoint, checkpoints/{script.rows_dir}/rows_{first}_{last}.npz,
+# written first: a checkpoint's cost grows with the steps since the last one, not with the buffer.
+# A checkpoint is complete when its msgpack reads and every row file it lists exists.
+def ring_pieces(first: int, last: int, capacity: int) -> list:
+    """[first, last) split where it wraps around a ring of `capacity` slots: each piece is one
+    contiguous slice of the arrays (written without a copy)."""
+    pieces = []
+    while first < last:
+        end = min(last, (first // capacity + 1) * capacity)
+        pieces.append((first, end))
+        first = end
+    return pieces
+
+
+def rows_range(name: str) -> tuple:
+    """(first, last) of a buffer file rows_{first}_{last}.npz: the rows first..last-1 ever added."""
+    first, last = name[len("rows_"):-len(".npz")].split("_")
+    return int(first), int(last)
+
+
+class DamagedCheckpoint(ValueError):
+    """A checkpoint that cannot be used as it is on disk (truncated, corrupt, a buffer file missing or
+    damaged): resuming a run folder falls back to the next older one."""
+
+
+def checkpoint_bytes(payload: dict) -> bytes:
+    """A checkpoint file: the msgpack of `payload` wrapped with its CRC-32, so that a damaged file is
+    found on reading (the buffer's .npz files carry zip's own CRC-32 of every array)."""
+    body = serialization.msgpack_serialize(payload)
+    return serialization.msgpack_serialize({"crc32": zlib.crc32(body), "checkpoint": body})
+
+
+def read_checkpoint(path: str) -> dict:
+    """The payload of a checkpoint file (older formats: the file as it is); DamagedCheckpoint if it
+    is truncated or its checksum does not match."""
+    try:
+        with open(path, "rb") as f:
+            outer = serialization.msgpack_restore(f.read())
+        if "crc32" not in outer:
+            return outer
+        if zlib.crc32(outer["checkpoint"]) != outer["crc32"]:
+            raise ValueError("checksum mismatch")
+        return serialization.msgpack_restore(outer["checkpoint"])
+    except Exception as e:  # noqa: BLE001 - a truncated or corrupt file: the same one-line answer
+        raise DamagedCheckpoint(f"checkpoint {path} cannot be read ({type(e).__name__}: truncated or corrupt)")
+
+
+def load_checkpoint_file(path: str, script: Script) -> dict:
+    """A checkpoint's dict. DamagedCheckpoint if it or a buffer file it lists is missing, truncated or
+    corrupt; one line (SystemExit) if it is another script's or another format's."""
+    ckpt = read_checkpoint(path)
+    if ckpt.get("algorithm") != script.algorithm or ckpt.get("format_version") != script.checkpoint_format:
+        fail(f"--resume: checkpoint {path} is format {ckpt.get('format_version')!r} of {ckpt.get('algorithm')!r}; "
+             f"{script.file} resumes format {script.checkpoint_format} of {script.algorithm!r}")
+    ROWS_DIR = script.rows_dir
+    for f in ckpt["buffer"]["files"]:
+        rows = os.path.join(os.path.dirname(path), ROWS_DIR, f)
+        try:
+            with zipfile.ZipFile(rows) as z:
+                bad = z.testzip()  # reads every array and checks its CRC-32
+        except (OSError, zipfile.BadZipFile) as e:
+            raise DamagedCheckpoint(f"checkpoint {path}: its {ROWS_DIR} file {f} is missing or truncated ({type(e).__name__})")
+        if bad is not None:
+            raise DamagedCheckpoint(f"checkpoint {path}: its {ROWS_DIR} file {f} is corrupt ({bad} fails its CRC-32)")
+    return ckpt
+
+
+def newest_complete_checkpoint(resume: str, script: Script):
+    """(path, checkpoint) of --resume: that file, or the newest complete checkpoint of a run
+    folder (a damaged newer one is skipped with a warning). One line if there is none."""
+    if os.path.isfile(resume):
+        try:
+            return resume, load_checkpoint_file(resume, script)
+        except DamagedCheckpoint as e:
+            fail(f"--resume: {e}")
+    for path in sorted(glob.glob(os.path.join(resume, "checkpoints", "step_*.msgpack")), reverse=True):
+        try:
+            return path, load_checkpoint_file(path, script)
+        except DamagedCheckpoint as e:
+            print(f"warning: skipping {e}; trying the previous checkpoint", flush=True)
+    fail(f"--resume {resume!r}: no complete checkpoint (a run folder with checkpoints/step_*.msgpack "
+         "written with --checkpoint-freq, or one checkpoint file)")
+
+
+def flags_given(argv: list, args_type: type) -> set:
+    """The Args fields named on a command line (--flag, --flag=value, --no-flag), so that a flag given
+    at its default value is told from one not given."""
+    fields = {f.name for f in dataclasses.fields(args_type)}
+    names = set()
+    for arg in argv:
+        name = arg[2:].split("=", 1)[0].replace("-", "_") if arg.startswith("--") else ""
+        names.add(name[3:] if name.startswith("no_") and name not in fields else name)
+    return names & fields
+
+
+def resume_args(script: Script, given, stored: dict, named: Optional[set] = None):
+    """The run's own arguments from its checkpoint. Of the flags given now (`named`: those on the
+    command line; None: those not at their default), only script.resumable_flags may differ from the run's."""
+    defaults = asdict(script.args_type())
+    unknown = set(stored) - set(defaults)
+    if unknown:
+        fail(f"--resume: the checkpoint was written by a version with other flags ({', '.join(sorted(unknown))})")
+    merged = dict(stored)
+    for name in given_flags(given, named=named):
+        value = getattr(given, name)
+        if name == "resume":
+            continue
+        if name in ("run_name", "runs_dir"):
+            fail(f"--resume continues the run in its own folder; drop --{name.replace('_', '-')}")
+        if value == merged.get(name, defaults[name]):
+            continue
+        if name not in script.resumable_flags:
+            fail(f"--resume: --{name.replace('_', '-')} {value} differs from the run's {merged.get(name)!r}; "
+                 "only --total-timesteps and logging/output flags may change")
+        merged[name] = value
+    merged["resume"] = given.resume
+    return script.args_type(**merged)
+
+
+def check_run_name(args):
+    """--run-name and --exp-name name one folder inside --runs-dir."""
+    for flag, name in (("--run-name", args.run_name), ("--exp-name", args.exp_name)):
+        if name is not None and (name in ("", ".", "..") or "/" in name or os.sep in name):
+            fail(f"{flag} {name!r} must be one folder name (no '/', not '.' or '..')")
+
+
+def make_run_dir(args, run_label: Callable) -> str:
+    """Create the run's folder: --run-name exactly (refused if it exists), or
+    {env}__{exp}__{run_label}__{seed}__{unix time} (a "/" of the env id as "-"), with -2, -3, ... appended while
+    that exists (mkdir is atomic, so parallel launches never clash)."""
+    env = args.env_id.replace("/", "-")  # (dm_control/cheetah-run-v0: one folder, not two)
+    base = os.path.join(args.runs_dir, f"{env}__{args.exp_name}__{run_label(args)}__{args.seed}__{int(time.time())}")
+    try:
+        os.makedirs(args.runs_dir, exist_ok=True)
+        if args.run_name:
+            run_dir = os.path.join(args.runs_dir, args.run_name)
+            try:
+                os.mkdir(run_dir)
+            except FileExistsError:
+                fail(f"--run-name {args.run_name!r}: {run_dir} exists; continue it with --resume {shlex.quote(run_dir)}")
+            return run_dir
+        for i in range(1, 10_000):
+            run_dir = base if i == 1 else f"{base}-{i}"
+            try:
+                os.mkdir(run_dir)
+                return run_dir
+            except FileExistsError:
+                continue
+    except OSError as e:
+        fail(f"--runs-dir {args.runs_dir!r} is not a writable folder ({e.strerror})")
+    fail(f"--runs-dir {args.runs_dir!r}: no free run folder name for {base}")
+
+
+class StopRequest:
+    """SIGTERM, SIGINT (Ctrl-C), SIGUSR1 and SIGUSR2 (what SLURM and submitit send before a time
+    limit or a preemption) ask the run to stop after the current step, with a checkpoint; a second
+    signal exits at once."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1, signal.SIGUSR2)
+
+    def __init__(self):
+        self.signum = None
+        self.previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
+
+    def _handle(self, signum, frame):
+        if self.signum is not None:
+            os._exit(128 + signum)
+        self.signum = signum
+
+    def restore(self):
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+
+def start_run(script: Script, args, named: Optional[set] = None):
+    """(args, checkpoint or None): --resume's checkpoint and the run's own arguments, resolved and
+    checked (`named`: the flags on the command line). Nothing is written."""
+    resumed = None
+    check_run_name(args)
+    if args.resume:
+        path, resumed = newest_complete_checkpoint(args.resume, script)
+        args = resume_args(script, args, json.loads(resumed["args"]), named)
+        resumed["path"] = path
+        if args.total_timesteps < resumed["step"]:
+            fail(f"--total-timesteps {args.total_timesteps} is below the step of the checkpoint resumed, "
+                 f"{resumed['step']} ({path})")
+    args = script.resolve_args(args)
+    check_wandb(args)
+    return args, resumed
+
+
+_HELD_LOCKS = []  # the lock files this process holds open (released by main's end)
+
+
+def hold_lock(run_dir: str) -> int:
+    """One writer per run folder: an exclusive lock on {run_dir}/writer.lock that this process holds until it
+    ends (the kernel drops a killed process's lock, so a run killed with -9 still resumes). A second writer,
+    two --resume of one folder or a sweep's rerun beside its orphaned worker, is refused in one line naming
+    the holder."""
+    path = os.path.join(run_dir, "writer.lock")
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as e:
+        fail(f"the run folder {run_dir} cannot be written ({e.strerror})")
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as e:
+        holder = os.read(fd, 200).decode(errors="replace").strip() or "another process"
+        os.close(fd)
+        if e.errno not in (errno.EAGAIN, errno.EACCES):
+            fail(f"the run folder {run_dir} cannot be locked ({e.strerror})")
+        fail(f"{run_dir} is being written by {holder}; one process at a time writes a run folder: wait for it to "
+             "end, or stop it (it checkpoints on SIGTERM) and resume")
+    os.ftruncate(fd, 0)
+    os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}".encode())
+    _HELD_LOCKS.append(fd)
+    return fd
+
+
+def release_lock(fd: int):
+    if fd in _HELD_LOCKS:
+        _HELD_LOCKS.remove(fd)
+        os.close(fd)  # (closing the last descriptor drops the flock)
+
+
+class Run:
+    """One run's folder: runs/{run_name} with args.json, the TensorBoard events, checkpoints/ and,
+    at the end, done.json. Made (or, resuming, reopened) only after every check has passed."""
+
+    def __init__(self, script: Script, args, resumed: Optional[dict]):
+        self.script, self.args = script, args
+        if resumed is None:
+            self.dir = make_run_dir(args, script.run_label)
+        else:
+            self.dir = os.path.dirname(os.path.dirname(os.path.abspath(resumed["path"])))
+        self.lock = hold_lock(self.dir)  # before anything in the folder is touched
+        self.ckpt_dir = os.path.join(self.dir, "checkpoints")
+        for tmp in glob.glob(os.path.join(self.ckpt_dir, "**", "*.tmp"), recursive=True):
+            os.remove(tmp)  # left by a run killed inside save_atomic (a second stop signal, SIGKILL)
+        try:
+            # resumed: TensorBoard drops every event of an earlier session from the step after the checkpoint's on
+            self.writer = SummaryWriter(self.dir, purge_step=None if resumed is None else int(resumed["step"]) + 1)
+            if resumed is None:
+                self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
+                    f"|{k}|{v}|" for k, v in vars(args).items()))
+            save_atomic(os.path.join(self.dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
+            self.writer.flush()
+            if args.track:
+                start_wandb(args, self.dir, self.writer)
+        except OSError as e:
+            fail(f"the run folder {self.dir} cannot be written ({e.strerror})")
+        # buffer files of the newest and of the previous checkpoint (a row file is deleted when neither lists it)
+        self.saved_rows = [] if resumed is None else list(resumed["buffer"]["files"])
+        self.previous_rows = list(self.saved_rows)
+
+    def checkpoint(self, step: int, payload: dict, buffer, finite: tuple):
+        """Write checkpoint step_{N}: the buffer rows added since the last one, then `payload` with
+        the list of row files (atomically, last). One line and a non-zero exit if a tree in `finite`
+        holds a NaN or inf, or if the disk refuses (the previous checkpoint is left as it was)."""
+        for tree in finite:
+            if not all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(tree)):
+                self.stop_nonfinite("a parameter", step)
+        rows_dir = os.path.join(self.ckpt_dir, self.script.rows_dir)
+        try:
+            self.writer.flush()  # every event up to this step is on disk before the checkpoint is
+            os.makedirs(rows_dir, exist_ok=True)
+            floor, end = buffer.live_rows()
+            first = max(floor, max((rows_range(f)[1] for f in self.saved_rows), default=0))
+            new = []
+            for a, b in ring_pieces(first, end, buffer.capacity):
+                new.append(f"rows_{a:012d}_{b:012d}.npz")
+                save_atomic(os.path.join(rows_dir, new[-1]), lambda f: np.savez(f, **buffer.rows(a, b)))
+            files = [f for f in self.saved_rows if rows_range(f)[1] > floor] + new
+            payload["buffer"]["files"] = files
+            save_atomic(os.path.join(self.ckpt_dir, f"step_{step:08d}.msgpack"), checkpoint_bytes(payload))
+            for f in os.listdir(rows_dir):  # keep what this and the previous checkpoint list
+                if f.endswith(".npz") and f not in files and f not in self.previous_rows:
+                    os.remove(os.path.join(rows_dir, f))
+            self.saved_rows = self.previous_rows = files
+            if self.args.keep_checkpoints:
+                for old in sorted(glob.glob(os.path.join(self.ckpt_dir, "step_*.msgpack")))[:-self.args.keep_checkpoints]:
+                    os.remove(old)
+        except OSError as e:
+            kept = "the previous checkpoint is intact" if glob.glob(os.path.join(self.ckpt_dir, "step_*.msgpack")) \
+                else "no earlier checkpoint exists"
+            fail(f"step {step}: checkpoint not written to {self.ckpt_dir} ({e.strerror}); {kept}")
+
+    def restore_buffer(self, buffer):
+        """Put back the rows of the checkpoint this run resumed from."""
+        for f in self.saved_rows:
+            with np.load(os.path.join(self.ckpt_dir, self.script.rows_dir, f)) as rows:
+                buffer.write_rows(dict(rows))
+
+    def stop_nonfinite(self, what: str, step: int):
+        self.writer.close()
+        release_lock(self.lock)
+        print(f"error: step {step}: {what} is not finite (NaN or inf); stopping. The last good "
+              f"checkpoint is kept: resume from it with --resume {shlex.quote(self.dir)}", file=sys.stderr, flush=True)
+        raise SystemExit(EXIT_NONFINITE)
+
+    def stop_if_asked(self, stop: StopRequest, step: int):
+        """After a stop signal (and the checkpoint written for it): exit with EXIT_STOPPED."""
+        if stop.signum is not None:
+            self.writer.close()
+            release_lock(self.lock)
+            print(f"stopped by {signal.Signals(stop.signum).name} after step {step}; checkpoint written. "
+                  f"Continue with: python {self.script.file} --resume {shlex.quote(self.dir)}", flush=True)
+            raise SystemExit(EXIT_STOPPED)
+
+    def finish(self, model: Optional[bytes]):
+        """The end of --total-timesteps: the saved model (--save-model), done.json (sweep.py skips the
+        run, report.py counts it as finished), the event file closed. A disk that refuses them is one line
+        saying what is kept: with checkpoints on, the loop has written one at the last step, and a --resume
+        of the folder writes the model and done.json again."""
+        try:
+            if model is not None:
+                path = os.path.join(self.dir, f"{self.args.exp_name}.cleanrl_model")
+                save_atomic(path, model)
+                print(f"model saved to {path}")
+            save_atomic(os.path.join(self.dir, "done.json"),
+                        json.dumps({"total_timesteps": self.args.total_timesteps}).encode())
+            self.writer.close()
+        except OSError as e:
+            newest = sorted(glob.glob(os.path.join(self.ckpt_dir, "step_*.msgpack")))
+            kept = (f"its newest checkpoint, {os.path.basename(newest[-1])}, is intact: free some space and "
+                    f"`python {self.script.file} --resume {shlex.quote(self.dir)}` writes them again") if newest else \
+                "no checkpoint exists (--checkpoint-freq 0), so the trained networks are lost"
+            fail(f"the end of the run could not be written to {self.dir} ({e.strerror or e}); {kept}")
+        finally:
+            release_lock(self.lock)
+        if self.writer.wandb_run is not None:
+            self.writer.wandb_run.finish()
+
+
+def check_wandb(args):
+    """--track needs wandb and, unless WANDB_MODE is offline or disabled, a login: checked before anything is written."""
+    if not args.track:  # (its flags without it are refused by the scripts' tables: PLUMBING_PARTS)
+        return
+    try:
+        import wandb
+    except ImportError:
+        fail("--track needs wandb (pip install -r requirements.txt)")
+    if os.environ.get("WANDB_MODE") in ("offline", "disabled", "dryrun"):
+        return
+    try:  # (at a terminal, wandb asks for the key, as in CleanRL)
+        logged_in = wandb.login(anonymous="never", verify=False)
+    except wandb.errors.UsageError:
+        logged_in = False
+    if not logged_in:
+        fail("--track: not logged in to Weights & Biases; run `wandb login`, or set WANDB_MODE=offline")
+
+
+def start_wandb(args, run_dir: str, writer: SummaryWriter):
+    """--track: the W&B run of this run folder (its id kept in wandb_id, so --resume continues the same W&B run),
+    with every scalar the writer logs. CleanRL passes sync_tensorboard=True, which mirrors the writers wandb
+    patches (tensorboardX, TensorFlow); this writer is not one of them, so it logs each scalar to W&B itself."""
+    import wandb
+
+    id_path = os.path.join(run_dir, "wandb_id")
+    run_id = open(id_path).read().strip() if os.path.exists(id_path) else wandb.util.generate_id()
+    save_atomic(id_path, run_id.encode())
+    writer.wandb_run = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=vars(args),
+                                  name=os.path.basename(run_dir), id=run_id, resume="allow", save_code=True, dir=run_dir)
+    writer.wandb_run.define_metric("*", step_metric="global_step")
+
+
+def main(script: Script, args, named: Optional[set], train: Callable, evaluate_saved_model: Callable) -> str:
+    """Train one run (or continue one with --resume; `named`: the flags on its command line); returns its folder.
+    --eval-model evaluates a saved model instead, with script.eval_model_flags and nothing else."""
+    if args.eval_model:
+        allowed = list(script.eval_model_flags)
+        ignored = sorted((named or set()) - {"eval_model", *allowed})
+        if ignored:  # (the model's run gives every other setting: given, they would do nothing)
+            fail(f"--eval-model takes the settings of the model's run (its args.json); drop "
+                 f"{', '.join('--' + n.replace('_', '-') for n in ignored)} (allowed with it: "
+                 f"{', '.join('--' + n.replace('_', '-') for n in allowed)})")
+        return evaluate_saved_model(script.resolve_args(args))
+    stop = StopRequest()  # from here on, a stop signal ends the run after a step, with a checkpoint
+    try:
+        return train(*start_run(script, args, named), stop)
+    finally:
+        stop.restore()
+        for fd in list(_HELD_LOCKS):  # (a run ended by an error in this process, as the tests run them)
+            release_lock(fd)
+
+
+# --- The env state exact resume needs: gymnasium MuJoCo and the DeepMind Control Suite (SAC) -----------
+def find_wrapper(env: gym.Env, kind: type):
+    while not isinstance(env, kind):
+        env = env.env
+    return env
+
+
+def env_rng_state(random) -> str:
+    """An env's RNG as text: gymnasium's Generator, or the RandomState of a DeepMind Control Suite task."""
+    if isinstance(random, np.random.Generator):
+        return rng_state(random)
+    state = random.get_state(legacy=False)
+    return json.dumps({**state, "state": {"key": state["state"]["key"].tolist(), "pos": state["state"]["pos"]}})
+
+
+def set_env_rng_state(random, state: str):
+    if isinstance(random, np.random.Generator):
+        return set_rng_state(random, state)
+    saved = json.loads(state)
+    saved["state"]["key"] = np.asarray(saved["state"]["key"], np.uint32)
+    random.set_state(saved)
+
+
+def is_control_suite(env: gym.Env) -> bool:
+    """A DeepMind Control Suite task through shimmy (its MuJoCo structs are in a dm_control Physics), not a
+    gymnasium MuJoCo env."""
+    return not hasattr(env.unwrapped, "model")
+
+
+def mujoco_structs(env: gym.Env) -> tuple:
+    """(MjModel, MjData) of a gymnasium MuJoCo env or of a DeepMind Control Suite task (its Physics)."""
+    u = env.unwrapped
+    if is_control_suite(env):
+        return u._env.physics.model.ptr, u._env.physics.data.ptr
+    return u.model, u.data
+
+
+def model_arrays(model) -> dict:
+    """The arrays of an MjModel: a DeepMind Control Suite task moves its targets in the model at each
+    episode's start (reacher's target, fish's, the quadruped's terrain), so the model is part of the state;
+    all but the textures (about 12 MB, for rendering only, and no task changes them): 20-200 kB."""
+    return {name: np.array(value) for name in dir(model) if not name.startswith("_") and name != "tex_data"
+            and isinstance(value := getattr(model, name), np.ndarray)}
+
+
+def mujoco_env_state(env: gym.Env) -> dict:
+    """All that the next steps of a (wrapped) MuJoCo env depend on: MuJoCo's full integration state
+    (qpos, qvel, act, warm start, time, ...), the env's and its action space's RNGs, the episode's step
+    count (gymnasium's time limit, or the Control Suite's own) and the episode statistics of the
+    episode in progress; for a Control Suite task also its model's arrays."""
+    import mujoco
+
+    u = env.unwrapped
+    model, data = mujoco_structs(env)
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    physics = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, physics, spec)
+    stats = find_wrapper(env, gym.wrappers.RecordEpisodeStatistics)
+    saved = {"physics": physics, "np_random": env_rng_state(u.np_random), "action_space": rng_state(u.action_space.np_random),
+             "episode_return": float(stats.episode_returns), "episode_length": int(stats.episode_lengths)}
+    if is_control_suite(env):
+        return {**saved, "elapsed_steps": u._env._step_count, "reset_next_step": u._env._reset_next_step,
+                "model": model_arrays(model)}
+    return {**saved, "elapsed_steps": find_wrapper(env, gym.wrappers.TimeLimit)._elapsed_steps}
+
+
+def restore_mujoco_env_state(env: gym.Env, saved: dict):
+    import mujoco
+
+    u = env.unwrapped
+    model, data = mujoco_structs(env)
+    if is_control_suite(env):  # its model, then the state, then what its next step expects computed
+        for name, value in saved["model"].items():
+            getattr(model, name)[...] = np.asarray(value)
+    mujoco.mj_setState(model, data, np.asarray(saved["physics"]), mujoco.mjtState.mjSTATE_INTEGRATION)
+    set_env_rng_state(u.np_random, saved["np_random"])
+    set_rng_state(u.action_space.np_random, saved["action_space"])
+    if is_control_suite(env):
+        mujoco.mj_step1(model, data)  # (dm_control steps as mj_step2 then mj_step1: the positions' stage is current)
+        u._env._step_count, u._env._reset_next_step = int(saved["elapsed_steps"]), bool(saved["reset_next_step"])
+    else:
+        find_wrapper(env, gym.wrappers.TimeLimit)._elapsed_steps = int(saved["elapsed_steps"])
+    stats = find_wrapper(env, gym.wrappers.RecordEpisodeStatistics)
+    stats.episode_returns, stats.episode_lengths = np.float64(saved["episode_return"]), int(saved["episode_length"])
+
+
+
+
+# --- The env state exact resume needs: an ALE Atari env and its wrappers (DQN), as plain data ---------------
+# (no pickle: ALE's own serialized state is bytes that ALE parses, and everything else is arrays and numbers)
+ALE_WRAPPER_STATE = {  # wrapper class name -> the attributes its next steps depend on
+    "RecordEpisodeStatistics": ("episode_returns", "episode_lengths"),
+    "AtariPreprocessing": ("obs_buffer", "lives", "game_over"),
+    "EpisodicLife": ("lives", "game_over"),
+    "FrameStackObservation": ("obs_queue",),
+}
+
+
+def wrapper_chain(env):
+    while True:
+        yield env
+        if not hasattr(env, "env"):
+            return
+        env = env.env
+
+
+def ale_env_state(env, python_random: random.Random = random) -> dict:
+    """The training env (ALE's state with its RNG, the env's and its action space's RNGs, each wrapper's
+    episode state: frame stack, max-pool buffer, lives) and Python's `random` (epsilon-greedy), as plain data."""
+    u = env.unwrapped
+    wrappers = []
+    for w in wrapper_chain(env):
+        saved = {}
+        for a in ALE_WRAPPER_STATE.get(type(w).__name__, ()):
+            value = getattr(w, a)
+            saved[a] = np.stack(list(value)) if isinstance(value, (list, collections.deque)) else np.asarray(value)
+        wrappers.append({"type": type(w).__name__, "state": saved})
+    version, internal, gauss = python_random.getstate()
+    return {"ale": np.frombuffer(u.ale.cloneState(include_rng=True).serialize(), np.uint8),
+            "np_random": json.dumps(u.np_random.bit_generator.state),
+            "action_space": json.dumps(u.action_space.np_random.bit_generator.state), "wrappers": wrappers,
+            "random": {"version": version, "internal": np.asarray(internal, np.int64),
+                       "gauss": "none" if gauss is None else float(gauss)}}
+
+
+def restore_ale_env_state(env, saved: dict, python_random: random.Random = random):
+    """Put back what ale_env_state took; ValueError if the saved state is not of this env's wrappers or shapes."""
+    import ale_py
+
+    u = env.unwrapped
+    chain = list(wrapper_chain(env))
+    if [w["type"] for w in saved["wrappers"]] != [type(w).__name__ for w in chain]:
+        raise ValueError("the saved env state is of another chain of wrappers")
+    for w, entry in zip(chain, saved["wrappers"]):
+        for a, value in entry["state"].items():
+            current, value = getattr(w, a), np.asarray(value)
+            if isinstance(current, (list, collections.deque)):
+                if value.shape[1:] != np.shape(current[0]) or len(value) != len(current):
+                    raise ValueError(f"the saved {a} of {entry['type']} has shape {value.shape}")
+                current.clear() if isinstance(current, collections.deque) else None
+                if isinstance(current, collections.deque):
+                    current.extend(np.array(v) for v in value)
+                else:
+                    for i, v in enumerate(value):
+                        current[i][...] = v
+            else:
+                setattr(w, a, type(current)(value.item()) if np.ndim(current) == 0 else np.array(value))
+    u.ale.restoreState(ale_py.ALEState(np.asarray(saved["ale"], np.uint8).tobytes()))
+    u.np_random.bit_generator.state = json.loads(saved["np_random"])
+    u.action_space.np_random.bit_generator.state = json.loads(saved["action_space"])
+    r = saved["random"]
+    python_random.setstate((int(r["version"]), tuple(int(x) for x in np.asarray(r["internal"])),
+                            None if r["gauss"] == "none" else float(r["gauss"])))
