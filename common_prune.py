@@ -18,16 +18,13 @@ Contents, each the one definition the project uses:
   `drop_and_grow`, `set_update`, `rigl_update`, `restart_multipliers`, and `restart_moments`,
   which zeroes an optax optimizer's per-weight moments;
 - `apply_masks`; `sparsity_report` (host floats, for logging); `forward_flops` (the FLOPs count);
-- dynamic weight rescaling, Eq. 4 of the PlaD paper: `dwr_kernel`, `dwr`, `used_weights`;
-- the invariants a copier's change could break: `unmasked_kernels` (pruned weights exactly 0) and
-  `output_layers` (the layers a network's output comes from, left out of DWR).
+- dynamic weight rescaling, Eq. 4 of the PlaD paper: `dwr_kernel`, `dwr`, `used_weights`.
 """
 
 import math
 from typing import Any, Dict, Optional, Sequence
 
 import jax
-import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -393,47 +390,3 @@ def used_weights(params: PyTree, masks: PyTree, use_dwr: bool, eps: float, gain:
     if use_dwr:
         return dwr(params, masks, eps, gain, exclude, masked)
     return params if masked else apply_masks(params, masks)
-
-
-# --- Invariants a change to the scripts could break silently --------------------------------------
-
-
-def unmasked_kernels(params: PyTree, masks: PyTree) -> list:
-    """The kernels (by layer name) holding a nonzero weight where their mask is 0. Every writer of raw
-    weights re-masks (Eq. 3: pruned weights stay exactly 0), and the scripts' used weights rely on it;
-    a write that does not (new noise, fresh weights) un-prunes the network. One device sync."""
-    weights, mask_k = named_kernels(params), named_kernels(masks)
-    leaks = jax.device_get({n: jnp.any((m == 0) & (weights[n] != 0)) for n, m in mask_k.items()})
-    return [n for n, leak in leaks.items() if leak]
-
-
-_PRODUCTS = ("dot_general", "conv_general_dilated")  # how a layer's kernel meets its input
-
-
-def output_layers(apply, params: PyTree, *inputs) -> tuple:
-    """The kernels (by layer name) that a network's outputs come from directly, its output layers (kept out
-    of DWR): those whose product with their input reaches an output without passing through another kernel's
-    product. Read from the network's computation (its jaxpr), not from names: a layer added, removed or
-    renamed is seen as it is. `apply(params, *inputs)` is the network's forward pass."""
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(params)
-    jaxpr = jax.make_jaxpr(lambda *xs: apply(jax.tree_util.tree_unflatten(treedef, xs), *inputs))(
-        *(leaf for _, leaf in leaves)).jaxpr
-    kernel = {v: layer_name(p) for v, (p, leaf) in zip(jaxpr.invars, leaves) if is_prunable(leaf)}
-    source = {}  # var -> the kernels whose products it was last computed from
-
-    def var(x):  # (literals are constants: no source, no kernel)
-        return x if isinstance(x, jax.extend.core.Var) else None
-
-    for eqn in jaxpr.eqns:
-        ins = [var(x) for x in eqn.invars]
-        weights = {kernel[v] for v in ins if v in kernel}
-        if eqn.primitive.name in _PRODUCTS and weights:
-            out_source = weights
-        else:
-            out_source = set().union(*(source.get(v, set()) for v in ins if v is not None))
-            if weights and len(eqn.outvars) == 1:  # a kernel cast or reshaped stays that kernel
-                kernel[eqn.outvars[0]] = next(iter(weights))
-        for v in eqn.outvars:
-            source[v] = out_source
-    heads = set().union(*(source.get(var(v), set()) for v in jaxpr.outvars))
-    return tuple(sorted(heads))

@@ -35,6 +35,7 @@ from flax import serialization
 import common_prune as cp
 import plasticity as pl
 import run_plumbing as rp
+from replay_buffers import FrameBatch, FrameReplayMemory
 
 gym.register_envs(ale_py)
 
@@ -145,47 +146,7 @@ class Args:
     arguments come from the checkpoint: only --total-timesteps and logging/output flags may be given"""
 
 
-# --- Atari preprocessing ----------------------------------------------------------------
-class EpisodicLife(gym.Wrapper):
-    """A lost life ends the episode for learning; the game itself resets only when it is over
-    (gymnasium's terminal_on_life_loss resets the whole game instead)."""
-
-    def __init__(self, env):
-        super().__init__(env)
-        self.lives, self.game_over = 0, True
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        self.game_over = terminated or truncated
-        lives = self.env.unwrapped.ale.lives()
-        if 0 < lives < self.lives:
-            terminated = True
-        self.lives = lives
-        return obs, reward, terminated, truncated, info
-
-    def reset(self, **kwargs):
-        if self.game_over:
-            obs, info = self.env.reset(**kwargs)
-        else:  # a no-op step from the state where the life was lost
-            obs, _, terminated, truncated, info = self.env.step(0)
-            if terminated or truncated:
-                obs, info = self.env.reset(**kwargs)
-        self.lives = self.env.unwrapped.ale.lives()
-        return obs, info
-
-
-class FireReset(gym.Wrapper):
-    """Press FIRE after a reset, for games that wait for it (Breakout, ...)."""
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        for action in (1, 2):
-            obs, _, terminated, truncated, info = self.env.step(action)
-            if terminated or truncated:
-                obs, info = self.env.reset(**kwargs)
-        return obs, info
-
-
+# --- Atari preprocessing (gymnasium's wrappers, and the two it lacks from run_plumbing, as CleanRL takes SB3's) --
 def make_env(env_id: str, seed: int, video_dir: Optional[str] = None) -> gym.Env:
     """Standard DQN preprocessing: gymnasium's own wrappers (no-op reset, frame skip 4 with a max
     over the last two frames, 84x84 grayscale, reward sign, 4-frame stack) plus the two it has
@@ -197,9 +158,9 @@ def make_env(env_id: str, seed: int, video_dir: Optional[str] = None) -> gym.Env
                                        name_prefix="eval")
     env = gym.wrappers.RecordEpisodeStatistics(env)  # returns of whole games, unclipped
     env = gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84, grayscale_obs=True)
-    env = EpisodicLife(env)
+    env = rp.EpisodicLife(env)
     if "FIRE" in env.unwrapped.get_action_meanings():
-        env = FireReset(env)
+        env = rp.FireReset(env)
     env = gym.wrappers.TransformReward(env, lambda r: float(np.sign(r)))
     env = gym.wrappers.FrameStackObservation(env, 4)
     env.action_space.seed(seed)
@@ -255,7 +216,7 @@ def check_pruned_zero(state: DQNState, masks: dict, step: int):
     """Eq. 3's invariant, checked after every mask change and every --log-freq steps (as in plad_sac_jax.py):
     the online and target weights are exactly 0 where the masks are; one line naming the tensor if not."""
     for what, params in (("Q-network", state.q_params), ("target network", state.target_params)):
-        leaks = cp.unmasked_kernels(params, masks)
+        leaks = rp.unmasked_kernels(params, masks)
         if leaks:
             rp.fail(f"step {step}: the {what}'s {leaks[0]} holds nonzero weights where it is pruned: a writer of its "
                     "parameters did not re-mask them (every write of raw weights, an optimizer step, a prune or one "
@@ -349,7 +310,7 @@ def make_dqn(args, n_actions: int, obs: np.ndarray) -> DQN:
     conv_positions = {f"{name}/kernel": int(np.prod(out["__call__"][0].shape[1:-1]))
                       for name, out in layers["intermediates"].items() if name.startswith("conv")}
     dqn = DQN(args, q_network, tx, DQNState(q_params, q_params, tx.init(q_params)), masks, target_density, conv_positions,
-              cp.output_layers(q_network.apply, q_params, obs[None]))
+              rp.output_layers(q_network.apply, q_params, obs[None]))
     bind = lambda fn: jax.jit(lambda *a: fn(dqn, *a))  # noqa: E731
     return dqn._replace(update=bind(update), probe_gradient=bind(probe_gradient), diagnostics=bind(diagnostics),
                         greedy=bind(greedy),
@@ -399,8 +360,9 @@ def train(args, resumed: Optional[dict], stop) -> str:
     probe_batch, wsr_reference = None, None  # fixed probe batch; (weights, gradient, shrinking set) of the last measurement
     loop, pending = LoopState(), None  # pending: (loss, q mean) of the last update, logged at the next --log-freq step
     if resumed is not None:  # put everything back as it was after step N
-        state, masks, acting_weights, probe_batch, wsr_reference, obs, pending = restore_checkpoint(
-            resumed, agent, acting_weights, loop, rb, diagnostics_rng, env, run)
+        with rp.restoring(resumed["path"]):
+            state, masks, acting_weights, probe_batch, wsr_reference, obs, pending = restore_checkpoint(
+                resumed, agent, acting_weights, loop, rb, diagnostics_rng, env, run)
 
     flops = update_flops(args, agent, masks)  # (one update's, at the current masks)
     start_step = loop.global_step
@@ -501,7 +463,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
             if sparse or args.dwr:
                 check_pruned_zero(state, masks, global_step)
                 writer.add_scalar("sparsity/q_network", cp.sparsity_report(masks)["total"], global_step)
-        if (args.checkpoint_freq and global_step % args.checkpoint_freq == 0) or stop.signum is not None:
+        if rp.checkpoint_due(args, global_step) or stop.signum is not None:
             run.checkpoint(global_step, checkpoint_payload(args, loop, state, masks, acting_weights, probe_batch,
                                                            wsr_reference, obs, pending, rb, diagnostics_rng, env),
                            rb, finite=(state,))
@@ -550,117 +512,6 @@ def evaluate_saved_model(args) -> str:
           f"± {returns.std():.1f} (min {returns.min():.1f}, max {returns.max():.1f}); sparsity q_network "
           f"{cp.weight_sparsity(weights):.3f}" + (f"; video in {video_dir}" if args.capture_video else ""))
     return run_dir
-
-
-# --- Replay memory: each 84x84 frame stored once, stacks rebuilt at sampling -------------
-class Batch(NamedTuple):
-    obs: np.ndarray
-    actions: np.ndarray
-    rewards: np.ndarray
-    next_obs: np.ndarray
-    terminations: np.ndarray
-
-
-class FrameReplayMemory:
-    """A ring of slots, one frame each: every env step writes the newest frame of its next
-    observation (and the transition: action, reward, termination); every reset writes the
-    first frame of the episode (and no transition). The 4-frame stacks of a transition in slot
-    j are the frames of slots j-4..j-1 (obs) and j-3..j (next obs); slots before the episode's
-    first are replaced by its first frame, as gymnasium's FrameStackObservation pads. Slots
-    are addressed by an ever-growing counter; slot s lives in row s % capacity."""
-
-    STACK = 4
-
-    def __init__(self, capacity: int, frame_shape=(84, 84), seed: int = 0):
-        self.capacity = capacity
-        self.frames = np.zeros((capacity, *frame_shape), np.uint8)
-        self.actions = np.zeros(capacity, np.uint8)
-        self.rewards = np.zeros(capacity, np.float32)
-        self.terminations = np.zeros(capacity, np.bool_)
-        self.has_transition = np.zeros(capacity, np.bool_)
-        self.episode_start = np.zeros(capacity, np.int64)  # counter of the episode's first slot
-        self.rng = np.random.default_rng(seed)
-        self.next_slot, self.oldest, self.current_start = 0, 0, 0
-
-    @property
-    def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.frames, self.actions, self.rewards, self.terminations,
-                                       self.has_transition, self.episode_start))
-
-    @property
-    def size(self) -> int:
-        """Transitions that can be sampled (approximately: slots in the memory)."""
-        return self.next_slot - self.oldest
-
-    def _write(self, frame, action, reward, terminated, has_transition):
-        row = self.next_slot % self.capacity
-        self.frames[row], self.actions[row], self.rewards[row] = frame, action, reward
-        self.terminations[row], self.has_transition[row], self.episode_start[row] = terminated, has_transition, self.current_start
-        self.next_slot += 1
-        self.oldest = max(self.oldest, self.next_slot - self.capacity)
-
-    def start_episode(self, first_obs: np.ndarray):
-        """After env.reset(): the stack is the first frame repeated."""
-        self.current_start = self.next_slot
-        self._write(first_obs[-1], 0, 0.0, False, False)
-
-    def add(self, action: int, reward: float, next_obs: np.ndarray, terminated: bool):
-        self._write(next_obs[-1], action, reward, terminated, True)
-
-    def clear(self):
-        """Memory reset (Section 5): nothing before now can be sampled; the arrays are reused."""
-        self.oldest = self.next_slot
-
-    def _stacks(self, slots: np.ndarray):
-        """(obs, next_obs) stacks of the transitions in `slots` (counters), each (n, 4, 84, 84)."""
-        start = self.episode_start[slots % self.capacity]
-        offsets = np.arange(-self.STACK, 1)  # j-4 .. j
-        needed = np.maximum(slots[:, None] + offsets, start[:, None])
-        frames = self.frames[needed % self.capacity]
-        return frames[:, :-1], frames[:, 1:]
-
-    def valid(self, slots: np.ndarray) -> np.ndarray:
-        """Slots holding a transition whose every frame is still in the memory."""
-        rows = slots % self.capacity
-        first_frame = np.maximum(slots - self.STACK, self.episode_start[rows])
-        return self.has_transition[rows] & (first_frame >= self.oldest) & (slots >= self.oldest)
-
-    def sample(self, batch_size: int, rng: Optional[np.random.Generator] = None) -> Batch:
-        """A uniform batch of valid transitions, drawn with the memory's own generator unless `rng`
-        is given (the diagnostics draw with their own, so logging changes no training batch)."""
-        rng = self.rng if rng is None else rng
-        slots = np.empty(0, np.int64)
-        while len(slots) < batch_size:
-            draw = rng.integers(self.oldest, self.next_slot, 2 * batch_size)
-            slots = np.concatenate([slots, draw[self.valid(draw)]])
-        slots = slots[:batch_size]
-        rows = slots % self.capacity
-        obs, next_obs = self._stacks(slots)
-        return Batch(obs, self.actions[rows].astype(np.int32), self.rewards[rows], next_obs,
-                     self.terminations[rows].astype(np.float32))
-
-    FIELDS = ("frames", "actions", "rewards", "terminations", "has_transition", "episode_start")
-
-    def rows(self, first: int, last: int) -> dict:
-        """Slots first..last-1, for a checkpoint: views of the arrays, so [first, last) must not
-        wrap around the ring (see ring_pieces)."""
-        start = first % self.capacity
-        assert last - first <= self.capacity - start, "a range that wraps around the ring"
-        return {"first": np.int64(first), "last": np.int64(last),
-                **{k: getattr(self, k)[start:start + last - first] for k in self.FIELDS}}
-
-    def live_rows(self) -> tuple:
-        """(first, last): the slots a resume needs are first..last-1."""
-        return max(self.oldest, self.next_slot - self.capacity), self.next_slot
-
-    def write_rows(self, saved: dict):
-        rows = np.arange(int(saved["first"]), int(saved["last"])) % self.capacity
-        for k in self.FIELDS:
-            getattr(self, k)[rows] = saved[k]
-
-    def can_sample(self, n: int = 1) -> bool:
-        slots = np.arange(self.oldest, self.next_slot)
-        return int(self.valid(slots[-4 * n:]).sum()) >= n if len(slots) else False
 
 
 # --- The flags: method defaults and checks (nothing is written before they pass) --------------------
@@ -782,7 +633,7 @@ def restore_checkpoint(ckpt, agent, acting_weights, loop, rb, diagnostics_rng, e
     if "train_flops" not in ckpt["loop"]:  # a checkpoint from before the FLOPs count
         loop.train_flops = float("nan")
     pending = None if ckpt["pending"] is None else [jnp.asarray(ckpt["pending"]["loss"]), jnp.asarray(ckpt["pending"]["q_mean"])]
-    probe_batch = None if ckpt["probe_batch"] is None else Batch(**{k: np.asarray(v) for k, v in ckpt["probe_batch"].items()})
+    probe_batch = None if ckpt["probe_batch"] is None else FrameBatch(**{k: np.asarray(v) for k, v in ckpt["probe_batch"].items()})
     wsr_reference = None
     if ckpt["wsr_reference"] is not None:
         ref, like = ckpt["wsr_reference"], jax.device_get(acting_weights)

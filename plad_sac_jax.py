@@ -35,6 +35,7 @@ from flax import serialization
 import common_prune as cp
 import plasticity as pl
 import run_plumbing as rp
+from replay_buffers import ReplayBuffer
 import sparse_actor
 
 PruneMethod = Literal[  # the choices of --prune-method (and of the SPS benchmark's --methods)
@@ -227,31 +228,8 @@ def plad_reading_defaults(reading: PladReading, total_timesteps: int) -> dict:
     return {k: max(1, int(v * total_timesteps)) if isinstance(v, float) else v for k, v in PLAD_READINGS[reading].items()}
 
 
-DM_CONTROL = "dm_control/"  # the DeepMind Control Suite's ids through shimmy (App. A, Fig. 23): dm_control/cheetah-run-v0
-
-
-def gym_make(env_id: str, **kwargs) -> gym.Env:
-    """gym.make, and for a DeepMind Control Suite task (shimmy) its dict observation flattened into one vector."""
-    if env_id.startswith(DM_CONTROL):
-        register_dm_control()
-        return gym.wrappers.FlattenObservation(gym.make(env_id, **kwargs))
-    return gym.make(env_id, **kwargs)
-
-
-def register_dm_control():
-    import warnings
-
-    from absl import logging as absl_logging
-
-    absl_logging.set_verbosity(absl_logging.ERROR)  # (dm_control's models warn of a deprecated attribute, 11 lines an env)
-    with warnings.catch_warnings():  # (dm_control looks for a display at import, which a headless machine lacks)
-        warnings.simplefilter("ignore")
-        import shimmy
-    gym.register_envs(shimmy)
-
-
 def make_env(env_id: str, seed: int) -> gym.Env:
-    env = gym_make(env_id)
+    env = rp.gym_make(env_id)
     env = gym.wrappers.RecordEpisodeStatistics(env)
     env.action_space.seed(seed)
     return env
@@ -360,7 +338,7 @@ def check_pruned_zero(state: SACState, masks: PerNetwork, step: int):
     network silently; this stops the run in one line naming the tensor instead."""
     for what, params, net_masks in (("actor", state.actor_params, masks.actor), ("critic", state.critic_params, masks.critic),
                                     ("target critic", state.target_params, masks.critic)):
-        leaks = cp.unmasked_kernels(params, net_masks)
+        leaks = rp.unmasked_kernels(params, net_masks)
         if leaks:
             rp.fail(f"step {step}: the {what}'s {leaks[0]} holds nonzero weights where it is pruned: a writer of its "
                     "parameters did not re-mask them (every write of raw weights, an optimizer step, the Polyak update, "
@@ -592,8 +570,8 @@ def network_heads(actor: Actor, qf: QNetwork, obs_dim: int, action_dim: int) -> 
     obs, action = jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))
     actor_params = jax.eval_shape(actor.init, jax.random.PRNGKey(0), obs)
     qf_params = jax.eval_shape(qf.init, jax.random.PRNGKey(0), obs, action)
-    critic = cp.output_layers(qf.apply, qf_params, obs, action)
-    return PerNetwork(cp.output_layers(actor.apply, actor_params, obs), tuple(f"{m}/{k}" for m in ("qf1", "qf2") for k in critic))
+    critic = rp.output_layers(qf.apply, qf_params, obs, action)
+    return PerNetwork(rp.output_layers(actor.apply, actor_params, obs), tuple(f"{m}/{k}" for m in ("qf1", "qf2") for k in critic))
 
 
 def has_layer_norm(args) -> bool:
@@ -665,11 +643,11 @@ def train(args, resumed: Optional[dict], stop) -> str:
         rp.fail(f"--env-id {args.env_id!r} has a discrete action space; SAC needs a continuous (Box) one")
     obs_dim, action_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     if args.capture_video:
-        check_rendering(args.env_id)
+        rp.check_rendering(args.env_id)
     run = rp.Run(SCRIPT, args, resumed)
     writer = run.writer
     video = {"due": False}  # --capture-video: record the next evaluation episode of eval env 0
-    eval_envs = make_eval_envs(args, os.path.join(run.dir, "videos"), video)
+    eval_envs = rp.make_eval_envs(args, os.path.join(run.dir, "videos"), video)
     action_scale = (env.action_space.high - env.action_space.low) / 2.0
     action_bias = (env.action_space.high + env.action_space.low) / 2.0
 
@@ -691,8 +669,9 @@ def train(args, resumed: Optional[dict], stop) -> str:
     eval_envs.reset(seed=args.seed + 10_000)  # evaluation episodes: their own seed stream
     loop, info = LoopState(), None  # info: the losses of the last update, logged at the next --log-freq step
     if resumed is not None:  # put everything back as it was after step N
-        state, masks, acting_weights, wsr_reference, obs, info = restore_checkpoint(
-            resumed, agent, acting_weights, wsr_reference, loop, rb, diagnostics_rng, env, eval_envs, run)
+        with rp.restoring(resumed["path"]):
+            state, masks, acting_weights, wsr_reference, obs, info = restore_checkpoint(
+                resumed, agent, acting_weights, wsr_reference, loop, rb, diagnostics_rng, env, eval_envs, run)
     flops, dense_flops = network_flops(state, masks), network_flops(state, PerNetwork(None, None))  # (per input)
 
     def evaluate(acting_weights) -> float:
@@ -700,7 +679,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
         video["due"] = args.capture_video and (global_step // args.eval_freq - 1) % args.video_freq == 0
         if video["due"]:
             eval_envs.envs[0].name_prefix = f"eval-step{global_step:08d}"  # (RecordVideo's file name)
-        return float(episode_returns(eval_envs, lambda o: agent.act_deterministic(acting_weights, o)).mean())
+        return float(rp.episode_returns(eval_envs, lambda o: agent.act_deterministic(acting_weights, o)).mean())
 
     def env_step(action, policy_action, global_step: int):
         """One step of the training env into the buffer; a finished episode is logged and restarted."""
@@ -824,7 +803,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
             loop.last_eval = evaluate(acting_weights)
             writer.add_scalar("eval/episodic_return", loop.last_eval, global_step)
             window_time += time.time() - t0  # keep evaluation out of the training SPS
-        if (args.checkpoint_freq and global_step % args.checkpoint_freq == 0) or stop.signum is not None:
+        if rp.checkpoint_due(args, global_step) or stop.signum is not None:
             run.checkpoint(global_step, checkpoint_payload(args, loop, state, masks, acting_weights, wsr_reference, obs,
                                                            info, rb, diagnostics_rng, env, eval_envs),
                            rb, finite=(state, acting_weights))
@@ -850,54 +829,14 @@ def train(args, resumed: Optional[dict], stop) -> str:
     return run.dir
 
 
-# --- Evaluation envs, videos, and evaluating a saved model (--eval-model) --------------------------
-def check_rendering(env_id: str):
-    """--capture-video: MuJoCo renders headless with EGL here (osmesa fails); one line, before anything is written."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    try:
-        probe = gym_make(env_id, render_mode="rgb_array")
-        probe.reset(seed=0)
-        probe.render()
-        probe.close()
-    except Exception as e:  # (the GL backends raise many kinds)
-        rp.fail(f"--capture-video: {env_id} cannot render with MUJOCO_GL={os.environ['MUJOCO_GL']} ({type(e).__name__}: {e}); "
-             "try another MUJOCO_GL (egl, osmesa, glfw) or drop --capture-video")
-
-
-def make_eval_envs(args, video_dir: str, video: dict) -> gym.vector.SyncVectorEnv:
-    """--eval-episodes envs stepped in parallel; with --capture-video the first one records its next episode
-    whenever video["due"] is set (gymnasium's RecordVideo; the flag is cleared as the episode starts)."""
-    def due(_episode: int) -> bool:
-        recording, video["due"] = video["due"], False
-        return recording
-
-    def recorded():
-        return gym.wrappers.RecordVideo(gym_make(args.env_id, render_mode="rgb_array"), video_dir, episode_trigger=due,
-                                        name_prefix="eval")
-    fns = [lambda: gym_make(args.env_id) for _ in range(args.eval_episodes)]
-    if args.capture_video:
-        fns[0] = recorded
-    return gym.vector.SyncVectorEnv(fns)
-
-
-def episode_returns(envs: gym.vector.SyncVectorEnv, policy, seed: Optional[int] = None) -> np.ndarray:
-    """The return of one episode in each of the envs, run in parallel under `policy` (observations -> actions)."""
-    obs, _ = envs.reset(seed=seed)
-    returns, running = np.zeros(envs.num_envs), np.ones(envs.num_envs, bool)
-    while running.any():
-        obs, rewards, terminations, truncations, _ = envs.step(np.asarray(policy(obs)))
-        returns += rewards * running
-        running &= ~(terminations | truncations)
-    return returns
-
-
+# --- Evaluating a saved model (--eval-model) ------------------------------------------------------
 def evaluate_saved_model(args) -> str:
     """--eval-model: the saved actor's deterministic policy for --eval-episodes episodes of the run's env."""
     path = args.eval_model
     try:
         run_dir, run_args, model = rp.read_saved_model(path, Args)
         actor_params = model["actor"]
-        probe = gym_make(run_args.env_id)
+        probe = rp.gym_make(run_args.env_id)
         space = probe.action_space
         actor = Actor(int(np.prod(space.shape)), run_args.hidden_dim, run_args.activation, has_layer_norm(run_args),
                       run_args.dwr_eps)
@@ -907,12 +846,12 @@ def evaluate_saved_model(args) -> str:
     except Exception as e:  # (a file of another script, or damaged: flax and the env raise many kinds)
         rp.fail(f"--eval-model {path!r}: not a saved model of this script beside its run's args.json ({type(e).__name__}: {e})")
     if args.capture_video:
-        check_rendering(run_args.env_id)
+        rp.check_rendering(run_args.env_id)
     video = {"due": args.capture_video}
-    envs = make_eval_envs(dataclasses.replace(run_args, eval_episodes=args.eval_episodes, capture_video=args.capture_video),
+    envs = rp.make_eval_envs(dataclasses.replace(run_args, eval_episodes=args.eval_episodes, capture_video=args.capture_video),
                           os.path.join(run_dir, "videos", "eval-model"), video)
     # episodes of their own seeds, unlike training's evaluations
-    returns = episode_returns(envs, lambda o: policy(actor_params, o), seed=run_args.seed + 20_000)
+    returns = rp.episode_returns(envs, lambda o: policy(actor_params, o), seed=run_args.seed + 20_000)
     envs.close()
     sparsity = {net: cp.weight_sparsity(model[net]) for net in ("actor", "critic")}
     print(f"{path}: {run_args.env_id}, {args.eval_episodes} episodes: return {returns.mean():.1f} ± {returns.std():.1f} "
@@ -980,98 +919,6 @@ def policy_distance(policy_actions: np.ndarray, buffer_actions: np.ndarray) -> f
     """App. B.2: D(B, phi) = 1/K sum over OldK(B) of ||pi(s_i; phi) - a_i||_2, with pi the
     deterministic (mean) action of the current policy."""
     return float(np.mean(np.linalg.norm(policy_actions - buffer_actions, axis=-1)))
-
-
-# --- Replay buffer: preallocated numpy arrays ------------------------------------------------------
-class Batch(NamedTuple):
-    """A minibatch. One-step: rewards, terminations, episode_ends (B,), next_obs (B, obs).
-    n-step (RLx2): the n consecutive transitions from each sampled one, (B, n) and (B, n, obs)."""
-    obs: np.ndarray
-    actions: np.ndarray
-    rewards: np.ndarray
-    next_obs: np.ndarray
-    terminations: np.ndarray
-    episode_ends: np.ndarray
-
-
-class ReplayBuffer:
-    """Preallocated numpy arrays used as a ring: the live data are the `size` entries written
-    just before `ptr`, oldest first. A memory reset empties it; RLx2's dynamic buffer drops
-    its oldest part."""
-
-    FIELDS = ("obs", "next_obs", "actions", "policy_actions", "rewards", "terminations", "episode_ends")
-
-    def __init__(self, capacity: int, obs_dim: int, action_dim: int, seed: int):
-        self.capacity = capacity
-        self.obs = np.zeros((capacity, obs_dim), np.float32)
-        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
-        self.actions = np.zeros((capacity, action_dim), np.float32)
-        self.policy_actions = np.zeros((capacity, action_dim), np.float32)  # the behaviour policy's mean action
-        self.rewards = np.zeros(capacity, np.float32)
-        self.terminations = np.zeros(capacity, np.float32)
-        self.episode_ends = np.zeros(capacity, np.float32)  # terminated or truncated: n-step returns stop here
-        self.rng = np.random.default_rng(seed)
-        self.written, self.size = 0, 0  # transitions ever added; live ones (the newest `size`)
-
-    def clear(self):
-        """Memory reset (Section 5): the buffer is emptied; the arrays are reused."""
-        self.size = 0
-
-    def drop_oldest(self, fraction: float):
-        """RLx2's dynamic buffer: forget the oldest `fraction` of the live data."""
-        self.size -= int(fraction * self.size)
-
-    @property
-    def ptr(self) -> int:
-        """The slot of the next write: the n-th transition ever added lives in slot n % capacity."""
-        return self.written % self.capacity
-
-    def add(self, obs, action, reward, next_obs, terminated, episode_end, policy_action):
-        i = self.ptr
-        self.obs[i], self.actions[i], self.rewards[i], self.next_obs[i] = obs, action, reward, next_obs
-        self.terminations[i], self.episode_ends[i], self.policy_actions[i] = terminated, episode_end, policy_action
-        self.written += 1
-        self.size = min(self.size + 1, self.capacity)
-
-    def live_rows(self) -> tuple:
-        """(first, last): the live transitions are the first..last-1 ever added."""
-        return self.written - self.size, self.written
-
-    def rows(self, first: int, last: int) -> dict:
-        """The transitions added as the first..last-1 ever, for a checkpoint: views of the arrays,
-        so [first, last) must not wrap around the ring (see ring_pieces)."""
-        start = first % self.capacity
-        assert last - first <= self.capacity - start, "a range that wraps around the ring"
-        return {"first": np.int64(first), "last": np.int64(last),
-                **{k: getattr(self, k)[start:start + last - first] for k in self.FIELDS}}
-
-    def write_rows(self, rows: dict):
-        """Put back transitions saved by `rows` (in the order they were added)."""
-        slots = np.arange(int(rows["first"]), int(rows["last"])) % self.capacity
-        for k in self.FIELDS:
-            getattr(self, k)[slots] = rows[k]
-
-    def _slots(self, offsets: np.ndarray) -> np.ndarray:
-        """Array slots of live entries counted from the oldest (offset 0)."""
-        return (self.ptr - self.size + offsets) % self.capacity
-
-    def sample(self, batch_size: int, nstep: int = 1, rng: Optional[np.random.Generator] = None) -> Batch:
-        """A uniform minibatch of live transitions (n consecutive ones each for nstep > 1), drawn
-        with the buffer's own generator unless `rng` is given (diagnostics draw with their own, so
-        that logging them leaves the training batches unchanged)."""
-        start = (self.rng if rng is None else rng).integers(0, self.size - nstep + 1, batch_size)
-        if nstep == 1:
-            i = self._slots(start)
-            return Batch(self.obs[i], self.actions[i], self.rewards[i], self.next_obs[i], self.terminations[i],
-                         self.episode_ends[i])
-        i = self._slots(start[:, None] + np.arange(nstep))
-        return Batch(self.obs[i[:, 0]], self.actions[i[:, 0]], self.rewards[i], self.next_obs[i], self.terminations[i],
-                     self.episode_ends[i])
-
-    def oldest(self, k: int):
-        """Observations, actions and behaviour mean actions of the (up to) k oldest transitions."""
-        i = self._slots(np.arange(min(k, self.size)))
-        return self.obs[i], self.actions[i], self.policy_actions[i]
 
 
 # --- Baseline RLx2 (Tan et al. 2023): the delayed multi-step TD target and the dynamic buffer ------
@@ -1226,7 +1073,9 @@ def resolve_args(args: Args) -> Args:
             if getattr(args, name) is None:
                 setattr(args, name, value)
     rp.check_flags(FLAGS, PARTS, given, args)
-    check_env_id(args)
+    if args.capture_video:  # before a renderer is imported: dm_control picks its OpenGL backend at import
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    rp.check_mujoco_env_id(args.env_id)
     if args.capture_video and not args.eval_freq and not args.eval_model:
         rp.fail("--capture-video records evaluation episodes; --eval-freq 0 runs none")
     if args.eval_model is not None and not os.path.isfile(args.eval_model):
@@ -1248,21 +1097,6 @@ def resolve_args(args: Args) -> Args:
     for warning in warnings:  # printed once every check has passed: a refused run prints only its error
         print(warning)
     return args
-
-
-def check_env_id(args: Args):
-    if args.capture_video:  # before a renderer is imported: dm_control picks its OpenGL backend at import
-        os.environ.setdefault("MUJOCO_GL", "egl")
-    if args.env_id.startswith(DM_CONTROL):
-        register_dm_control()
-    try:
-        spec = gym.spec(args.env_id)
-    except gym.error.Error:
-        rp.fail(f"--env-id {args.env_id!r} is not a registered gymnasium env (e.g. HalfCheetah-v4, Hopper-v4, Walker2d-v4, Ant-v4, "
-             f"{DM_CONTROL}cheetah-run-v0)")
-    if "mujoco" not in str(spec.entry_point) and not (args.env_id.startswith(DM_CONTROL) and "suite_env" in str(spec.entry_point)):
-        rp.fail(f"--env-id {args.env_id!r} is not a MuJoCo env; allowed: gymnasium MuJoCo ids such as Hopper-v4, Ant-v4, and "
-             f"the DeepMind Control Suite's tasks such as {DM_CONTROL}cheetah-run-v0")
 
 
 def check_memory_reset(args: Args) -> list:

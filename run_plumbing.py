@@ -15,6 +15,7 @@ No file a run reads can run code: checkpoints are msgpack (flax), buffer rows ar
 """
 
 import collections
+import contextlib
 import dataclasses
 import errno
 import fcntl
@@ -28,6 +29,7 @@ import signal
 import socket
 import sys
 import time
+import uuid
 import zipfile
 import zlib
 from dataclasses import asdict, dataclass
@@ -35,12 +37,16 @@ from typing import Callable, Dict, Optional, Sequence
 
 import gymnasium as gym
 import jax
+import jax.extend
+import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 from tensorboard.compat.proto import event_pb2, summary_pb2
 from tensorboard.plugins.text import metadata as text_metadata
 from tensorboard.summary.writer.record_writer import RecordWriter
 from tensorboard.util import tensor_util
+
+import common_prune as cp  # (its mask-tree helpers, for the invariants' checks)
 
 
 @dataclass(frozen=True)
@@ -285,10 +291,15 @@ def checkpoint_bytes(payload: dict) -> bytes:
 
 def read_checkpoint(path: str) -> dict:
     """The payload of a checkpoint file (older formats: the file as it is); DamagedCheckpoint if it
-    is truncated or its checksum does not match."""
+    is truncated or its checksum does not match. A file that cannot be opened (permissions) is not damaged:
+    one line, and nothing is skipped (a later checkpoint would overwrite an intact file)."""
     try:
         with open(path, "rb") as f:
-            outer = serialization.msgpack_restore(f.read())
+            data = f.read()
+    except OSError as e:
+        fail(f"checkpoint {path} cannot be opened ({e.strerror}); it is left as it is: fix its permissions and retry")
+    try:
+        outer = serialization.msgpack_restore(data)
         if "crc32" not in outer:
             return outer
         if zlib.crc32(outer["checkpoint"]) != outer["crc32"]:
@@ -432,6 +443,11 @@ def start_run(script: Script, args, named: Optional[set] = None):
     check_run_name(args)
     if args.resume:
         path, resumed = newest_complete_checkpoint(args.resume, script)
+        folder = os.path.dirname(os.path.dirname(os.path.abspath(path)))
+        owner, own = resumed.get("run_id"), folder_run_id(folder)
+        if owner is not None and own is not None and owner != own:
+            fail(f"--resume: {path} is a checkpoint of another run ({owner}) than {folder}'s ({own}); "
+                 "a run resumes only from its own checkpoints")
         args = resume_args(script, args, json.loads(resumed["args"]), named)
         resumed["path"] = path
         if args.total_timesteps < resumed["step"]:
@@ -440,6 +456,35 @@ def start_run(script: Script, args, named: Optional[set] = None):
     args = script.resolve_args(args)
     check_wandb(args)
     return args, resumed
+
+
+@contextlib.contextmanager
+def restoring(path: str):
+    """Around a script's restore_checkpoint: a checkpoint that passed its checksum but does not hold what this
+    script's checkpoints hold (crafted, or of another version) is one line, not a KeyError's traceback."""
+    try:
+        yield
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        fail(f"--resume: checkpoint {path} does not hold what this script's checkpoints hold "
+             f"({type(e).__name__}: {e}); it was written by another script or version")
+
+
+def checkpoint_due(args, step: int) -> bool:
+    """Every --checkpoint-freq steps; and, with --save-model, at the run's last step too, so that a disk that
+    refuses the model at the end loses nothing: a --resume of the folder writes it again."""
+    return bool(args.checkpoint_freq) and (step % args.checkpoint_freq == 0
+                                           or (args.save_model and step == args.total_timesteps))
+
+
+def folder_run_id(run_dir: str) -> Optional[str]:
+    """The id a run wrote at its start ({run_dir}/run_id), or None for a folder from before the ids."""
+    try:
+        with open(os.path.join(run_dir, "run_id")) as f:
+            return f.read().strip() or None
+    except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError) as e:
+        fail(f"{run_dir}/run_id cannot be read ({e})")
 
 
 _HELD_LOCKS = []  # the lock files this process holds open (released by main's end)
@@ -487,6 +532,10 @@ class Run:
         else:
             self.dir = os.path.dirname(os.path.dirname(os.path.abspath(resumed["path"])))
         self.lock = hold_lock(self.dir)  # before anything in the folder is touched
+        # the run's id, written at its start: every checkpoint and buffer file carries it, and a resume refuses a
+        # file of another run copied into the folder (run_id_of). A folder from before the ids takes its
+        # checkpoint's (none: a new one, from then on)
+        self.run_id = (resumed or {}).get("run_id") or folder_run_id(self.dir) or uuid.uuid4().hex
         self.ckpt_dir = os.path.join(self.dir, "checkpoints")
         for tmp in glob.glob(os.path.join(self.ckpt_dir, "**", "*.tmp"), recursive=True):
             os.remove(tmp)  # left by a run killed inside save_atomic (a second stop signal, SIGKILL)
@@ -496,6 +545,7 @@ class Run:
             if resumed is None:
                 self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
                     f"|{k}|{v}|" for k, v in vars(args).items()))
+            save_atomic(os.path.join(self.dir, "run_id"), self.run_id.encode())
             save_atomic(os.path.join(self.dir, "args.json"), json.dumps(asdict(args), indent=2).encode())
             self.writer.flush()
             if args.track:
@@ -522,9 +572,11 @@ class Run:
             new = []
             for a, b in ring_pieces(first, end, buffer.capacity):
                 new.append(f"rows_{a:012d}_{b:012d}.npz")
-                save_atomic(os.path.join(rows_dir, new[-1]), lambda f: np.savez(f, **buffer.rows(a, b)))
+                save_atomic(os.path.join(rows_dir, new[-1]), lambda f: np.savez(f, run_id=np.str_(self.run_id),
+                                                                                **buffer.rows(a, b)))
             files = [f for f in self.saved_rows if rows_range(f)[1] > floor] + new
             payload["buffer"]["files"] = files
+            payload["run_id"] = self.run_id
             save_atomic(os.path.join(self.ckpt_dir, f"step_{step:08d}.msgpack"), checkpoint_bytes(payload))
             for f in os.listdir(rows_dir):  # keep what this and the previous checkpoint list
                 if f.endswith(".npz") and f not in files and f not in self.previous_rows:
@@ -541,8 +593,17 @@ class Run:
     def restore_buffer(self, buffer):
         """Put back the rows of the checkpoint this run resumed from."""
         for f in self.saved_rows:
-            with np.load(os.path.join(self.ckpt_dir, self.script.rows_dir, f)) as rows:
-                buffer.write_rows(dict(rows))
+            path = os.path.join(self.ckpt_dir, self.script.rows_dir, f)
+            try:
+                with np.load(path, allow_pickle=False) as saved:  # (an object array, which would unpickle, is refused)
+                    rows = dict(saved)
+                owner = str(rows.pop("run_id", self.run_id))
+                if owner != self.run_id:
+                    raise ValueError(f"it belongs to run {owner}, not to this folder's run {self.run_id}")
+                buffer.write_rows(rows)
+            except (ValueError, KeyError, OSError, zipfile.BadZipFile) as e:
+                fail(f"--resume: the buffer file {path} cannot be used ({type(e).__name__}: {e}); this folder's "
+                     "checkpoints are kept as they are")
 
     def stop_nonfinite(self, what: str, step: int):
         self.writer.close()
@@ -637,6 +698,141 @@ def main(script: Script, args, named: Optional[set], train: Callable, evaluate_s
             release_lock(fd)
 
 
+# --- Invariants a change to the scripts could break silently --------------------------------------
+
+
+def unmasked_kernels(params: cp.PyTree, masks: cp.PyTree) -> list:
+    """The kernels (by layer name) holding a nonzero weight where their mask is 0. Every writer of raw
+    weights re-masks (Eq. 3: pruned weights stay exactly 0), and the scripts' used weights rely on it;
+    a write that does not (new noise, fresh weights) un-prunes the network. One device sync."""
+    weights, mask_k = cp.named_kernels(params), cp.named_kernels(masks)
+    leaks = jax.device_get({n: jnp.any((m == 0) & (weights[n] != 0)) for n, m in mask_k.items()})
+    return [n for n, leak in leaks.items() if leak]
+
+
+_PRODUCTS = ("dot_general", "conv_general_dilated")  # how a layer's kernel meets its input
+
+
+def output_layers(apply, params: cp.PyTree, *inputs) -> tuple:
+    """The kernels (by layer name) that a network's outputs come from directly, its output layers (kept out
+    of DWR): those whose product with their input reaches an output without passing through another kernel's
+    product. Read from the network's computation (its jaxpr), not from names: a layer added, removed or
+    renamed is seen as it is. `apply(params, *inputs)` is the network's forward pass."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(params)
+    jaxpr = jax.make_jaxpr(lambda *xs: apply(jax.tree_util.tree_unflatten(treedef, xs), *inputs))(
+        *(leaf for _, leaf in leaves)).jaxpr
+    kernel = {v: cp.layer_name(p) for v, (p, leaf) in zip(jaxpr.invars, leaves) if cp.is_prunable(leaf)}
+    source = {}  # var -> the kernels whose products it was last computed from
+
+    def var(x):  # (literals are constants: no source, no kernel)
+        return x if isinstance(x, jax.extend.core.Var) else None
+
+    for eqn in jaxpr.eqns:
+        ins = [var(x) for x in eqn.invars]
+        weights = {kernel[v] for v in ins if v in kernel}
+        if eqn.primitive.name in _PRODUCTS and weights:
+            out_source = weights
+        else:
+            out_source = set().union(*(source.get(v, set()) for v in ins if v is not None))
+            if weights and len(eqn.outvars) == 1:  # a kernel cast or reshaped stays that kernel
+                kernel[eqn.outvars[0]] = next(iter(weights))
+        for v in eqn.outvars:
+            source[v] = out_source
+    heads = set().union(*(source.get(var(v), set()) for v in jaxpr.outvars))
+    return tuple(sorted(heads))
+
+
+# --- Making the MuJoCo envs (SAC) -----------------------------------------------------------------------
+DM_CONTROL = "dm_control/"  # the DeepMind Control Suite's ids through shimmy (App. A, Fig. 23): dm_control/cheetah-run-v0
+
+
+def gym_make(env_id: str, **kwargs) -> gym.Env:
+    """gym.make, and for a DeepMind Control Suite task (shimmy) its dict observation flattened into one vector.
+    Gymnasium's warning that the v4 MuJoCo envs are out of date is left out: v4 is what the paper's tables
+    ran (v5 changed the envs' defaults), and it printed on every run. An env that cannot be made (a MuJoCo
+    build or MUJOCO_GL that does not load) is one line."""
+    import warnings
+
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*is out of date", category=DeprecationWarning)
+            if env_id.startswith(DM_CONTROL):
+                register_dm_control()
+                return gym.wrappers.FlattenObservation(gym.make(env_id, **kwargs))
+            return gym.make(env_id, **kwargs)
+    except (RuntimeError, ImportError, OSError, AttributeError) as e:
+        gl = os.environ.get("MUJOCO_GL")
+        fail(f"--env-id {env_id}: the env cannot be made ({type(e).__name__}: {e})"
+             + (f"; MUJOCO_GL={gl}: try MUJOCO_GL=egl, or unset it" if gl else ""))
+
+
+def register_dm_control():
+    import warnings
+
+    from absl import logging as absl_logging
+
+    absl_logging.set_verbosity(absl_logging.ERROR)  # (dm_control's models warn of a deprecated attribute, 11 lines an env)
+    with warnings.catch_warnings():  # (dm_control looks for a display at import, which a headless machine lacks)
+        warnings.simplefilter("ignore")
+        import shimmy
+    gym.register_envs(shimmy)
+
+
+def check_mujoco_env_id(env_id: str):
+    """--env-id of the SAC script: a gymnasium MuJoCo env or a DeepMind Control Suite task, or one line."""
+    if env_id.startswith(DM_CONTROL):
+        register_dm_control()
+    try:
+        spec = gym.spec(env_id)
+    except gym.error.Error:
+        fail(f"--env-id {env_id!r} is not a registered gymnasium env (e.g. HalfCheetah-v4, Hopper-v4, Walker2d-v4, Ant-v4, "
+             f"{DM_CONTROL}cheetah-run-v0)")
+    if "mujoco" not in str(spec.entry_point) and not (env_id.startswith(DM_CONTROL) and "suite_env" in str(spec.entry_point)):
+        fail(f"--env-id {env_id!r} is not a MuJoCo env; allowed: gymnasium MuJoCo ids such as Hopper-v4, Ant-v4, and "
+             f"the DeepMind Control Suite's tasks such as {DM_CONTROL}cheetah-run-v0")
+
+
+# --- Evaluation envs and videos (SAC: gymnasium MuJoCo and the DeepMind Control Suite) --------------------------
+def check_rendering(env_id: str):
+    """--capture-video: MuJoCo renders headless with EGL here (osmesa fails); one line, before anything is written."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        probe = gym_make(env_id, render_mode="rgb_array")
+        probe.reset(seed=0)
+        probe.render()
+        probe.close()
+    except Exception as e:  # (the GL backends raise many kinds)
+        fail(f"--capture-video: {env_id} cannot render with MUJOCO_GL={os.environ['MUJOCO_GL']} ({type(e).__name__}: {e}); "
+             "try another MUJOCO_GL (egl, osmesa, glfw) or drop --capture-video")
+
+
+def make_eval_envs(args, video_dir: str, video: dict) -> gym.vector.SyncVectorEnv:
+    """--eval-episodes envs stepped in parallel; with --capture-video the first one records its next episode
+    whenever video["due"] is set (gymnasium's RecordVideo; the flag is cleared as the episode starts)."""
+    def due(_episode: int) -> bool:
+        recording, video["due"] = video["due"], False
+        return recording
+
+    def recorded():
+        return gym.wrappers.RecordVideo(gym_make(args.env_id, render_mode="rgb_array"), video_dir, episode_trigger=due,
+                                        name_prefix="eval")
+    fns = [lambda: gym_make(args.env_id) for _ in range(args.eval_episodes)]
+    if args.capture_video:
+        fns[0] = recorded
+    return gym.vector.SyncVectorEnv(fns)
+
+
+def episode_returns(envs: gym.vector.SyncVectorEnv, policy, seed: Optional[int] = None) -> np.ndarray:
+    """The return of one episode in each of the envs, run in parallel under `policy` (observations -> actions)."""
+    obs, _ = envs.reset(seed=seed)
+    returns, running = np.zeros(envs.num_envs), np.ones(envs.num_envs, bool)
+    while running.any():
+        obs, rewards, terminations, truncations, _ = envs.step(np.asarray(policy(obs)))
+        returns += rewards * running
+        running &= ~(terminations | truncations)
+    return returns
+
+
 # --- The env state exact resume needs: gymnasium MuJoCo and the DeepMind Control Suite (SAC) -----------
 def find_wrapper(env: gym.Env, kind: type):
     while not isinstance(env, kind):
@@ -704,6 +900,14 @@ def mujoco_env_state(env: gym.Env) -> dict:
 
 
 def restore_mujoco_env_state(env: gym.Env, saved: dict):
+    """Put back what mujoco_env_state took; one line if the saved state does not fit this env."""
+    try:
+        _restore_mujoco_env_state(env, saved)
+    except (ValueError, KeyError, TypeError, IndexError) as e:
+        fail(f"--resume: the checkpoint's env state does not fit this env ({type(e).__name__}: {e})")
+
+
+def _restore_mujoco_env_state(env: gym.Env, saved: dict):
     import mujoco
 
     u = env.unwrapped
@@ -723,6 +927,47 @@ def restore_mujoco_env_state(env: gym.Env, saved: dict):
     stats.episode_returns, stats.episode_lengths = np.float64(saved["episode_return"]), int(saved["episode_length"])
 
 
+
+
+# --- Atari wrappers gymnasium has none of (DQN; CleanRL takes them from Stable-Baselines3) -------------------
+class EpisodicLife(gym.Wrapper):
+    """A lost life ends the episode for learning; the game itself resets only when it is over
+    (gymnasium's terminal_on_life_loss resets the whole game instead)."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.lives, self.game_over = 0, True
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.game_over = terminated or truncated
+        lives = self.env.unwrapped.ale.lives()
+        if 0 < lives < self.lives:
+            terminated = True
+        self.lives = lives
+        return obs, reward, terminated, truncated, info
+
+    def reset(self, **kwargs):
+        if self.game_over:
+            obs, info = self.env.reset(**kwargs)
+        else:  # a no-op step from the state where the life was lost
+            obs, _, terminated, truncated, info = self.env.step(0)
+            if terminated or truncated:
+                obs, info = self.env.reset(**kwargs)
+        self.lives = self.env.unwrapped.ale.lives()
+        return obs, info
+
+
+class FireReset(gym.Wrapper):
+    """Press FIRE after a reset, for games that wait for it (Breakout, ...)."""
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        for action in (1, 2):
+            obs, _, terminated, truncated, info = self.env.step(action)
+            if terminated or truncated:
+                obs, info = self.env.reset(**kwargs)
+        return obs, info
 
 
 # --- The env state exact resume needs: an ALE Atari env and its wrappers (DQN), as plain data ---------------
@@ -763,7 +1008,15 @@ def ale_env_state(env, python_random: random.Random = random) -> dict:
 
 
 def restore_ale_env_state(env, saved: dict, python_random: random.Random = random):
-    """Put back what ale_env_state took; ValueError if the saved state is not of this env's wrappers or shapes."""
+    """Put back what ale_env_state took; one line if the saved state does not fit this env (its wrappers, its
+    shapes, or ALE's own parse of its bytes)."""
+    try:
+        _restore_ale_env_state(env, saved, python_random)
+    except (ValueError, KeyError, TypeError, IndexError, SystemError) as e:  # (ALE's parse raises SystemError)
+        fail(f"--resume: the checkpoint's env state does not fit this env ({type(e).__name__}: {e})")
+
+
+def _restore_ale_env_state(env, saved: dict, python_random: random.Random):
     import ale_py
 
     u = env.unwrapped

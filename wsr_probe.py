@@ -34,6 +34,7 @@ import common_prune as cp
 import plasticity as pl
 import plad_dqn_jax as dqn
 import plad_sac_jax as sac
+import replay_buffers
 import run_plumbing as rp
 
 SCRIPTS = {"sac": sac, "dqn": dqn}  # the checkpoint's "algorithm" -> the script that wrote it
@@ -93,7 +94,7 @@ def sac_heads(args) -> "sac.PerNetwork":
 
 @functools.lru_cache(maxsize=None)
 def _sac_heads(env_id: str, hidden_dim: int, activation: str, layer_norm: bool) -> "sac.PerNetwork":
-    env = sac.gym_make(env_id)
+    env = rp.gym_make(env_id)
     obs_dim, action_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     env.close()
     return sac.network_heads(sac.Actor(action_dim, hidden_dim, activation, layer_norm),
@@ -107,7 +108,7 @@ def _dqn_heads(env_id: str, activation: str) -> tuple:
     obs = np.zeros((1, *env.observation_space.shape), np.uint8)
     q_network = dqn.QNetwork(int(env.action_space.n), activation)
     env.close()
-    return cp.output_layers(q_network.apply, jax.eval_shape(q_network.init, jax.random.PRNGKey(0), obs), obs)
+    return rp.output_layers(q_network.apply, jax.eval_shape(q_network.init, jax.random.PRNGKey(0), obs), obs)
 
 
 def load_checkpoint(path: str, raw: Optional[dict] = None) -> Checkpoint:
@@ -359,18 +360,22 @@ def fixed_batch(raw: dict, run_dir: str, algorithm: str, size: int, seed: int):
         if raw.get("probe_batch") is None:
             fail(f"run folder {run_dir!r}: the newest checkpoint has no probe batch (it is drawn at the first "
                  "--track-wsr-freq step)")
-        return dqn.Batch(**{k: np.asarray(v) for k, v in raw["probe_batch"].items()})
+        return replay_buffers.FrameBatch(**{k: np.asarray(v) for k, v in raw["probe_batch"].items()})
     files = raw["buffer"]["files"]
     if not files:
         fail(f"run folder {run_dir!r}: the newest checkpoint's buffer is empty")
     rows = {}
     for f in files:
-        with np.load(os.path.join(run_dir, "checkpoints", sac.SCRIPT.rows_dir, f)) as saved:
-            for k in sac.Batch._fields:
-                rows.setdefault(k, []).append(saved[k])
+        path = os.path.join(run_dir, "checkpoints", sac.SCRIPT.rows_dir, f)
+        try:
+            with np.load(path, allow_pickle=False) as saved:  # (an object array, which would unpickle, is refused)
+                for k in replay_buffers.Batch._fields:
+                    rows.setdefault(k, []).append(np.asarray(saved[k], np.float32))
+        except (OSError, ValueError, KeyError) as e:
+            fail(f"the buffer file {path} cannot be read ({type(e).__name__}: {e})")
     rows = {k: np.concatenate(v) for k, v in rows.items()}
     pick = np.random.default_rng(seed).choice(len(rows["obs"]), min(size, len(rows["obs"])), replace=False)
-    return sac.Batch(**{k: v[pick] for k, v in rows.items()})
+    return replay_buffers.Batch(**{k: v[pick] for k, v in rows.items()})
 
 
 def make_agent(algorithm: str, args, batch, raw: dict):
@@ -378,7 +383,7 @@ def make_agent(algorithm: str, args, batch, raw: dict):
     if algorithm == "dqn":
         n_actions = int(np.asarray(raw["state"]["q_params"]["params"]["q_head"]["kernel"]).shape[-1])
         return dqn.make_dqn(args, n_actions, np.asarray(batch.obs[0]))
-    space = sac.gym_make(args.env_id).action_space  # SAC's action scale enters the actor's loss
+    space = rp.gym_make(args.env_id).action_space  # SAC's action scale enters the actor's loss
     return sac.make_sac(args, batch.obs.shape[-1], space.shape[0], (space.high - space.low) / 2.0,
                         (space.high + space.low) / 2.0)
 
@@ -488,7 +493,7 @@ def evaluate_ratios(ckpt: Checkpoint, ratios: List[float], episodes: int, max_st
     stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs),
                                      *[prune_one_shot(ckpt.networks[POLICY[ckpt.algorithm]], r) for r in ratios])
     if ckpt.algorithm == "sac":
-        envs = gym.vector.SyncVectorEnv([lambda: sac.gym_make(args.env_id) for _ in range(n)])
+        envs = gym.vector.SyncVectorEnv([lambda: rp.gym_make(args.env_id) for _ in range(n)])
         space = envs.single_action_space
         scale, bias = (space.high - space.low) / 2.0, (space.high + space.low) / 2.0
         actor = sac.Actor(int(np.prod(space.shape)), args.hidden_dim, args.activation, sac.has_layer_norm(args), args.dwr_eps)

@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 import plad_dqn_jax as dqn
@@ -111,3 +112,132 @@ def test_a_refill_smaller_than_a_batch_is_refused(overrides):
     with pytest.raises(SystemExit) as exc:
         sac.resolve_args(args)
     assert "--collection-after-reset" in str(exc.value) and "\n" not in str(exc.value)
+
+
+# --- The third round: no code runs from a file a run reads, no foreign file adopted, one writer per folder,
+# nothing lost to a full disk at the end. Each test failed on the code before these fixes.
+TINY_SAC = ["--env-id", "Hopper-v4", "--prune-method", "dense", "--total-timesteps", "600", "--learning-starts", "200",
+            "--batch-size", "32", "--hidden-dim", "16", "--buffer-size", "1000", "--eval-freq", "0", "--progress-freq",
+            "300", "--checkpoint-freq", "300", "--save-model"]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A finished SAC run with checkpoints at 300 and 600 and a saved model (made once; tests copy it)."""
+    runs = tmp_path_factory.mktemp("tiny")
+    out = run("plad_sac_jax.py", *TINY_SAC, "--runs-dir", str(runs), "--run-name", "r")
+    assert out.returncode == 0, out.stderr[-2000:]
+    return runs / "r"
+
+
+def copy_of(run_dir, tmp_path, name="r"):
+    import shutil
+    shutil.copytree(run_dir, tmp_path / name)
+    os.remove(tmp_path / name / "done.json")
+    return tmp_path / name
+
+
+class Marker:
+    """Unpickled, it creates a file: the proof that a file's pickle ran."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def test_a_pickle_in_a_dqn_checkpoint_never_runs(tmp_path):
+    """The DQN checkpoint kept the ALE and wrapper state as a pickle: a step file rewritten with a pickled
+    object (and its CRC recomputed) ran the object's code on --resume. Now that state is plain data; a
+    checkpoint of the old format is refused in one line, unread, and the probe reads it without unpickling."""
+    import pickle
+    marker = tmp_path / "marker"
+    stored = dataclasses.asdict(dqn.resolve_args(dqn.Args(total_timesteps=1500, learning_starts=200, buffer_size=2000)))
+    ckpts = tmp_path / "run" / "checkpoints"
+    ckpts.mkdir(parents=True)
+    for version in (3, 4):  # the old format's field, and the new one's field holding the pickle
+        payload = {"format_version": version, "algorithm": "dqn", "step": 1000, "args": json.dumps(stored),
+                   "buffer": {"files": []}, "host_state": pickle.dumps(Marker(marker)),
+                   "env": {"ale": pickle.dumps(Marker(marker))}}
+        (ckpts / "step_00001000.msgpack").write_bytes(rp.checkpoint_bytes(payload))
+        out = run("plad_dqn_jax.py", "--resume", str(tmp_path / "run"))  # (ALE prints its banner on stderr first)
+        assert out.returncode != 0 and "Traceback" not in out.stderr, out.stderr[-3000:]
+        assert out.stderr.strip().splitlines()[-1].startswith("error: --resume: checkpoint"), out.stderr[-3000:]
+        assert not marker.exists()
+    out = subprocess.run([sys.executable, "wsr_probe.py", "curves", str(tmp_path / "run"), "--out", str(tmp_path / "o")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert not marker.exists(), out.stderr[-2000:]
+
+
+def test_a_pickle_in_a_buffer_file_or_a_model_never_runs(tmp_path, tiny_run):
+    """A buffer file holding an object array (which np.load would unpickle) ended --resume and wsr_probe.py in a
+    traceback; --eval-model on a pickle must not run it either. Each is one line, and no code of the file runs."""
+    import glob
+    marker = tmp_path / "marker"
+    r = copy_of(tiny_run, tmp_path)
+    rows = sorted(glob.glob(str(r / "checkpoints" / "buffer" / "*.npz")))[-1]
+    np.savez(rows, obs=np.array([Marker(marker)], dtype=object))
+    out = run("plad_sac_jax.py", "--resume", str(r))
+    assert_one_line_error(out, "buffer file", "cannot be")
+    out = subprocess.run([sys.executable, "wsr_probe.py", "curves", str(r), "--out", str(tmp_path / "o")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode != 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    import pickle
+    (r / "plad_sac_jax.cleanrl_model").write_bytes(pickle.dumps(Marker(marker)))
+    out = run("plad_sac_jax.py", "--eval-model", str(r / "plad_sac_jax.cleanrl_model"))
+    assert_one_line_error(out, "--eval-model")
+    out = subprocess.run([sys.executable, "report.py", str(tmp_path), "--out", str(tmp_path / "rep"), "--no-plots"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert not marker.exists()
+
+
+def test_a_checkpoint_of_another_run_is_refused(tmp_path, tiny_run):
+    """A step file (or buffer file) of another run copied into a run folder was resumed without a word, and
+    rewrote that folder's args.json. Every checkpoint and buffer file names the run it belongs to."""
+    r = copy_of(tiny_run, tmp_path)
+    args_json = (r / "args.json").read_bytes()
+    (r / "run_id").write_text("0" * 32)  # the folder of another run, holding this run's checkpoints
+    out = run("plad_sac_jax.py", "--resume", str(r))
+    assert_one_line_error(out, "checkpoint of another run")
+    assert (r / "args.json").read_bytes() == args_json
+
+
+def test_a_second_writer_of_a_run_folder_is_refused_and_a_killed_one_is_not(tmp_path, tiny_run):
+    """Two --resume of one folder both trained to the end, writing the same files; a sweep's orphaned worker
+    and the rerun's resume did the same. The folder's lock is held by a live process only."""
+    r = copy_of(tiny_run, tmp_path)
+    holder = subprocess.Popen([sys.executable, "-c", "import run_plumbing as rp, sys, time; rp.hold_lock(sys.argv[1]); "
+                               "print('held', flush=True); time.sleep(120)", str(r)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    out = run("plad_sac_jax.py", "--resume", str(r))
+    assert_one_line_error(out, "is being written by pid", str(holder.pid))
+    holder.kill()  # (SIGKILL: the kernel drops its lock)
+    holder.wait()
+    out = run("plad_sac_jax.py", "--resume", str(r))
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert (r / "done.json").exists()
+
+
+def test_a_full_disk_at_the_end_keeps_the_run_and_a_resume_writes_the_model(tmp_path, monkeypatch, capsys):
+    """save_atomic's OSError (disk full) escaped finish(): no model, no done.json, a traceback. Now one line; the
+    checkpoint at the last step (written with --save-model) is intact, and --resume writes the model."""
+    import tyro
+    args = tyro.cli(sac.Args, args=TINY_SAC + ["--runs-dir", str(tmp_path), "--run-name", "full"])
+    real = rp.save_atomic
+
+    def full_at_the_model(path, data):
+        if path.endswith(".cleanrl_model"):
+            raise OSError(28, "No space left on device")
+        return real(path, data)
+
+    monkeypatch.setattr(rp, "save_atomic", full_at_the_model)
+    with pytest.raises(SystemExit) as exc:
+        sac.main(args)
+    message = str(exc.value)
+    assert message.startswith("error: the end of the run could not be written") and "step_00000600.msgpack" in message
+    assert "\n" not in message and not (tmp_path / "full" / "done.json").exists()
+    monkeypatch.setattr(rp, "save_atomic", real)
+    sac.main(sac.Args(resume=str(tmp_path / "full")), named={"resume"})
+    assert (tmp_path / "full" / "plad_sac_jax.cleanrl_model").exists() and (tmp_path / "full" / "done.json").exists()

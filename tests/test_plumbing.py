@@ -19,7 +19,7 @@ def test_the_plumbing_imports_no_training_script():
     """No circle of imports, and nothing of the algorithm in the plumbing."""
     with open(os.path.join(ROOT, "run_plumbing.py")) as f:
         text = f.read()
-    for name in ("plad_sac_jax", "plad_dqn_jax", "common_prune", "plasticity"):
+    for name in ("plad_sac_jax", "plad_dqn_jax", "plasticity"):
         assert f"import {name}" not in text, name
 
 

@@ -16,6 +16,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import common_prune as cp
 import plad_sac_jax as sac
+import replay_buffers
 import run_plumbing as rp
 
 
@@ -23,8 +24,8 @@ def args_for(**kw) -> sac.Args:
     return dataclasses.replace(sac.Args(), **kw)
 
 
-def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> sac.Batch:
-    return sac.Batch(rng.standard_normal((n, obs_dim), np.float32), rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> replay_buffers.Batch:
+    return replay_buffers.Batch(rng.standard_normal((n, obs_dim), np.float32), rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
                      rng.standard_normal(n).astype(np.float32), rng.standard_normal((n, obs_dim), np.float32),
                      np.zeros(n, np.float32), np.zeros(n, np.float32))
 
@@ -415,7 +416,7 @@ def test_layernorm_dwr_normalizes_every_hidden_preactivation_and_keeps_the_masks
             np.testing.assert_allclose(z.var(axis=1), 1.0, atol=1e-3)
         raw = np.asarray(inter["intermediates"]["fc2"]["__call__"][0])
         assert abs(raw.var(axis=1).mean() - 1.0) > 0.1  # what the LayerNorm normalizes was not already normalized
-    diag = jax.device_get(agent.diagnostics(state, masks, sac.Batch(obs, act, *([np.zeros(64, np.float32)] * 2)[:1],
+    diag = jax.device_get(agent.diagnostics(state, masks, replay_buffers.Batch(obs, act, *([np.zeros(64, np.float32)] * 2)[:1],
                                                                        obs, np.zeros(64), np.zeros(64))))
     assert diag["diagnostics/preact_rms/critic/fc2"] == pytest.approx(1.0, abs=1e-3)
 

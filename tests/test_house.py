@@ -1,0 +1,104 @@
+"""What keeps a copied script honest (docs/copy-and-modify.md): the flag table knows every flag, pruned weights
+that a new writer forgot to re-mask stop the run, the output layers are found from the networks, and SAC
+never samples a batch from fewer transitions than a batch. Bugs caught: a flag added to Args and not to the
+table (a non-pruning method then accepted it silently); an intervention that writes fresh weights and
+un-prunes the network unnoticed; a third hidden layer named fc3 taken for the critic's head (DWR then
+rescaled the real head); --learning-starts 0 sampling 256 transitions from one."""
+
+import dataclasses
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import common_prune as cp
+import plad_dqn_jax as dqn
+import plad_sac_jax as sac
+import run_plumbing as rp
+
+
+@pytest.mark.parametrize("script", [sac, dqn], ids=["sac", "dqn"])
+def test_the_flag_table_names_every_flag_with_known_ranges_and_parts(script):
+    fields = {f.name for f in dataclasses.fields(script.Args)}
+    assert set(script.FLAGS) == fields, sorted(set(script.FLAGS) ^ fields)
+    for name, (allowed, part) in script.FLAGS.items():
+        assert allowed is None or allowed in rp.RANGES, name
+        assert part is None or part in script.PARTS, name
+
+
+def test_a_flag_missing_from_the_table_is_caught_at_once():
+    table = dict(sac.FLAGS)
+    del table["dwr_eps"]
+    args = sac.Args(env_id="Hopper-v4")
+    with pytest.raises(AssertionError, match="dwr_eps"):
+        rp.check_flags(table, sac.PARTS, args, args)
+
+
+def test_a_flag_of_a_part_the_run_has_not_is_refused_through_the_table():
+    """The table is what refuses: a flag moved to another part changes what is refused."""
+    args = sac.Args(env_id="Hopper-v4", prune_method="dense", target_sparsity=None, prune_freq=7)
+    with pytest.raises(SystemExit, match="--prune-freq set the pruning schedule"):
+        sac.resolve_args(args)
+    table = {**sac.FLAGS, "prune_freq": ("int>0", None)}  # (a flag of no part is never refused for one)
+    rp.check_flags(table, sac.PARTS, args, sac.resolve_args(dataclasses.replace(args, prune_freq=None)))
+
+
+TINY = dict(env_id="Hopper-v4", total_timesteps=700, learning_starts=200, batch_size=32, hidden_dim=16, buffer_size=1000,
+            eval_freq=0, progress_freq=700, log_freq=700, track_wsr_freq=0, plad_reading="text", prune_start=300,
+            prune_end=600, prune_freq=100, memory_reset_interval=400, collection_after_reset=100)
+
+
+def test_a_writer_that_does_not_re_mask_stops_the_run_naming_the_tensor(tmp_path, monkeypatch):
+    """A copier's prune that forgets cp.apply_masks on the target critics: the run went on un-pruned."""
+    real = sac.prune
+
+    def forgets_the_target(state, masks, counts, key, args):
+        new_state, new_masks = real(state, masks, counts, key, args)
+        return new_state._replace(target_params=state.target_params), new_masks
+
+    monkeypatch.setattr(sac, "prune", forgets_the_target)
+    with pytest.raises(SystemExit) as exc:
+        sac.main(dataclasses.replace(sac.Args(), runs_dir=str(tmp_path), **TINY))
+    message = str(exc.value)
+    # found at the mask update itself (the first to prune anything: 500, the reset at 400 paused updates), not
+    # only at the next --log-freq step
+    assert message.startswith("error: step 500: the target critic's qf1/fc1/kernel holds nonzero weights where it is pruned")
+    assert "cp.apply_masks" in message and "\n" not in message
+
+
+class ThreeLayerCritic(nn.Module):
+    """The copy-and-modify guide's critic: a third hidden layer named fc3, the head renamed fc4."""
+    hidden_dim: int
+    activation: str
+    layer_norm: bool = False
+    ln_eps: float = 1e-5
+
+    @nn.compact
+    def __call__(self, obs, action):
+        x = jnp.concatenate([obs, action], -1)
+        for name in ("1", "2", "3"):
+            x = sac.hidden_layer(self, x, name)
+        return nn.Dense(1, name="fc4")(x).squeeze(-1)
+
+
+def test_the_output_layers_are_found_from_the_networks():
+    actor = sac.Actor(3, 8, "relu")
+    heads = sac.network_heads(actor, ThreeLayerCritic(8, "relu"), obs_dim=5, action_dim=3)
+    assert heads == sac.PerNetwork(("fc_logstd/kernel", "fc_mean/kernel"), ("qf1/fc4/kernel", "qf2/fc4/kernel"))
+    q = ThreeLayerCritic(8, "relu")
+    params = q.init(jax.random.PRNGKey(0), jnp.zeros((1, 5)), jnp.zeros((1, 3)))
+    masks = cp.init_masks(params)
+    args = sac.resolve_args(sac.Args(env_id="Hopper-v4", plad_reading="text", total_timesteps=100_000))
+    used = sac.used_weights(params, masks, ("fc4/kernel",), args)  # DWR (Eq. 4) on the hidden layers, not the head
+    assert np.array_equal(used["params"]["fc4"]["kernel"], params["params"]["fc4"]["kernel"])
+    assert not np.array_equal(used["params"]["fc3"]["kernel"], params["params"]["fc3"]["kernel"])
+    network = dqn.QNetwork(4, "relu")
+    obs = jnp.zeros((1, 4, 84, 84), jnp.uint8)
+    assert rp.output_layers(network.apply, network.init(jax.random.PRNGKey(0), obs), obs) == ("q_head/kernel",)
+
+
+def test_sac_waits_for_a_batch_before_its_first_update():
+    args = sac.resolve_args(sac.Args(env_id="Hopper-v4", prune_method="dense", learning_starts=0, total_timesteps=5000))
+    assert not sac.buffer_ready(255, 0, args) and sac.buffer_ready(256, 0, args)
