@@ -48,6 +48,7 @@ TRAINING_SIGNALS = {"critic_loss": (("losses/qf1_loss", "losses/qf2_loss"), ("lo
 SIGNAL_NAMES = {"critic_loss": "critic loss (TD error², batch mean)", "q_value": "Q-value (batch mean)",
                 "policy_distance": "policy distance of the oldest 256 (App. B.2)"}
 DENSE = "dense"
+ORIGINAL_EXPERIMENTS = ("plad_sac_jax", "plad_dqn_jax")  # the scripts' default --exp-name; any other labels its runs
 PAPER_ROW = {"plad-text": "plad", "plad-reference": "plad"}  # every reading of PlaD sits beside the paper's one PlaD row
 # Flags that never make two runs different experiments (seeds, bookkeeping, logging, output).
 # A run written before one of these flags existed lacks it in its args.json, and is still the same experiment.
@@ -242,6 +243,8 @@ def load_runs(folders: Tuple[str, ...], unreadable: Optional[list] = None) -> Li
         if method == "plad" and "plad_reading" not in args:  # a sweep from before --plad-reading: "plad" was the text's
             method = method_label(args)
         sparsity = None if method.startswith(DENSE) or method == "dqn-dense" else float(args["target_sparsity"])
+        if args.get("exp_name", ORIGINAL_EXPERIMENTS[0]) not in ORIGINAL_EXPERIMENTS:  # a copied script, or --exp-name
+            method = f"{args['exp_name']}/{method}"  # (its rows beside the original's, never pooled with them)
         scalars = read_scalars(run_dir)
         steps, returns = scalars.get(EVAL_TAG, (np.zeros(0, dtype=np.int64), np.zeros(0)))
         records.append(RunRecord(run_dir, args["env_id"], method, sparsity, int(args["seed"]), int(args["total_timesteps"]),

@@ -17,6 +17,7 @@ import datetime
 import hashlib
 import json
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -125,6 +126,10 @@ class Args:
     """the experiment: table1, fig5 (= Tables 2-5), fig6 (and App. B.4), wsr-sac, wsr-dqn (Section 4), wsr-dmc
     (App. A, Fig. 23), repro
     (the README's small reproduction), or custom (give --envs --methods --sparsities --seeds)"""
+    script: Optional[str] = None
+    """a copy of plad_sac_jax.py or plad_dqn_jax.py to run in place of the original for the grid's methods of its
+    algorithm (docs/copy-and-modify.md): its runs are named ...__{its file name}, and report.py puts them beside
+    the original's under its --exp-name (the file name). None: the originals"""
     envs: Optional[Tuple[str, ...]] = None
     """envs of the grid (None: the grid's own)"""
     methods: Optional[Tuple[str, ...]] = None
@@ -246,6 +251,11 @@ def expand(args: Args, extra: List[str]) -> List[Run]:
             fail(f"{', '.join(clash)} after -- sets what method {method} sets itself ({' '.join(METHODS[method].flags)}); "
                  f"drop it, or pick the method that has it")
     tag = "" if not extra else "__x" + hashlib.sha1(" ".join(extra).encode()).hexdigest()[:6]  # the grid's own flags name no run
+    scripts = {SAC: SAC, DQN: DQN}
+    if args.script is not None:  # a copied script runs the methods of its algorithm, under names of its own
+        copy = os.path.abspath(args.script)
+        scripts[copied_algorithm(copy)] = copy
+        tag += "__" + os.path.basename(copy)[:-len(".py")]
     extra = list(grid.extra) + extra
     runs = []
     for seed in seeds:
@@ -259,11 +269,23 @@ def expand(args: Args, extra: List[str]) -> List[Run]:
                         flags += ["--target-sparsity", f"{sparsity:g}"]
                     flags += ["--env-id", env_id, "--seed", str(seed), "--total-timesteps", str(total)] + extra
                     name = f"{env_id.replace('/', '-')}__{method}" + (f"__{sparsity:g}" if sparsity is not None else "") + f"__s{seed}{tag}"
-                    runs.append(Run(name, env_id, method, sparsity, seed, total, spec.script, tuple(flags)))
+                    runs.append(Run(name, env_id, method, sparsity, seed, total, scripts[spec.script], tuple(flags)))
     return runs
 
 
 # --- What to do with one run: start, resume or skip ------------------------------------------
+
+
+def copied_algorithm(path: str) -> str:
+    """Which original a copied script is a copy of (its run_plumbing.Script's algorithm), or one line."""
+    if not (path.endswith(".py") and os.path.isfile(path)):
+        fail(f"--script {path!r} is not a Python file (a copy of {SAC} or {DQN})")
+    with open(path, errors="replace") as f:
+        found = re.search(r'algorithm="(sac|dqn)"', f.read())
+    if found is None:
+        fail(f"--script {path!r} defines no run_plumbing.Script with algorithm=\"sac\" or \"dqn\": copy {SAC} or {DQN} "
+             "and keep its SCRIPT")
+    return {"sac": SAC, "dqn": DQN}[found.group(1)]
 
 
 def is_done(run_dir: str, total: int) -> bool:
@@ -432,6 +454,14 @@ class Status:
 # --- Launchers -----------------------------------------------------------------------------------
 
 
+def run_env() -> dict:
+    """The runs' environment: this one, with the repository on PYTHONPATH (a copied script kept elsewhere
+    imports run_plumbing.py and the other modules from here)."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([HERE] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    return env
+
+
 def run_once(run: Run, sweep_dir: str, args: Args, core: Optional[int], gpu: Optional[int], status: Status,
              children: dict) -> int:
     """One attempt at a run, its output appended to logs/{name}.log; 0 once it is finished."""
@@ -445,7 +475,7 @@ def run_once(run: Run, sweep_dir: str, args: Args, core: Optional[int], gpu: Opt
         log.write(f"# {datetime.datetime.now().isoformat(timespec='seconds')} {action}: {shlex.join(cmd)}\n")
         log.flush()
         pin = (lambda: os.sched_setaffinity(0, {core})) if core is not None else None
-        env = dict(os.environ)
+        env = run_env()
         env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # JAX would otherwise take 75% of a GPU per run
         if gpu is not None:
             env["CUDA_VISIBLE_DEVICES"] = str(gpu)
@@ -532,7 +562,7 @@ class TrainingJob:
             log.write(f"# {datetime.datetime.now().isoformat(timespec='seconds')} {action} (submitit job pid {os.getpid()}): "
                       f"{shlex.join(cmd)}\n")
             log.flush()
-            self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=HERE)
+            self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=HERE, env=run_env())
             # poll, not wait(): a blocking wait holds the Popen's lock, and checkpoint(), which submitit's
             # signal handler calls in this thread, could then never reap the stopped process
             while (rc := self.proc.poll()) is None:
@@ -723,7 +753,8 @@ def check_run_flags(runs: List[Run], sweep_dir: str, args: Args):
                        and (i == 0 or argv[i - 1] not in ("--seed", "--run-name"))]
             distinct.setdefault(run.script, {}).setdefault(shlex.join(setting), argv)
     for script, commands in distinct.items():
-        code = (f"import json, sys, tyro; sys.path.insert(0, {HERE!r}); import {script[:-3]} as s\n"
+        folder, module = os.path.split(os.path.join(HERE, script))
+        code = (f"import json, sys, tyro; sys.path[:0] = [{folder!r}, {HERE!r}]; import {module[:-3]} as s\n"
                 "for i, argv in enumerate(json.loads(sys.argv[1])):\n"
                 "    print(i, flush=True)  # (the last number printed names the command that failed)\n"
                 "    s.resolve_args(tyro.cli(s.Args, args=argv))")

@@ -102,3 +102,37 @@ def test_the_output_layers_are_found_from_the_networks():
 def test_sac_waits_for_a_batch_before_its_first_update():
     args = sac.resolve_args(sac.Args(env_id="Hopper-v4", prune_method="dense", learning_starts=0, total_timesteps=5000))
     assert not sac.buffer_ready(255, 0, args) and sac.buffer_ready(256, 0, args)
+
+
+@pytest.mark.slow
+def test_the_guides_patch_runs_sweeps_and_reports_beside_the_original(tmp_path):
+    """docs/copy-and-modify.md's third task, kept as a patch: applied to a fresh copy of plad_sac_jax.py it must
+    still apply (the guide rots otherwise), train, sweep with --script beside the original and report as a row
+    of its own. Bugs caught: sweep.py running only the two originals; report.py pooling a copy's runs with the
+    original's (it labelled runs by their flags alone); a 3-layer critic's new fc3 taken for its head."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    shutil.copy(os.path.join(root, "plad_sac_jax.py"), tmp_path / "my_sac_variant.py")
+    out = subprocess.run(["git", "apply", os.path.join(root, "docs", "copy-and-modify", "three_layer_critic.patch")],
+                         cwd=tmp_path, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    tiny = ["--learning-starts", "500", "--batch-size", "32", "--hidden-dim", "16", "--eval-freq", "500",
+            "--eval-episodes", "2", "--buffer-size", "5000", "--progress-freq", "1000"]
+    grid = ["custom", "--envs", "Hopper-v4", "--sparsities", "0.9", "--seeds", "1", "--total-timesteps", "2000"]
+    for folder, extra in (("original", ["--methods", "dense", "plad-text"]),
+                          ("copy", ["--methods", "plad-text", "--script", str(tmp_path / "my_sac_variant.py")])):
+        out = subprocess.run([sys.executable, "sweep.py", *grid, *extra, "--sweep-dir", str(tmp_path / folder), "--", *tiny],
+                             cwd=root, capture_output=True, text=True, timeout=900)
+        assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    (run,) = os.listdir(tmp_path / "copy" / "runs")
+    assert run.endswith("__my_sac_variant")
+    with open(tmp_path / "copy" / "logs" / f"{run}.log") as f:
+        assert "my_sac_variant.py" in f.read()
+    out = subprocess.run([sys.executable, "report.py", str(tmp_path / "original"), str(tmp_path / "copy"), "--no-plots",
+                          "--out", str(tmp_path / "report")], cwd=root, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    report = (tmp_path / "report" / "report.md").read_text()
+    assert "my_sac_variant/plad-text" in report and "| plad-text" in report
