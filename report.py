@@ -56,6 +56,10 @@ NOT_A_SETTING = {"seed", "exp_name", "run_name", "runs_dir", "resume", "eval_fre
                  "progress_freq", "track_wsr_freq", "checkpoint_freq", "keep_checkpoints", "save_model",
                  "total_timesteps", "env_id", "prune_method", "target_sparsity", "capture_video", "video_freq",
                  "eval_model", "eval_epsilon", "track", "wandb_project_name", "wandb_entity"}
+# The SAC settings every method shares with dense SAC: a run that differs from its env's dense runs in one is
+# labelled with it (mark_variants), never silently scored against another network
+SHARED_WITH_DENSE = ("hidden_dim", "activation", "gamma", "tau", "batch_size", "learning_starts", "policy_lr", "q_lr",
+                     "autotune", "alpha", "target_entropy_scale")
 FRACTIONS_OF_RUN = ("prune_start", "prune_end", "mask_update_end")  # their defaults scale with --total-timesteps
 FRACTIONS_OF_REFERENCE_RUN = ("memory_reset_interval", "prune_freq")  # ... and these, in --plad-reading reference
 
@@ -118,7 +122,7 @@ def read_scalars(run_dir: str) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
     out = {}
     signal_tags = {tag for sets in TRAINING_SIGNALS.values() for tags in sets for tag in tags}
     for tag in acc.Tags()["scalars"]:
-        if tag in (EVAL_TAG, EXTRA_TAG, FLOPS_TAG) or tag in signal_tags or plasticity_metric(tag):
+        if tag in (EVAL_TAG, EXTRA_TAG, FLOPS_TAG) or tag in signal_tags or plasticity_metric(tag) or tag in SPARSITY_TAGS:
             events = acc.Scalars(tag)
             out[tag] = (np.array([e.step for e in events], dtype=np.int64), np.array([e.value for e in events], dtype=np.float64))
     return out
@@ -254,7 +258,9 @@ def load_runs(folders: Tuple[str, ...], unreadable: Optional[list] = None) -> Li
 
 def mark_variants(records: List[RunRecord]):
     """Runs of one method and sparsity (over all envs) whose other settings differ get those settings
-    as a variant label (e.g. "dwr_gain=none"), so that they are never averaged together."""
+    as a variant label (e.g. "dwr_gain=none"), so that they are never averaged together; and a run whose
+    SAC settings (SHARED_WITH_DENSE) differ from its env's dense SAC runs is labelled with them
+    ("hidden_dim=1, dense: 256"): its % of dense SAC compares two networks, and says so."""
     groups = defaultdict(list)
     for r in records:
         groups[(r.method, r.sparsity)].append(r)
@@ -264,6 +270,18 @@ def mark_variants(records: List[RunRecord]):
         differing = [k for k in keys if len({json.dumps(s.get(k)) for s in settings}) > 1]
         for r, s in zip(group, settings):
             r.variant = " ".join(f"{k}={s.get(k)}" for k in differing)
+    dense = defaultdict(dict)  # env -> shared setting -> the dense runs' values
+    for r in records:
+        if r.method == DENSE:
+            for k in SHARED_WITH_DENSE:
+                dense[r.env].setdefault(k, set()).add(json.dumps(r.args.get(k)))
+    for r in records:
+        if r.method == DENSE or r.env not in dense:
+            continue
+        apart = [k for k in SHARED_WITH_DENSE if dense[r.env].get(k) and json.dumps(r.args.get(k)) not in dense[r.env][k]]
+        label = " ".join(f"{k}={r.args.get(k)} (dense: {'/'.join(sorted(dense[r.env][k]))})"
+                         for k in apart if f"{k}=" not in r.variant)
+        r.variant = " ".join(x for x in (r.variant, label) if x)
 
 
 def setting_values(args: dict) -> dict:
@@ -318,6 +336,7 @@ class Cell:
     flops: np.ndarray  # per seed, training FLOPs spent by `steps` (train_flops)
     plasticity: Dict[Tuple[str, str], np.ndarray]  # (metric, network) -> per seed, final_plasticity
     signals: Dict[str, np.ndarray]  # TRAINING_SIGNALS name -> per seed, final_signal (NaN: not logged)
+    reached: np.ndarray = None  # per seed, the sparsity the networks reached by `steps` (sparsity/*, NaN: none logged)
 
     @property
     def mean(self) -> float:
@@ -363,13 +382,17 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
     groups = defaultdict(list)
     for r in records:
         groups[(r.env, r.method, r.sparsity, r.variant)].append(r)
-    finals, taken, flops, plasticity, signals = {}, {}, {}, {}, {}
+    finals, taken, flops, plasticity, signals, reached = {}, {}, {}, {}, {}, {}
     for key, group in groups.items():
         steps = sorted({at_step or r.total_timesteps for r in group})
         if len(steps) > 1:
             fail(f"cell {format_key(key)} mixes runs of {' and '.join(map(str, steps))} steps "
                  f"({', '.join(os.path.basename(r.path) for r in group)}): report them apart or use --at-step")
         group.sort(key=lambda r: r.seed)
+        twice = sorted({r.seed for r in group if sum(o.seed == r.seed for o in group) > 1})
+        if twice:  # (two copies of one run are one seed, not two: "seeds 2, std 0.0")
+            fail(f"cell {format_key(key)} has seed {twice[0]} more than once "
+                 f"({', '.join(r.path for r in group if r.seed == twice[0])}): report one of them")
         finals[key] = (steps[0], [r.seed for r in group],
                        np.array([final_performance(r.steps, r.returns, last_evals, at_step) for r in group]))
         taken[key] = np.array([env_steps_taken(r, steps[0]) for r in group])
@@ -377,6 +400,7 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
         metrics = sorted({m for r in group for m in map(plasticity_metric, r.scalars) if m})
         plasticity[key] = {m: np.array([final_plasticity(r, m, last_evals, steps[0]) for r in group]) for m in metrics}
         signals[key] = {name: np.array([final_signal(r, name, last_evals, steps[0]) for r in group]) for name in TRAINING_SIGNALS}
+        reached[key] = np.array([reached_sparsity(r, steps[0]) for r in group])
     dense = {}
     for (env, method, sparsity, variant), (steps, _, values) in finals.items():
         if method == DENSE:
@@ -389,7 +413,7 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
         reference = dense.get(env)
         normalized = values / reference * 100.0 if reference else np.full(len(values), np.nan)
         cells[key] = Cell(env, key[1], key[2], key[3], steps, seeds, values, normalized, taken[key], flops[key],
-                          plasticity[key], signals[key])
+                          plasticity[key], signals[key], reached[key])
     return cells
 
 
@@ -418,9 +442,22 @@ def mean_std(mean: float, std: float, n: int) -> str:
     return f"{mean:.1f} ± {std:.1f}" if n > 1 else f"{mean:.1f}"
 
 
+SPARSITY_TAGS = ("sparsity/actor", "sparsity/critic", "sparsity/q_network")
+REACHED_TOLERANCE = 0.01  # a cell whose networks ended further than this from the target sparsity says so
+
+
+def reached_sparsity(r: "RunRecord", step: int) -> float:
+    """The mean of the actor's and the critic's (or the Q-network's) sparsity logged by `step`; NaN if none."""
+    tags = [t for t in SPARSITY_TAGS if t in r.scalars]
+    return float(np.mean([value_at(r.scalars[t], step) for t in tags])) if tags else float("nan")
+
+
 def cell_text(cell: Optional[Cell], paper: Optional[tuple]) -> str:
     ours = "-" if cell is None else (f"{mean_std(cell.mean, cell.std, len(cell.seeds))} (n={len(cell.seeds)})"
                                      if np.isfinite(cell.mean) else f"no dense reference (n={len(cell.seeds)})")
+    if cell is not None and cell.sparsity is not None and cell.reached is not None and np.isfinite(cell.reached).all() \
+            and abs(float(np.mean(cell.reached)) - cell.sparsity) > REACHED_TOLERANCE:  # (a target the network cannot reach)
+        ours += f" (sparsity reached {float(np.mean(cell.reached)):.3f})"
     return ours + (f" [paper {paper[1]:.1f} ± {paper[2]:.1f}]" if paper else "")
 
 

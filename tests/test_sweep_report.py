@@ -631,3 +631,25 @@ def test_report_shows_fig4s_critic_loss_and_q_value_of_each_cell(tmp_path):
     assert "| HalfCheetah-v4 | plad-no-dwr 0.9 (n=2) | 60 ± 28.3 | 800 ± 70.7 | 4.5 ± 0.707 |" in text
     assert "| HalfCheetah-v4 | dense (n=1) | 2 | - | - |" in text
     assert os.path.getsize(tmp_path / "report" / "stability.png") > 0
+
+
+# --- Reports that never pool what differs (each case was pooled or scored silently before) ---------------
+
+
+def test_the_same_seed_twice_in_a_cell_is_refused(tmp_path):
+    """Two copies of one run (same settings, same seed) were counted as two seeds: "seeds 2, std 0.0"."""
+    for copy in ("a", "b"):
+        write_run(tmp_path / copy, f"{H}__dense__s1", H, "dense", 1, [0, 100, 200, 400])
+    with pytest.raises(SystemExit, match=f"cell {H} / dense has seed 1 more than once"):
+        report.main([str(tmp_path), "--no-plots", "--out", str(tmp_path / "r")])
+
+
+def test_another_network_than_dense_sacs_and_a_sparsity_not_reached_are_shown(tmp_path):
+    """A run at --hidden-dim 1 was "142.2% of dense SAC" against dense runs at 256, labelled with neither the
+    width nor the sparsity it reached (0.72 of a 0.999999 target)."""
+    write_run(tmp_path, "dense", H, "dense", 1, [0, 100, 200, 400])
+    write_run(tmp_path, "narrow", H, "plad", 1, [0, 100, 300, 300], hidden_dim=1,
+              scalars={"sparsity/actor": {3000: 0.72}, "sparsity/critic": {3000: 0.72}})
+    report.main([str(tmp_path), "--no-plots", "--out", str(tmp_path / "r"), "--last-evals", "2"])
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "hidden_dim=1 (dense: 256)" in text and "(sparsity reached 0.720)" in text
