@@ -162,7 +162,7 @@ def resolve_schedule(prune_method: str, target_sparsity, total_timesteps: int, s
                          f"(with --memory-reset and --dwr for PlaD's other parts)")
     start = int(0.2 * total_timesteps) if start is None else start
     end = int(0.8 * total_timesteps) if end is None else end
-    if not 0 <= start < end <= total_timesteps:
+    if sparse and not 0 <= start < end <= total_timesteps:  # (dense has no schedule to check)
         raise ValueError(f"--prune-start and --prune-end need 0 <= start < end <= --total-timesteps ({total_timesteps}), "
                          f"got {start} and {end}")
     return target, start, end
@@ -179,6 +179,17 @@ def target_counts(target_densities: PyTree, masks: PyTree, step: int, start: int
         return jnp.int32(max(1, round(m.size * (1.0 - s))))
 
     return map_kernels(count, masks, target_densities)
+
+
+def warn_if_unreachable(target: float, params: PyTree, target_densities: PyTree, net: str):
+    """Every kernel keeps at least one weight (target_counts): a target beyond what that allows ends far
+    below it. Said at the start, with the sparsity the network will reach."""
+    counts = target_counts(target_densities, init_masks(params), 1, 0, 1)
+    sizes = [k.size for k in named_kernels(params).values()]
+    reached = 1.0 - sum(int(c) for c in jax.tree_util.tree_leaves(counts)) / sum(sizes)
+    if target - reached > 0.01:
+        print(f"warning: --target-sparsity {target}: the {net} can reach {reached:.4f} at most (each kernel keeps at "
+              "least one weight); give a larger --hidden-dim or a lower target")
 
 
 # --- Mask rules ---------------------------------------------------------------------

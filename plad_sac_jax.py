@@ -644,21 +644,25 @@ def train(args, resumed: Optional[dict], stop) -> str:
     obs_dim, action_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     if args.capture_video:
         rp.check_rendering(args.env_id)
+    action_scale = (env.action_space.high - env.action_space.low) / 2.0
+    action_bias = (env.action_space.high + env.action_space.low) / 2.0
+
+    # ALGO LOGIC: the agent and the buffer (before the run folder: networks too large for the memory write nothing)
+    with rp.allocating():
+        agent = make_sac(args, obs_dim, action_dim, action_scale, action_bias)
+        rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, args.seed)
+    if args.prune_method != "dense" and not resumed:
+        cp.warn_if_unreachable(args.target_sparsity, agent.state.actor_params, agent.target_density.actor, "actor")
+        cp.warn_if_unreachable(args.target_sparsity, agent.state.critic_params, agent.target_density.critic, "critics")
     run = rp.Run(SCRIPT, args, resumed)
     writer = run.writer
     video = {"due": False}  # --capture-video: record the next evaluation episode of eval env 0
     eval_envs = rp.make_eval_envs(args, os.path.join(run.dir, "videos"), video)
-    action_scale = (env.action_space.high - env.action_space.low) / 2.0
-    action_bias = (env.action_space.high + env.action_space.low) / 2.0
-
-    # ALGO LOGIC: the agent, the buffer, the keys
-    agent = make_sac(args, obs_dim, action_dim, action_scale, action_bias)
     state, masks = agent.state, agent.masks
     use_masks = bool(cp.named_kernels(masks.actor))
     print(f"run: {run.dir}  method={args.prune_method} target_sparsity={args.target_sparsity} reading={args.plad_reading} "
           f"memory_reset={args.memory_reset} dwr={args.dwr} ({args.dwr_form}{', ' + args.dwr_gain if args.dwr_form == 'weights' else ''})  "
           f"devices={jax.devices()}")
-    rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, args.seed)
     acting_weights = agent.used_weights_of(state, masks)[0]
     wsr_reference = agent.used_weights_of(state, masks) if args.track_wsr_freq else None
     act_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 1)

@@ -242,6 +242,13 @@ def load_runs(folders: Tuple[str, ...], unreadable: Optional[list] = None) -> Li
                 raise
             unreadable.append((run_dir, str(e)))
             continue
+        try:
+            scalars = read_scalars(run_dir)
+        except OSError as e:  # (an events file that cannot be read: permissions)
+            if unreadable is None:
+                fail(f"{run_dir}: its events cannot be read ({e.strerror or e})")
+            unreadable.append((run_dir, f"its events cannot be read ({e.strerror or e})"))
+            continue
         real = os.path.realpath(run_dir)  # (a linked run: its own sweep's name for it)
         method = sweep_methods(os.path.dirname(real)).get(os.path.basename(real)) or method_label(args)
         if method == "plad" and "plad_reading" not in args:  # a sweep from before --plad-reading: "plad" was the text's
@@ -249,7 +256,6 @@ def load_runs(folders: Tuple[str, ...], unreadable: Optional[list] = None) -> Li
         sparsity = None if method.startswith(DENSE) or method == "dqn-dense" else float(args["target_sparsity"])
         if args.get("exp_name", ORIGINAL_EXPERIMENTS[0]) not in ORIGINAL_EXPERIMENTS:  # a copied script, or --exp-name
             method = f"{args['exp_name']}/{method}"  # (its rows beside the original's, never pooled with them)
-        scalars = read_scalars(run_dir)
         steps, returns = scalars.get(EVAL_TAG, (np.zeros(0, dtype=np.int64), np.zeros(0)))
         records.append(RunRecord(run_dir, args["env_id"], method, sparsity, int(args["seed"]), int(args["total_timesteps"]),
                                  done.get("total_timesteps", -1) >= args["total_timesteps"], steps, returns, args, scalars))

@@ -174,6 +174,9 @@ def read_saved_model(path: str, args_type: type):
     with open(path, "rb") as f:
         weights = serialization.msgpack_restore(f.read())
     known = {f.name for f in dataclasses.fields(args_type)}
+    if not isinstance(stored, dict) or set(stored) - known:  # (another script's run: a SAC model given to the DQN)
+        raise ValueError(f"its run's args.json has flags this script does not know "
+                         f"({', '.join(sorted(set(stored) - known)[:3]) if isinstance(stored, dict) else 'not an object'})")
     return run_dir, args_type(**{k: v for k, v in stored.items() if k in known}), weights
 
 
@@ -384,8 +387,13 @@ def resume_args(script: Script, given, stored: dict, named: Optional[set] = None
 def check_run_name(args):
     """--run-name and --exp-name name one folder inside --runs-dir."""
     for flag, name in (("--run-name", args.run_name), ("--exp-name", args.exp_name)):
-        if name is not None and (name in ("", ".", "..") or "/" in name or os.sep in name):
-            fail(f"{flag} {name!r} must be one folder name (no '/', not '.' or '..')")
+        if name is not None and (name in ("", ".", "..") or "/" in name or os.sep in name
+                                 or any(not c.isprintable() for c in name)):
+            fail(f"{flag} {name!r} must be one folder name (no '/', no newline or control character, not '.' or '..')")
+    longest = 200  # (a folder name takes 255 bytes; the default run name adds the env, method, seed and time)
+    for flag, name in (("--run-name", args.run_name), ("--exp-name", args.exp_name)):
+        if name is not None and len(name.encode()) > longest:
+            fail(f"{flag} is {len(name.encode())} bytes long; a run folder's name takes at most {longest}")
 
 
 def make_run_dir(args, run_label: Callable) -> str:
@@ -467,6 +475,19 @@ def restoring(path: str):
     except (KeyError, TypeError, ValueError, IndexError) as e:
         fail(f"--resume: checkpoint {path} does not hold what this script's checkpoints hold "
              f"({type(e).__name__}: {e}); it was written by another script or version")
+
+
+@contextlib.contextmanager
+def allocating():
+    """Around the networks' and the buffer's allocation, before the run folder is made: memory that cannot be
+    had (XLA's RESOURCE_EXHAUSTED, numpy's MemoryError) is one line, and nothing is written."""
+    try:
+        yield
+    except Exception as e:  # noqa: BLE001 - XLA's runtime error has no public class to catch
+        if not (isinstance(e, MemoryError) or "RESOURCE_EXHAUSTED" in str(e)):
+            raise
+        fail(f"the networks or the buffer do not fit in memory ({str(e).splitlines()[0][:200] or type(e).__name__}); "
+             "give a smaller --hidden-dim or --buffer-size")
 
 
 def checkpoint_due(args, step: int) -> bool:

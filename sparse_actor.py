@@ -67,6 +67,37 @@ def dense_kernel(saved, name: str) -> np.ndarray:
     return kernel.reshape(shape)
 
 
+MAX_ENTRIES = 1 << 28  # a declared kernel shape beyond this (1 GB of float32) is refused, not allocated
+
+
+def check(saved):
+    """A file's arrays against each other, before anything is allocated from them: each kernel's declared
+    shape against its bitmask, values and bias, the layers' shapes against each other, finite values.
+    ValueError saying what does not fit."""
+    shapes = {}
+    for name in LAYERS:
+        shape = tuple(int(d) for d in np.asarray(saved[f"{name}.shape"]).ravel())
+        if len(shape) != 2 or min(shape) <= 0 or shape[0] * shape[1] > MAX_ENTRIES:
+            raise ValueError(f"{name}'s declared shape {shape} is not a kernel's")
+        bitmask, values = np.asarray(saved[f"{name}.bitmask"]), np.asarray(saved[f"{name}.values"])
+        if bitmask.dtype != np.uint8 or len(bitmask) != -(-shape[0] * shape[1] // 8):
+            raise ValueError(f"{name}'s bitmask does not fit its shape {shape}")
+        if int(np.unpackbits(bitmask, count=shape[0] * shape[1]).sum()) != values.size:
+            raise ValueError(f"{name} has {values.size} values for the bitmask's nonzeros")
+        if np.asarray(saved[f"{name}.bias"]).shape != (shape[1],):
+            raise ValueError(f"{name}'s bias does not fit its shape {shape}")
+        shapes[name] = shape
+    hidden = shapes["fc1"][1]
+    fits = (shapes["fc2"][0] == hidden and shapes["fc_mean"][0] == shapes["fc_logstd"][0] == shapes["fc2"][1]
+            and shapes["fc_mean"][1] == shapes["fc_logstd"][1] == np.asarray(saved["action_scale"]).size
+            == np.asarray(saved["action_bias"]).size)
+    if not fits:
+        raise ValueError(f"the layers' shapes do not chain ({', '.join(f'{n} {s}' for n, s in shapes.items())})")
+    arrays = [saved[k] for k in saved if k != "meta" and not k.endswith(".shape") and not k.endswith(".bitmask")]
+    if not all(np.isfinite(np.asarray(a, np.float64)).all() for a in arrays):
+        raise ValueError("it holds NaN or infinite weights")
+
+
 class CSRKernel:
     """x @ W for a sparse (in, out) kernel W, stored as CSR over its output units (the rows of W^T)."""
 
@@ -113,16 +144,19 @@ class SparseActor:
     def load(cls, path: str, sparse: bool = True) -> "SparseActor":
         """The actor of a `{exp_name}.sparse.npz`; a file that is not one raises ValueError naming it."""
         try:
-            with np.load(path) as saved:
+            with np.load(path, allow_pickle=False) as saved:
                 arrays = dict(saved)
         except FileNotFoundError:
             raise
         except (OSError, EOFError, ValueError, zipfile.BadZipFile) as e:  # (a damaged or truncated file)
             raise ValueError(f"{path!r} is not a sparse actor file ({type(e).__name__}: {e})") from None
         try:
+            check(arrays)
             return cls(arrays, sparse)
         except KeyError as e:  # (another npz)
             raise ValueError(f"{path!r} is not a sparse actor file (no {e} in it)") from None
+        except ValueError as e:
+            raise ValueError(f"{path!r} is not a usable sparse actor file: {e}") from None
 
     def dense(self, x: np.ndarray, name: str) -> np.ndarray:
         kernel = self.kernels[name]

@@ -241,3 +241,40 @@ def test_a_full_disk_at_the_end_keeps_the_run_and_a_resume_writes_the_model(tmp_
     monkeypatch.setattr(rp, "save_atomic", real)
     sac.main(sac.Args(resume=str(tmp_path / "full")), named={"resume"})
     assert (tmp_path / "full" / "plad_sac_jax.cleanrl_model").exists() and (tmp_path / "full" / "done.json").exists()
+
+
+@pytest.mark.parametrize("overrides, words", [
+    (dict(run_name="r" * 300), ["--run-name is 300 bytes long"]),  # was "--runs-dir 'runs' is not a writable folder"
+    (dict(run_name="two\nlines"), ["--run-name", "no newline"]),  # was accepted
+    (dict(prune_method="dense", total_timesteps=1), ["--learning-starts (10000) must be below"]),  # spoke of --prune-start
+    (dict(hidden_dim=200_000), ["do not fit in memory", "--hidden-dim"]),  # RESOURCE_EXHAUSTED after args.json
+])
+def test_messages_name_the_real_cause_and_nothing_is_written(tmp_path, overrides, words):
+    runs = tmp_path / "runs"
+    base = dict(env_id="Hopper-v4", runs_dir=str(runs), total_timesteps=2000, learning_starts=500, collection_after_reset=300)
+    if overrides.get("prune_method") == "dense":  # (its own defaults: the case is dense's learning start)
+        base = dict(env_id="Hopper-v4", runs_dir=str(runs))
+    args = dataclasses.replace(sac.Args(), **{**base, **overrides})
+    with pytest.raises(SystemExit) as exc:
+        sac.main(args)
+    message = str(exc.value)
+    assert message.startswith("error: ") and "\n" not in message.strip(), message
+    for word in words:
+        assert word in message, message
+    assert not runs.exists() or not os.listdir(runs)
+
+
+def test_a_target_the_network_cannot_reach_is_warned_of(tmp_path, capsys):
+    """Each kernel keeps at least one weight: at --hidden-dim 1 a 0.999999 target ended at 0.72, silently."""
+    args = dataclasses.replace(sac.Args(), env_id="Hopper-v4", runs_dir=str(tmp_path), total_timesteps=400,
+                               learning_starts=300, collection_after_reset=300, batch_size=32, eval_freq=0,
+                               hidden_dim=1, target_sparsity=0.999999)
+    sac.main(args)
+    assert "warning: --target-sparsity 0.999999: the actor can reach 0.7222 at most" in capsys.readouterr().out
+
+
+def test_the_dqn_eval_model_of_a_sac_model_says_so(tmp_path, tiny_run):
+    """It said "Disable frame-skipping in the original env" (the SAC run's Hopper through Atari's wrappers)."""
+    out = run("plad_dqn_jax.py", "--eval-model", str(tiny_run / "plad_sac_jax.cleanrl_model"))
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode != 0 and lines[-1].startswith("error: --eval-model") and "flags this script does not know" in lines[-1]

@@ -74,3 +74,18 @@ def test_csr_product_leaves_an_unreached_unit_at_zero():
     for k in (kernel, np.zeros_like(kernel)):
         np.testing.assert_allclose(sparse_actor.CSRKernel(k).apply(x), x @ k, atol=1e-6)
         np.testing.assert_allclose(sparse_actor.CSRKernel(k).apply(x[0]), x[0] @ k, atol=1e-6)
+
+
+def test_a_file_whose_arrays_do_not_fit_is_refused_at_load(tmp_path):
+    """Kernels of the wrong shape or NaN weights loaded and failed later in act(); a huge declared shape was a
+    MemoryError. Each is one ValueError naming the file, at load."""
+    _, _, path = pruned_actor(tmp_path, dwr_form="layernorm")
+    saved = dict(np.load(path))
+    bad = {"a kernel that does not chain": {**saved, "fc2.bias": np.zeros(7, np.float32)},
+           "NaN weights": {**saved, "fc1.values": np.full_like(saved["fc1.values"], np.nan)},
+           "a huge declared shape": {**saved, "fc1.shape": np.array([10**6, 10**6])},
+           "values that do not fit the bitmask": {**saved, "fc_mean.values": saved["fc_mean.values"][:-1]}}
+    for what, arrays in bad.items():
+        np.savez(tmp_path / "bad.npz", **arrays)
+        with pytest.raises(ValueError, match=f"'{tmp_path / 'bad.npz'}' is not a usable sparse actor file"):
+            sparse_actor.SparseActor.load(str(tmp_path / "bad.npz"))
