@@ -536,8 +536,11 @@ def evaluate_ratios(ckpt: Checkpoint, ratios: List[float], episodes: int, max_st
 
 def feasible_ratio(ratios: List[float], returns: np.ndarray, keep: float) -> float:
     """The largest ratio whose return keeps `keep` of the unpruned (ratio 0) return; for a negative
-    unpruned return, the largest within (1 - keep) * |return| of it."""
+    unpruned return, the largest within (1 - keep) * |return| of it. NaN for an unpruned return of 0: a
+    fraction of nothing is kept by every policy, so no ratio means anything."""
     base = returns[0]
+    if base == 0:
+        return float("nan")
     ok = [r for r, ret in zip(ratios, returns) if ret >= base - (1.0 - keep) * abs(base)]
     return max(ok)
 
@@ -609,7 +612,8 @@ def feasible(run: Positional[str], ratios: Tuple[float, ...] = (0.0, 0.1, 0.2, 0
     plt.close(fig)
     os.replace(os.path.join(run, "feasible.tmp.png"), os.path.join(run, "feasible.png"))
     for step, best, base in summary:
-        print(f"step {step:>8d}: unpruned return {base:8.1f}  feasible pruning ratio {best:.2f}")
+        print(f"step {step:>8d}: unpruned return {base:8.1f}  feasible pruning ratio "
+              + (f"{best:.2f}" if np.isfinite(best) else "undefined (the unpruned policy's return is 0)"))
     print(f"wrote feasible.csv and feasible.png in {run}")
 
 

@@ -278,3 +278,12 @@ def test_the_dqn_eval_model_of_a_sac_model_says_so(tmp_path, tiny_run):
     out = run("plad_dqn_jax.py", "--eval-model", str(tiny_run / "plad_sac_jax.cleanrl_model"))
     lines = out.stderr.strip().splitlines()
     assert out.returncode != 0 and lines[-1].startswith("error: --eval-model") and "flags this script does not know" in lines[-1]
+
+
+def test_a_mujoco_gl_that_does_not_load_is_one_line(tmp_path):
+    """MUJOCO_GL=bogus ended in gym_make's RuntimeError traceback, even without --capture-video."""
+    out = subprocess.run([sys.executable, "plad_sac_jax.py", *SCRIPTS["sac"][2], "--runs-dir", str(tmp_path / "runs")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300, env={**os.environ, "MUJOCO_GL": "bogus"})
+    assert out.returncode != 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    assert out.stderr.strip().splitlines()[-1].startswith("error: --env-id Hopper-v4: the env cannot be made")
+    assert not (tmp_path / "runs").exists()

@@ -296,3 +296,9 @@ def test_feasible_evaluates_the_policy_the_run_acts_with(tmp_path):
     expected = rp.episode_returns(envs, lambda o: sac.act_deterministic(agent, ckpt.networks["actor"], o),
                                    seed=ckpt.args.seed + 10_000)
     assert returns[0] == pytest.approx(expected.mean(), rel=1e-4)
+
+
+def test_no_feasible_ratio_is_reported_for_a_policy_whose_return_is_0():
+    """Every pruned policy "kept 95%" of a return of 0, so the largest ratio was reported as feasible."""
+    assert math.isnan(wsr_probe.feasible_ratio([0.0, 0.5, 0.9], np.array([0.0, 0.0, -1.0]), 0.95))
+    assert wsr_probe.feasible_ratio([0.0, 0.5, 0.9], np.array([100.0, 96.0, 10.0]), 0.95) == 0.5
