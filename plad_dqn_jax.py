@@ -20,7 +20,7 @@ import random
 import sys
 import time
 from dataclasses import asdict, dataclass
-from typing import Literal, NamedTuple, Optional
+from typing import Annotated, Literal, NamedTuple, Optional
 
 import ale_py
 import flax.linen as nn
@@ -68,8 +68,8 @@ class Args:
     """final exploration epsilon"""
     exploration_fraction: float = 0.1
     """fraction of --total-timesteps over which epsilon decays linearly"""
-    exploration_steps: Optional[int] = None
-    """env steps of the epsilon decay; None = --exploration-fraction x --total-timesteps (fixed at the start)"""
+    exploration_steps: Annotated[Optional[int], rp.resolved("--exploration-fraction x --total-timesteps")] = None
+    """env steps of the epsilon decay (fixed at the start: a resume to a longer total keeps it)"""
     learning_starts: int = 80_000
     """env steps before learning starts"""
     train_frequency: int = 4
@@ -79,25 +79,26 @@ class Args:
 
     # Pruning (same names and meanings as plad_sac_jax.py)
     prune_method: Literal["dense", "plad", "magnitude", "random"] = "dense"
-    """dense: no pruning; plad: magnitude pruning + memory reset + DWR; magnitude / random: iterative pruning alone"""
-    target_sparsity: Optional[float] = None
-    """final fraction of kernel weights pruned, in (0, 1) for a sparse method; None = 0.9 (0 for dense)"""
+    """dense (the default here: Section 4 studies dense DQN): no pruning; plad: magnitude pruning + memory reset +
+    DWR; magnitude / random: iterative pruning alone"""
+    target_sparsity: Annotated[Optional[float], rp.resolved("0.9 for a sparse method, 0 for dense")] = None
+    """final fraction of kernel weights pruned, in (0, 1) for a sparse method"""
     sparsity_distribution: Literal["erk", "uniform"] = "erk"
     """how the target sparsity is spread over the conv and dense kernels"""
-    prune_start: Optional[int] = None
-    """env step at which pruning starts; None = 20% of --total-timesteps"""
-    prune_end: Optional[int] = None
-    """env step at which the target sparsity is reached; None = 80% of --total-timesteps"""
+    prune_start: Annotated[Optional[int], rp.resolved("20% of the run")] = None
+    """env step at which pruning starts"""
+    prune_end: Annotated[Optional[int], rp.resolved("80% of the run")] = None
+    """env step at which the target sparsity is reached"""
     prune_freq: int = 1000
     """env steps between mask updates of the polynomial schedule"""
-    memory_reset: tyro.conf.DisallowNone[Optional[bool]] = None
-    """periodic memory reset: empty the replay memory every --memory-reset-interval steps; unset = on for plad only"""
+    memory_reset: Annotated[tyro.conf.DisallowNone[Optional[bool]], rp.resolved("on for plad, off otherwise")] = None
+    """periodic memory reset: empty the replay memory every --memory-reset-interval steps"""
     memory_reset_interval: int = 200_000
     """env steps between memory resets"""
     collection_after_reset: int = 50_000
     """new transitions collected after a reset before gradient steps resume"""
-    dwr: tyro.conf.DisallowNone[Optional[bool]] = None
-    """dynamic weight rescaling (Eq. 4) of the hidden kernels in every forward pass; unset = on for plad only"""
+    dwr: Annotated[tyro.conf.DisallowNone[Optional[bool]], rp.resolved("on for plad, off otherwise")] = None
+    """dynamic weight rescaling (Eq. 4) of the hidden kernels in every forward pass"""
     dwr_gain: Literal["fan-in", "none"] = "fan-in"
     """fan-in: scale DWR's unit-variance weights by 1/sqrt(density*fan_in); none: Eq. 4 as printed"""
     dwr_eps: float = 1e-5
@@ -656,4 +657,4 @@ def main(args: Args, named: Optional[set] = None) -> str:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args), rp.flags_given(sys.argv[1:], Args))
+    main(rp.cli(Args), rp.flags_given(sys.argv[1:], Args))

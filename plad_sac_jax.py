@@ -21,7 +21,7 @@ import random
 import sys
 import time
 from dataclasses import asdict, dataclass
-from typing import Literal, NamedTuple, Optional
+from typing import Annotated, Literal, NamedTuple, Optional
 
 import flax.linen as nn
 import gymnasium as gym
@@ -53,7 +53,8 @@ class Args:
     """the gymnasium MuJoCo environment id (HalfCheetah-v4, Hopper-v4, Walker2d-v4, Ant-v4, ...), or a DeepMind
     Control Suite task as dm_control/{domain}-{task}-v0 (dm_control/cheetah-run-v0; App. A, Fig. 23)"""
     total_timesteps: int = 1_000_000
-    """total environment steps"""
+    """environment steps counted by the run (its evaluations, schedules and checkpoints count these); the reference
+    reading's refills after each memory reset are taken on top, uncounted (charts/extra_env_steps)"""
 
     # SAC (Table 7 of the paper)
     buffer_size: int = 1_000_000
@@ -83,47 +84,66 @@ class Args:
     """the autotuned temperature's target entropy is -scale * dim(A): 0.5 as in jaxrl (the SAC that App. B.1 names),
     1.0 as in CleanRL and SB3"""
 
-    # Pruning
+    # The method and its sparsity
     prune_method: PruneMethod = "plad"
-    """dense: no pruning; plad: magnitude pruning + memory reset + DWR; magnitude / random: iterative pruning alone;
-    static / set / rigl: sparse from the start (random ERK mask), fixed / SET / RigL topology;
-    rlx2: RigL from a magnitude ERK mask + delayed n-step TD target + dynamic buffer"""
-    target_sparsity: Optional[float] = None
-    """final fraction of kernel weights pruned, the same for actor and critics, in (0, 1) for a sparse method;
-    None = 0.9 (0 for dense)"""
+    """dense: no pruning; plad (the default): magnitude pruning + memory reset + DWR; magnitude / random: iterative
+    pruning alone; static / set / rigl: sparse from the start (random ERK mask), fixed / SET / RigL topology; rlx2:
+    RigL from a magnitude ERK mask + delayed n-step TD target + dynamic buffer"""
+    target_sparsity: Annotated[Optional[float], rp.resolved("0.9 for a sparse method, 0 for dense")] = None
+    """final fraction of kernel weights pruned, the same for actor and critics, in (0, 1) for a sparse method"""
     sparsity_distribution: Literal["erk", "uniform"] = "erk"
     """how the target sparsity is spread over the layers of each network"""
-    plad_reading: Optional[PladReading] = None
-    """which reading of PlaD fills the flags left unset whose help says "the reading's": text (Section 5 and Table 7
-    as printed) or reference (the public reference code, its intervals as fractions of the run); None = reference
-    for plad, text for the other methods (README: PlaD as the paper's text reads, and as its reference code runs it)"""
-    prune_start: Optional[int] = None
-    """step at which pruning starts; None = the reading's (text: 20% of --total-timesteps, reference: 1%)"""
-    prune_end: Optional[int] = None
-    """step at which the target sparsity is reached; None = the reading's (text: 80% of --total-timesteps,
-    reference: 100%)"""
-    prune_freq: Optional[int] = None
-    """steps between mask updates of the polynomial schedule; None = the reading's (text: 1000, reference: 1% of
-    --total-timesteps)"""
-    schedule_clock: Optional[Literal["env", "grad"]] = None
+    plad_reading: Annotated[Optional[PladReading], rp.resolved("reference for plad, text for the other methods")] = None
+    """which reading of PlaD fills the flags below whose default names the readings: text (Section 5 and Table 7 as
+    printed) or reference (the public reference code, its intervals as fractions of the run; docs/readings.md)"""
+    prune_start: Annotated[Optional[int], rp.resolved("text: 20% of the run; reference: 1%")] = None
+    """step at which pruning starts (plad, magnitude, random)"""
+    prune_end: Annotated[Optional[int], rp.resolved("text: 80% of the run; reference: 100%")] = None
+    """step at which the target sparsity is reached (plad, magnitude, random)"""
+    prune_freq: Annotated[Optional[int], rp.resolved("text: 1000; reference: 1% of the run")] = None
+    """steps between mask updates of the polynomial schedule (plad, magnitude, random)"""
+    schedule_clock: Annotated[Optional[Literal["env", "grad"]], rp.resolved("text: env; reference: grad")] = None
     """what --prune-start, --prune-end and --prune-freq count (plad, magnitude, random): env steps, or gradient
-    steps (Jaxpruner's optimizer-update count, as the reference code runs it); None = the reading's (text: env,
-    reference: grad)"""
-    mask_update_freq: Optional[int] = None
-    """set / rigl / rlx2: env steps between topology updates (drop and grow); None = 1000 (rlx2: 10000)"""
+    steps (Jaxpruner's optimizer-update count, as the reference code runs it)"""
+
+    # PlaD's memory reset and DWR (on for plad, off for every other method)
+    memory_reset: Annotated[tyro.conf.DisallowNone[Optional[bool]], rp.resolved("on for plad, off otherwise")] = None
+    """periodic memory reset (Section 5): empty the replay buffer every --memory-reset-interval steps"""
+    memory_reset_interval: Annotated[Optional[int], rp.resolved("text: 20000; reference: 20% of the run")] = None
+    """env steps between memory resets"""
+    collection_after_reset: Annotated[Optional[int], rp.resolved("text: 5000; reference: 10000")] = None
+    """new transitions collected (with the current policy) after a reset before gradient steps resume"""
+    collection_counts_steps: Annotated[tyro.conf.DisallowNone[Optional[bool]], rp.resolved("text: on; reference: off")] = None
+    """on: the post-reset collection is part of the run's counted env steps, with gradient steps paused (Table 7);
+    off: it is extra env steps taken at the reset, outside the step counter (charts/extra_env_steps), and training
+    goes on at the next step (the reference code)"""
+    dwr: Annotated[tyro.conf.DisallowNone[Optional[bool]], rp.resolved("on for plad, off otherwise")] = None
+    """dynamic weight rescaling of the hidden layers in every forward pass, in the form --dwr-form gives. Under the
+    reference reading that is the LayerNorms: --no-dwr removes them. The dense-layernorm control is
+    --prune-method dense --dwr --dwr-form layernorm (dense alone takes the text's reading, Eq. 4 on the weights)"""
+    dwr_form: Annotated[Optional[Literal["weights", "layernorm"]], rp.resolved("text: weights; reference: layernorm")] = None
+    """weights: DWR as Eq. 4 prints it, standardizing each hidden kernel's unpruned weights; layernorm: a LayerNorm
+    (learned scale and bias) on each hidden layer's pre-activation, before the activation (the reference code)"""
+    dwr_gain: Literal["fan-in", "none"] = "fan-in"
+    """--dwr-form weights: fan-in scales DWR's unit-variance weights by 1/sqrt(density*fan_in); none: Eq. 4 as printed"""
+    dwr_eps: float = 1e-5
+    """epsilon of Eq. 4 (--dwr-form weights) or of the LayerNorm's variance (--dwr-form layernorm)"""
+    dwr_heads: bool = False
+    """--dwr-form weights: also rescale the output layers (actor mean/log-std, Q head); by default only masked"""
+
+    # The baselines' own flags: dynamic sparse training (SET, RigL, RLx2) and RLx2's value learning
+    mask_update_freq: Annotated[Optional[int], rp.resolved("1000; rlx2: 10000")] = None
+    """set / rigl / rlx2: env steps between topology updates (drop and grow)"""
     drop_fraction: float = 0.5
     """set / rigl / rlx2: initial fraction of each layer's active weights dropped and regrown, cosine-decayed to 0"""
-    mask_update_end: Optional[int] = None
-    """set / rigl / rlx2: env step where the drop fraction reaches 0; None = 80% of --total-timesteps
-    (rlx2: --total-timesteps minus --learning-starts)"""
-
-    # RLx2 (Tan et al. 2023): RigL topology + delayed multi-step TD target + dynamic buffer
-    nstep: Optional[int] = None
-    """rlx2: steps of the multi-step TD target; None = 3"""
-    nstep_delay: Optional[int] = None
-    """rlx2: gradient steps with 1-step targets before the n-step target is used; None = 300000"""
-    dynamic_buffer: tyro.conf.DisallowNone[Optional[bool]] = None
-    """rlx2: drop the buffer's oldest data while it is far from the current policy; unset = on for rlx2"""
+    mask_update_end: Annotated[Optional[int], rp.resolved("80% of the run; rlx2: the run less --learning-starts")] = None
+    """set / rigl / rlx2: env step where the drop fraction reaches 0"""
+    nstep: Annotated[Optional[int], rp.resolved("rlx2: 3")] = None
+    """rlx2: steps of the multi-step TD target (Tan et al. 2023)"""
+    nstep_delay: Annotated[Optional[int], rp.resolved("rlx2: 300000")] = None
+    """rlx2: gradient steps with 1-step targets before the n-step target is used"""
+    dynamic_buffer: Annotated[tyro.conf.DisallowNone[Optional[bool]], rp.resolved("on for rlx2")] = None
+    """rlx2: drop the buffer's oldest data while it is far from the current policy"""
     buffer_min_size: int = 200_000
     """rlx2: the dynamic buffer never drops data below this many transitions"""
     buffer_threshold: float = 0.2
@@ -132,35 +152,6 @@ class Args:
     """rlx2: env steps between checks of the dynamic buffer"""
     buffer_drop_fraction: float = 0.1
     """rlx2: fraction of the buffer's oldest data dropped at a check that exceeds the threshold"""
-
-    # PlaD's two components (defaults: on for plad, off for every other method)
-    memory_reset: tyro.conf.DisallowNone[Optional[bool]] = None
-    """periodic memory reset: empty the replay buffer every --memory-reset-interval steps; unset = on for plad only"""
-    memory_reset_interval: Optional[int] = None
-    """env steps between memory resets; None = the reading's (text: 20000, reference: 20% of --total-timesteps)"""
-    collection_after_reset: Optional[int] = None
-    """new transitions collected (with the current policy) after a reset before gradient steps resume; None = the
-    reading's (text: 5000, reference: 10000)"""
-    collection_counts_steps: tyro.conf.DisallowNone[Optional[bool]] = None
-    """the post-reset collection is part of the run's env steps, with gradient steps paused (Table 7);
-    --no-collection-counts-steps: it is extra env steps taken at the reset, outside the step counter, and
-    training goes on at the next step as if nothing paused (the reference code); unset = the reading's (text: on,
-    reference: off)"""
-    dwr: tyro.conf.DisallowNone[Optional[bool]] = None
-    """dynamic weight rescaling of the hidden layers in every forward pass; unset = on for plad only. Under the
-    reference reading (--dwr-form layernorm) DWR is the LayerNorms: --no-dwr removes them, and --prune-method dense
-    --dwr gives the dense-layernorm control"""
-    dwr_form: Optional[Literal["weights", "layernorm"]] = None
-    """weights: DWR as Eq. 4 prints it, standardizing each hidden kernel's unpruned weights; layernorm: a LayerNorm
-    (learned scale and bias) on each hidden layer's pre-activation, before the activation (the reference code);
-    None = the reading's (text: weights, reference: layernorm). Under the reference reading --no-dwr removes the
-    LayerNorm"""
-    dwr_gain: Literal["fan-in", "none"] = "fan-in"
-    """--dwr-form weights: fan-in scales DWR's unit-variance weights by 1/sqrt(density*fan_in); none: Eq. 4 as printed"""
-    dwr_eps: float = 1e-5
-    """epsilon of Eq. 4 (--dwr-form weights) or of the LayerNorm's variance (--dwr-form layernorm)"""
-    dwr_heads: bool = False
-    """--dwr-form weights: also rescale the output layers (actor mean/log-std, Q head); by default only masked"""
 
     # Evaluation, logging, saving
     eval_freq: int = 5000
@@ -1198,4 +1189,4 @@ def main(args: Args, named: Optional[set] = None) -> str:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args), rp.flags_given(sys.argv[1:], Args))
+    main(rp.cli(Args), rp.flags_given(sys.argv[1:], Args))

@@ -312,6 +312,13 @@ def final_performance(steps: np.ndarray, returns: np.ndarray, last_evals: int, a
     return float(np.mean(values)) if len(values) else float("nan")
 
 
+def equal_data_step(r: "RunRecord", data: int) -> int:
+    """The counted step of a run's last evaluation by which it had taken at most `data` env steps in all (the
+    reference reading's uncounted refills included): where it is scored against dense SAC at equal data. 0 if none."""
+    within = [int(s) for s in r.steps if env_steps_taken(r, int(s)) <= data]
+    return max(within, default=0)
+
+
 def final_plasticity(r: "RunRecord", metric: Tuple[str, str], last_k: int, step: int) -> float:
     """A plasticity metric at the end (or at `step`): the mean of its last `last_k` logged values at or
     before it, as final_performance does for the return. NaN if the run never logged it."""
@@ -343,6 +350,8 @@ class Cell:
     plasticity: Dict[Tuple[str, str], np.ndarray]  # (metric, network) -> per seed, final_plasticity
     signals: Dict[str, np.ndarray]  # TRAINING_SIGNALS name -> per seed, final_signal (NaN: not logged)
     reached: np.ndarray = None  # per seed, the sparsity the networks reached by `steps` (sparsity/*, NaN: none logged)
+    equal_data: np.ndarray = None  # per seed, final performance at equal env data with dense SAC (equal_data_step)
+    equal_data_steps: np.ndarray = None  # per seed, the counted step that score is taken at
 
     @property
     def mean(self) -> float:
@@ -388,7 +397,7 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
     groups = defaultdict(list)
     for r in records:
         groups[(r.env, r.method, r.sparsity, r.variant)].append(r)
-    finals, taken, flops, plasticity, signals, reached = {}, {}, {}, {}, {}, {}
+    finals, taken, flops, plasticity, signals, reached, equal, at_equal = {}, {}, {}, {}, {}, {}, {}, {}
     for key, group in groups.items():
         steps = sorted({at_step or r.total_timesteps for r in group})
         if len(steps) > 1:
@@ -407,6 +416,10 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
         plasticity[key] = {m: np.array([final_plasticity(r, m, last_evals, steps[0]) for r in group]) for m in metrics}
         signals[key] = {name: np.array([final_signal(r, name, last_evals, steps[0]) for r in group]) for name in TRAINING_SIGNALS}
         reached[key] = np.array([reached_sparsity(r, steps[0]) for r in group])
+        # at equal data: dense SAC's env data at the step scored is that step (it takes no uncounted steps)
+        at_equal[key] = np.array([equal_data_step(r, steps[0]) for r in group])
+        equal[key] = np.array([final_performance(r.steps, r.returns, last_evals, int(s)) if s else float("nan")
+                               for r, s in zip(group, at_equal[key])])
     dense = {}
     for (env, method, sparsity, variant), (steps, _, values) in finals.items():
         if method == DENSE:
@@ -419,7 +432,8 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
         reference = dense.get(env)
         normalized = values / reference * 100.0 if reference else np.full(len(values), np.nan)
         cells[key] = Cell(env, key[1], key[2], key[3], steps, seeds, values, normalized, taken[key], flops[key],
-                          plasticity[key], signals[key], reached[key])
+                          plasticity[key], signals[key], reached[key],
+                          equal[key] / reference * 100.0 if reference else np.full(len(values), np.nan), at_equal[key])
     return cells
 
 
@@ -558,16 +572,26 @@ def env_data_table(cells: Dict[tuple, Cell]) -> str:
            "scored, the sparse-training papers' count (docs/implementation-notes.md, \"Training FLOPs\"), the mean "
            "over the runs that logged it (it does not depend on the seed); - where none did (runs from before "
            "the count).\n",
-           "| env | method | counted steps | env steps taken (mean) | % of dense SAC's | training FLOPs (mean) | % of dense SAC's |",
-           "|---|---|---|---|---|---|---|"]
+           "Where a cell took more env data than dense SAC, its score is also given at equal data: each run at its last "
+           "evaluation by which it had taken no more env steps than dense SAC's counted steps (the counted step of that "
+           "evaluation in brackets), in % of dense SAC (mean ± std over seeds).\n",
+           "| env | method | counted steps | env steps taken (mean) | % of dense SAC's | % of dense SAC: counted / at equal data "
+           "| training FLOPs (mean) | % of dense SAC's |",
+           "|---|---|---|---|---|---|---|---|"]
     percent = lambda x, ref: f"{100.0 * x / ref:.1f}%" if np.isfinite(x) and np.isfinite(ref) else "-"  # noqa: E731
     for c in sorted_cells(cells):
         ref = dense.get(c.env)
         taken, flops = float(np.mean(c.env_steps)), logged_mean(c.flops)
         counted = np.isfinite(c.flops).sum()  # (the count does not depend on the seed: the runs that logged it suffice)
         shown = "-" if not counted else f"{flops:.3g}" + (f" ({counted} of {len(c.flops)} runs)" if counted < len(c.flops) else "")
+        scores = "-" if not np.isfinite(c.mean) else mean_std(c.mean, c.std, len(c.seeds))
+        if ref is not None and taken > np.mean(ref.env_steps) and c.equal_data is not None and np.isfinite(c.equal_data).all():
+            n = len(c.seeds)
+            spread = float(np.std(c.equal_data, ddof=1)) if n > 1 else 0.0
+            scores += (f" / {mean_std(float(np.mean(c.equal_data)), spread, n)} "
+                       f"({', '.join(str(int(x)) for x in c.equal_data_steps)})")
         out.append(f"| {c.env} | {cell_label(c)} | {c.steps} | {taken:.0f} | "
-                   f"{percent(taken, np.mean(ref.env_steps)) if ref else '-'} | {shown} | "
+                   f"{percent(taken, np.mean(ref.env_steps)) if ref else '-'} | {scores} | {shown} | "
                    f"{percent(flops, logged_mean(ref.flops)) if ref else '-'} |")
     return "\n".join(out) + "\n"
 
@@ -645,6 +669,9 @@ def write_csv(path: str, cells: Dict[tuple, Cell], paper: dict):
                      "variant": c.variant, "steps": c.steps, "seeds": " ".join(map(str, c.seeds)), "n": len(c.seeds),
                      "final_mean": float(np.mean(c.finals)), "normalized_mean": c.mean, "normalized_std": c.std,
                      "env_steps_taken": float(np.mean(c.env_steps)),
+                     "normalized_equal_data_mean": float(np.mean(c.equal_data)) if np.isfinite(c.equal_data).all() else "",
+                     "normalized_equal_data_std": (float(np.std(c.equal_data, ddof=1)) if len(c.seeds) > 1 else 0.0)
+                     if np.isfinite(c.equal_data).all() else "",
                      "train_flops": logged_mean(c.flops) if np.isfinite(c.flops).any() else "",
                      "paper_table": p[0] if p else "", "paper_mean": p[1] if p else "", "paper_std": p[2] if p else ""})
     save_atomic(path, to_csv(rows))

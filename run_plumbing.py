@@ -72,6 +72,27 @@ def fail(msg: str):
     raise SystemExit(f"error: {msg}")
 
 
+# --- The command line ---------------------------------------------------------------------------------------
+def cli(args_type: type):
+    """tyro.cli(Args), with each flag's help as one paragraph: the docstrings' continuation lines are indented as
+    the code is, which tyro (1.0, pinned) prints as line breaks in the middle of a sentence."""
+    import re
+
+    import tyro
+    from tyro import _strings
+
+    _strings.remove_single_line_breaks = lambda text: re.sub(r"[ \t]*\n[ \t]*", " ", text.strip())
+    return tyro.cli(args_type)
+
+
+def resolved(text: str):
+    """For a flag whose default depends on the method or the reading (None in Args): what --help prints in
+    place of "(default: None)", e.g. resolved("plad: 0.9; dense: 0")."""
+    import tyro
+
+    return tyro.conf.arg(help_behavior_hint=f"(default: {text})")
+
+
 # --- The flags: one definition of "given", and the checker of a script's table ---------------------------
 SEED_RANGE = 2**31  # --seed in [0, 2**31): numpy's global seed takes [0, 2**32), and the eval envs add 20000 at most
 

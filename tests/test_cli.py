@@ -94,3 +94,37 @@ def test_dqn_command_line():
                   "--total-timesteps", "300", "--learning-starts", "100", "--buffer-size", "500", "--batch-size", "8",
                   "--prune-start", "100", "--prune-end", "200", "--prune-freq", "50")
     assert (args["prune_method"], args["memory_reset"], args["dwr"]) == ("plad", False, True)
+
+
+def test_the_controls_the_help_names_run_as_it_says():
+    """--dwr's help said `--prune-method dense --dwr` was the dense-layernorm control; with dense the text's
+    reading applies, so that command trained Eq. 4 on the weights, not the LayerNorm. The command the help
+    names must resolve to the LayerNorm control, and be sweep.py's dense-layernorm method."""
+    import inspect
+    import re
+
+    import tyro
+
+    import plad_sac_jax as sac
+    import sweep
+    source = inspect.getsource(sac.Args)
+    doc = source[source.index("    dwr: "):]
+    doc = " ".join(doc[doc.index('"""') + 3:doc.index('"""', doc.index('"""') + 3)].split())
+    named = re.search(r"control is (--[^()]*?) \(", doc)
+    assert named, doc
+    argv = named.group(1).split()
+    args = sac.resolve_args(tyro.cli(sac.Args, args=argv + ["--env-id", "Hopper-v4"]))
+    assert sac.has_layer_norm(args) and args.prune_method == "dense"
+    assert tuple(argv) == sweep.METHODS["dense-layernorm"].flags
+
+
+def test_help_prints_the_resolved_defaults():
+    """21 flags said "(default: None)", with the real default (the method's or the reading's) somewhere in the text."""
+    out = run("plad_sac_jax.py", "--help", timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "(default: 0.9 for a sparse method, 0 for dense)" in " ".join(out.stdout.replace("│", " ").split())
+    flags_with_a_method_default = ("--target-sparsity", "--prune-start", "--memory-reset-interval", "--dwr-form", "--nstep ")
+    blocks = out.stdout.split("\n│ --")
+    for block in blocks:
+        if block.startswith(tuple(f.lstrip("-") for f in flags_with_a_method_default)):
+            assert "(default: None)" not in " ".join(block.replace("│", " ").split()), block

@@ -653,3 +653,18 @@ def test_another_network_than_dense_sacs_and_a_sparsity_not_reached_are_shown(tm
     report.main([str(tmp_path), "--no-plots", "--out", str(tmp_path / "r"), "--last-evals", "2"])
     text = (tmp_path / "r" / "report.md").read_text()
     assert "hidden_dim=1 (dense: 256)" in text and "(sparsity reached 0.720)" in text
+
+
+def test_a_cell_that_took_more_env_data_is_scored_at_equal_data_too(tmp_path):
+    """The report said a cell took 140% of dense SAC's env data and left the equal-data score to a script in
+    docs/. Here PlaD's refills put it at 3000 env steps by counted step 1500: at equal data (3000 env steps) it
+    is scored by its evaluation of step 1500 (mean of its last 2 by then: 0, 100 -> 50), dense SAC at 3000 (200,
+    400 -> 300): 16.7%, where the counted step gives 133.3% (300, 500 -> 400)."""
+    write_run(tmp_path, "dense", H, "dense", 1, [0, 100, 200, 400])
+    write_run(tmp_path, "plad", H, "plad", 1, [0, 100, 300, 500], scalars={"charts/extra_env_steps": {1000: 1500}})
+    report.main([str(tmp_path), "--no-plots", "--out", str(tmp_path / "r"), "--last-evals", "2"])
+    text = (tmp_path / "r" / "report.md").read_text()
+    line = next(x for x in text.splitlines() if x.startswith(f"| {H} | plad 0.9"))
+    assert "| 133.3 / 16.7 (1500) |" in line, line
+    rows = list(csv.DictReader(open(tmp_path / "r" / "report.csv")))
+    assert float(next(r for r in rows if r["method"] == "plad")["normalized_equal_data_mean"]) == pytest.approx(16.667, abs=0.01)
