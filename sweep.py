@@ -109,11 +109,11 @@ GRIDS: Dict[str, Grid] = {
                     doc="Section 4, Atari: dense DQN with a checkpoint every k=200k steps for wsr_probe.py"),
     "repro": Grid(("HalfCheetah-v4", "Hopper-v4"), ("dense", "plad-text", "plad", "magnitude", "rigl"), (0.9,),
                   seeds=(1, 2), total_timesteps=150_000,
-                  doc="the README's small reproduction: both readings of PlaD, Magnitude and RigL at 0.9, 2 seeds"),
+                  doc="a small reproduction (docs/reproducing.md): both readings of PlaD, Magnitude and RigL at 0.9, 2 seeds"),
 }
 
 # Steps per second of one training process, measured on one core of the 2-core Intel Xeon that
-# built this project (charts/SPS medians of the README's learning checks); --sps overrides.
+# built this project (charts/SPS medians of the learning checks in docs/experiments/); --sps overrides.
 MEASURED_SPS = {"dense": 101, "plad": 61, "plad-text": 87, "plad-no-dwr": 95, "plad-no-reset": 87,
                 "dense-layernorm": 78,  # dense's 101 x the LayerNorm's update-rate cost, 0.771 in benchmarks/sac_sps.py
                 "plad-small-buffer": 87, "random": 95, "magnitude": 95, "static": 90, "set": 88, "rigl": 82,
@@ -125,7 +125,7 @@ class Args:
     grid: tyro.conf.Positional[Literal["table1", "fig5", "fig6", "wsr-sac", "wsr-dmc", "wsr-dqn", "repro", "custom"]]
     """the experiment: table1, fig5 (= Tables 2-5), fig6 (and App. B.4), wsr-sac, wsr-dqn (Section 4), wsr-dmc
     (App. A, Fig. 23), repro
-    (the README's small reproduction), or custom (give --envs --methods --sparsities --seeds)"""
+    (a small reproduction, docs/reproducing.md), or custom (give --envs --methods --sparsities --seeds)"""
     script: Optional[str] = None
     """a copy of plad_sac_jax.py or plad_dqn_jax.py to run in place of the original for the grid's methods of its
     algorithm (docs/copy-and-modify.md): its runs are named ...__{its file name}, and report.py puts them beside
@@ -158,7 +158,7 @@ class Args:
     """local: runs at a time (None: one per core this process may use)"""
     pin: bool = True
     """local: pin each worker to its own core (XLA on a CPU otherwise splits kernels across cores, and two runs
-    wait on each other's core; see the README's Benchmarks)"""
+    wait on each other's core; see docs/benchmarks.md)"""
     gpus: int = 0
     """local: GPUs of this machine to share out, worker i on GPU i % gpus (CUDA_VISIBLE_DEVICES); with --gpus,
     --workers is best a small multiple of it. Every worker's JAX allocates GPU memory as it needs it, so several

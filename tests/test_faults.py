@@ -1,6 +1,6 @@
 """Bad input and damaged runs, typed as a user types them: one line naming the flag or file, a
 non-zero exit, nothing written. Each case below was accepted silently or ended in a traceback
-before (issue 22): a run name that escaped --runs-dir, a resume that ignored a flag given at its
+before: a run name that escaped --runs-dir, a resume that ignored a flag given at its
 default value, a resume to a total below the checkpoint's step, a refill smaller than a batch."""
 
 import dataclasses

@@ -269,7 +269,7 @@ def test_report_shows_one_seed_without_a_spread(tmp_path):
 
 
 def test_dense_layernorm_is_a_control_normalized_by_plain_dense_sac(tmp_path):
-    """The reference reading's LayerNorms in dense SAC (issue 24's control) must never be read as
+    """The reference reading's LayerNorms in dense SAC (the dense-layernorm control) must never be read as
     dense SAC, the 100% of an env: it gets its own label and row, in % of plain dense SAC."""
     runs = tmp_path / "runs"
     write_run(runs, "d1", H, "dense", 1, [0, 300])
