@@ -10,7 +10,8 @@ same rules as `plad_sac_jax.py` (`--prune-method {dense,plad,magnitude,random}`)
     python plad_dqn_jax.py --env-id BreakoutNoFrameskip-v4 --prune-method dense --track-wsr-freq 200000
 
 Reading order: Args, make_env, the Q-network, PlaD's parts, the DQN update, the training loop;
-after it the replay memory, the checks of the flags and the run plumbing.
+after it evaluating a saved model, the flag table, and what the run plumbing (run_plumbing.py) needs of
+this script. The replay memory is replay_buffers.py's.
 """
 
 import dataclasses

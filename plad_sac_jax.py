@@ -11,7 +11,10 @@ docs/readings.md). `--prune-method` and the toggles give the baselines and the a
     python plad_sac_jax.py --env-id Ant-v4 --target-sparsity 0.9
 
 Reading order: Args, make_env, the networks, PlaD's three parts, the baselines, the SAC update,
-the training loop; after it the replay buffer, the checks of the flags and the run plumbing.
+the training loop; after it evaluating a saved model, what the loop checks and counts, the diagnostics,
+RLx2's n-step target and dynamic buffer, the flag table, and what the run plumbing (run_plumbing.py: run
+folder, checkpoints, resume; a copier need not open it) needs of this script. Copying this file and
+changing it: docs/copy-and-modify.md.
 """
 
 import dataclasses
@@ -323,19 +326,6 @@ def prune(state: SACState, masks: PerNetwork, counts: PerNetwork, key: jax.Array
                           target_params=cp.apply_masks(state.target_params, new_masks.critic)), new_masks
 
 
-def check_pruned_zero(state: SACState, masks: PerNetwork, step: int):
-    """Eq. 3's invariant, checked after every mask change and every --log-freq steps: each raw tree is exactly 0
-    where its mask is (used_weights relies on it). A writer of parameters that does not re-mask un-prunes the
-    network silently; this stops the run in one line naming the tensor instead."""
-    for what, params, net_masks in (("actor", state.actor_params, masks.actor), ("critic", state.critic_params, masks.critic),
-                                    ("target critic", state.target_params, masks.critic)):
-        leaks = rp.unmasked_kernels(params, net_masks)
-        if leaks:
-            rp.fail(f"step {step}: the {what}'s {leaks[0]} holds nonzero weights where it is pruned: a writer of its "
-                    "parameters did not re-mask them (every write of raw weights, an optimizer step, the Polyak update, "
-                    "a prune, a topology update or one of yours, must end with cp.apply_masks)")
-
-
 # --- PlaD, part 3: dynamic weight rescaling (DWR) ------------------------------------------
 # Eq. 4 on the weights (--dwr-form weights): here and in common_prune.dwr. The reference code's
 # form, --dwr-form layernorm, is the LayerNorm inside the networks (hidden_layer).
@@ -540,29 +530,6 @@ def update(sac: SAC, state: SACState, masks: PerNetwork, batch):
 def used_weights_of(sac: SAC, state: SACState, masks: PerNetwork):
     return (used_weights(state.actor_params, masks.actor, sac.heads.actor, sac.args),
             used_weights(state.critic_params, masks.critic, sac.heads.critic, sac.args))
-
-
-# Training FLOPs as the sparse-training papers count them (RigL App. H, RLx2): forward passes of each
-# network at its density (common_prune.forward_flops), a backward pass as two (the inputs' gradient
-# and the weights'). Per input, one update: the actor nstep (soft_td_target) + 3 (actor_loss); each
-# critic 1 (target) + 3 (critic_loss) + 2 (actor_loss: no weight gradient). RigL's and RLx2's
-# topology update computes the same losses' gradients w.r.t. the dense weights (`weight_grads`).
-def network_flops(state: SACState, masks: PerNetwork) -> PerNetwork:
-    return PerNetwork(cp.forward_flops(state.actor_params, masks.actor), cp.forward_flops(state.critic_params, masks.critic))
-
-
-def update_flops(args, flops: PerNetwork, weight_grads: PerNetwork, nstep: int) -> float:
-    return args.batch_size * ((nstep + 2) * flops.actor + weight_grads.actor + 5 * flops.critic + weight_grads.critic)
-
-
-def network_heads(actor: Actor, qf: QNetwork, obs_dim: int, action_dim: int) -> PerNetwork:
-    """The output layers of actor and critics (kernel names), found from the networks' computation
-    (cp.output_layers), so that a layer added or renamed in Actor or QNetwork is still told from a head."""
-    obs, action = jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))
-    actor_params = jax.eval_shape(actor.init, jax.random.PRNGKey(0), obs)
-    qf_params = jax.eval_shape(qf.init, jax.random.PRNGKey(0), obs, action)
-    critic = rp.output_layers(qf.apply, qf_params, obs, action)
-    return PerNetwork(rp.output_layers(actor.apply, actor_params, obs), tuple(f"{m}/{k}" for m in ("qf1", "qf2") for k in critic))
 
 
 def has_layer_norm(args) -> bool:
@@ -853,6 +820,43 @@ def evaluate_saved_model(args) -> str:
           f"(min {returns.min():.1f}, max {returns.max():.1f}); sparsity actor {sparsity['actor']:.3f}, "
           f"critic {sparsity['critic']:.3f}" + (f"; videos in {os.path.join(run_dir, 'videos', 'eval-model')}" if args.capture_video else ""))
     return run_dir
+
+
+# --- What the loop checks and counts: Eq. 3's invariant, the output layers, the training FLOPs ----------------
+def check_pruned_zero(state: SACState, masks: PerNetwork, step: int):
+    """Eq. 3's invariant, checked after every mask change and every --log-freq steps: each raw tree is exactly 0
+    where its mask is (used_weights relies on it). A writer of parameters that does not re-mask un-prunes the
+    network silently; this stops the run in one line naming the tensor instead."""
+    for what, params, net_masks in (("actor", state.actor_params, masks.actor), ("critic", state.critic_params, masks.critic),
+                                    ("target critic", state.target_params, masks.critic)):
+        leaks = rp.unmasked_kernels(params, net_masks)
+        if leaks:
+            rp.fail(f"step {step}: the {what}'s {leaks[0]} holds nonzero weights where it is pruned: a writer of its "
+                    "parameters did not re-mask them (every write of raw weights, an optimizer step, the Polyak update, "
+                    "a prune, a topology update or one of yours, must end with cp.apply_masks)")
+
+
+def network_heads(actor: Actor, qf: QNetwork, obs_dim: int, action_dim: int) -> PerNetwork:
+    """The output layers of actor and critics (kernel names), found from the networks' computation
+    (cp.output_layers), so that a layer added or renamed in Actor or QNetwork is still told from a head."""
+    obs, action = jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))
+    actor_params = jax.eval_shape(actor.init, jax.random.PRNGKey(0), obs)
+    qf_params = jax.eval_shape(qf.init, jax.random.PRNGKey(0), obs, action)
+    critic = rp.output_layers(qf.apply, qf_params, obs, action)
+    return PerNetwork(rp.output_layers(actor.apply, actor_params, obs), tuple(f"{m}/{k}" for m in ("qf1", "qf2") for k in critic))
+
+
+# Training FLOPs as the sparse-training papers count them (RigL App. H, RLx2): forward passes of each
+# network at its density (common_prune.forward_flops), a backward pass as two (the inputs' gradient
+# and the weights'). Per input, one update: the actor nstep (soft_td_target) + 3 (actor_loss); each
+# critic 1 (target) + 3 (critic_loss) + 2 (actor_loss: no weight gradient). RigL's and RLx2's
+# topology update computes the same losses' gradients w.r.t. the dense weights (`weight_grads`).
+def network_flops(state: SACState, masks: PerNetwork) -> PerNetwork:
+    return PerNetwork(cp.forward_flops(state.actor_params, masks.actor), cp.forward_flops(state.critic_params, masks.critic))
+
+
+def update_flops(args, flops: PerNetwork, weight_grads: PerNetwork, nstep: int) -> float:
+    return args.batch_size * ((nstep + 2) * flops.actor + weight_grads.actor + 5 * flops.critic + weight_grads.critic)
 
 
 # --- Diagnostics, logged every --log-freq steps on a batch of their own RNG ------------------------

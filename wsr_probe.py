@@ -38,7 +38,11 @@ import replay_buffers
 import run_plumbing as rp
 
 SCRIPTS = {"sac": sac, "dqn": dqn}  # the checkpoint's "algorithm" -> the script that wrote it
-SUPPORTED_FORMATS = {"sac": (1, 2, sac.SCRIPT.checkpoint_format), "dqn": (1, 2, dqn.SCRIPT.checkpoint_format)}  # 1: before the buffer; 2: before one loop state
+# Flags that never make two runs different configurations (seeds, bookkeeping, logging, output)
+NOT_A_SETTING = {"seed", "exp_name", "run_name", "runs_dir", "resume", "eval_freq", "eval_episodes", "log_freq",
+                 "progress_freq", "checkpoint_freq", "keep_checkpoints", "save_model", "capture_video", "video_freq",
+                 "eval_model", "eval_epsilon", "track", "wandb_project_name", "wandb_entity"}
+SUPPORTED_FORMATS = {"sac": (1, 2, sac.SCRIPT.checkpoint_format), "dqn": (1, 2, 3, dqn.SCRIPT.checkpoint_format)}  # 1: before the buffer; 2: before one loop state; 3 (DQN): its env state a pickle, never unpickled here
 POLICY = {"sac": "actor", "dqn": "q_network"}  # the network `feasible` prunes
 WSR_MEMBERS = {"actor": (), "critic": sac.WSR_MEMBERS["critic"], "q_network": ()}
 
@@ -174,6 +178,7 @@ def run_curves(run_dir: str, k: int, batch_size: int = 256, seed: int = 0) -> Li
     gradients of a fixed batch, App. A)."""
     check_enough_checkpoints(run_dir, k)
     ckpts = [load_checkpoint(p) for p in checkpoint_paths(run_dir)]
+    note_gaps(run_dir, [c.step for c in ckpts])
     if ckpts[-1].algorithm == "sac":
         probe_gradients(run_dir, ckpts, batch_size, seed)
     rows = []
@@ -289,6 +294,23 @@ def check_one_configuration(runs: List[str]):
     if len(kinds) > 1:
         fail("the runs of one curve must be seeds of one configuration; these differ: " + "; ".join(
             f"{', '.join(rs)} ({a}, {env}, {method}, sparsity {sparsity})" for (a, env, method, sparsity), rs in kinds.items()))
+    settings = [{k: v for k, v in vars(load_checkpoint(checkpoint_paths(r)[-1]).args).items() if k not in NOT_A_SETTING}
+                for r in runs]
+    differ = sorted(k for k in settings[0] if len({json.dumps(s.get(k)) for s in settings}) > 1)
+    if differ:  # (runs of other hidden sizes or lengths were averaged as seeds of one curve)
+        fail("the runs of one curve must be seeds of one configuration; they differ in " + ", ".join(
+            f"--{k.replace('_', '-')} ({', '.join(str(s.get(k)) for s in settings)})" for k in differ))
+
+
+def note_gaps(run_dir: str, steps: List[int]):
+    """A checkpoint deleted from the middle of a run makes one WSR span two intervals: said, not hidden."""
+    gaps = np.diff(steps)
+    if len(gaps) and len(set(gaps.tolist())) > 1:
+        usual = int(gaps.min())  # (the interval the run checkpointed at; a deleted one leaves a multiple of it)
+        for before, after, gap in zip(steps, steps[1:], gaps):
+            if gap != usual:
+                print(f"note: {run_dir}: {gap} steps between the checkpoints of steps {before} and {after}, where the "
+                      f"others are {usual} apart (a checkpoint deleted?): the WSR at {after} spans {gap / usual:g} intervals")
 
 
 def curves(runs: Positional[List[str]], k: int = 1, out: Optional[str] = None, batch_size: int = 256, seed: int = 0):

@@ -144,14 +144,15 @@ def test_prune_one_shot_reaches_the_ratio_by_magnitude():
     np.testing.assert_array_equal(pruned["b"], np.ones(5))
 
 
-def write_checkpoint(run_dir, step, actor_kernel, critic_kernel, version=sac.SCRIPT.checkpoint_format, env_id="Hopper-v4"):
+def write_checkpoint(run_dir, step, actor_kernel, critic_kernel, version=sac.SCRIPT.checkpoint_format, env_id="Hopper-v4",
+                     **flags):
     """A hand-made checkpoint of a dense run: one kernel per network."""
     actor = {"params": {"fc1": {"kernel": actor_kernel, "bias": np.zeros(actor_kernel.shape[1])}}}
     critic = {"qf1": {"params": {"fc1": {"kernel": critic_kernel, "bias": np.zeros(1)}}},
               "qf2": {"params": {"fc1": {"kernel": critic_kernel, "bias": np.zeros(1)}}}}
     none = lambda t: jax.tree_util.tree_map(lambda _: None, t)  # noqa: E731
     payload = {"format_version": version, "algorithm": "sac", "step": step,
-               "args": json.dumps(dataclasses.asdict(sac.Args(prune_method="dense", env_id=env_id))),
+               "args": json.dumps(dataclasses.asdict(sac.Args(prune_method="dense", env_id=env_id, **flags))),
                "state": {"actor_params": actor, "critic_params": critic}, "masks": {"actor": none(actor), "critic": none(critic)}}
     os.makedirs(os.path.join(run_dir, "checkpoints"), exist_ok=True)
     with open(os.path.join(run_dir, "checkpoints", f"step_{step:08d}.msgpack"), "wb") as f:
@@ -302,3 +303,18 @@ def test_no_feasible_ratio_is_reported_for_a_policy_whose_return_is_0():
     """Every pruned policy "kept 95%" of a return of 0, so the largest ratio was reported as feasible."""
     assert math.isnan(wsr_probe.feasible_ratio([0.0, 0.5, 0.9], np.array([0.0, 0.0, -1.0]), 0.95))
     assert wsr_probe.feasible_ratio([0.0, 0.5, 0.9], np.array([100.0, 96.0, 10.0]), 0.95) == 0.5
+
+
+def test_curves_refuses_seeds_of_other_settings_and_notes_a_gap(tmp_path, capsys):
+    """Runs of other hidden sizes or lengths were averaged as seeds of one curve; a checkpoint deleted from the
+    middle made one WSR span two intervals, silently."""
+    for name, flags in (("a", {}), ("wide", {"hidden_dim": 512}), ("long", {"total_timesteps": 2_000_000})):
+        for step in (100, 200, 300):
+            write_checkpoint(str(tmp_path / name), step, np.ones((1, 2)) * step, np.ones((2, 1)), **flags)
+    for other, flag in (("wide", "--hidden-dim"), ("long", "--total-timesteps")):
+        with pytest.raises(SystemExit, match=f"they differ in {flag}"):
+            wsr_probe.curves([str(tmp_path / "a"), str(tmp_path / other)], out=str(tmp_path / "out"))
+    os.remove(tmp_path / "a" / "checkpoints" / "step_00000200.msgpack")
+    write_checkpoint(str(tmp_path / "a"), 400, np.ones((1, 2)) * 400, np.ones((2, 1)))
+    wsr_probe.run_curves(str(tmp_path / "a"), k=1)
+    assert "200 steps between the checkpoints of steps 100 and 300, where the others are 100 apart" in capsys.readouterr().out
