@@ -605,7 +605,8 @@ SCRIPT = rp.Script(
     rows_dir="memory", args_type=Args, resolve_args=resolve_args, run_label=run_label,
     resumable_flags=("total_timesteps", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
                      "keep_checkpoints", "save_model", "track", "wandb_project_name", "wandb_entity"),
-    eval_model_flags=("eval_episodes", "capture_video", "eval_epsilon"))
+    eval_model_flags=("eval_episodes", "capture_video", "eval_epsilon"),
+    older_formats={3: "its env state is a pickle, which loading could run as code: start the run again"})
 
 
 def checkpoint_payload(args, loop, state, masks, acting_weights, probe_batch, wsr_reference, obs, pending, rb,

@@ -61,6 +61,7 @@ class Script:
     run_label: Callable  # Args -> the method part of the default run name ("plad0.9")
     resumable_flags: tuple  # the flags a --resume may change; the rest must match the run's
     eval_model_flags: tuple = ("eval_episodes", "capture_video")  # the flags --eval-model takes
+    older_formats: Optional[dict] = None  # format -> why this script refuses it (said with the refusal)
 
 
 EXIT_STOPPED = 75  # stopped by a signal after writing a checkpoint: resume it (EX_TEMPFAIL)
@@ -338,8 +339,9 @@ def load_checkpoint_file(path: str, script: Script) -> dict:
     corrupt; one line (SystemExit) if it is another script's or another format's."""
     ckpt = read_checkpoint(path)
     if ckpt.get("algorithm") != script.algorithm or ckpt.get("format_version") != script.checkpoint_format:
+        why = (script.older_formats or {}).get(ckpt.get("format_version")) if ckpt.get("algorithm") == script.algorithm else None
         fail(f"--resume: checkpoint {path} is format {ckpt.get('format_version')!r} of {ckpt.get('algorithm')!r}; "
-             f"{script.file} resumes format {script.checkpoint_format} of {script.algorithm!r}")
+             f"{script.file} resumes format {script.checkpoint_format} of {script.algorithm!r}" + (f" ({why})" if why else ""))
     ROWS_DIR = script.rows_dir
     for f in ckpt["buffer"]["files"]:
         rows = os.path.join(os.path.dirname(path), ROWS_DIR, f)
@@ -837,15 +839,27 @@ def check_mujoco_env_id(env_id: str):
 # --- Evaluation envs and videos (SAC: gymnasium MuJoCo and the DeepMind Control Suite) --------------------------
 def check_rendering(env_id: str):
     """--capture-video: MuJoCo renders headless with EGL here (osmesa fails); one line, before anything is written."""
+    import gc
+
     os.environ.setdefault("MUJOCO_GL", "egl")
+    problem = None
+    # (a renderer that failed half-made raises in its __del__ as it is collected: that traceback is no news)
+    hook, sys.unraisablehook = sys.unraisablehook, lambda unraisable: None
     try:
         probe = gym_make(env_id, render_mode="rgb_array")
         probe.reset(seed=0)
         probe.render()
         probe.close()
     except Exception as e:  # (the GL backends raise many kinds)
-        fail(f"--capture-video: {env_id} cannot render with MUJOCO_GL={os.environ['MUJOCO_GL']} ({type(e).__name__}: {e}); "
-             "try another MUJOCO_GL (egl, osmesa, glfw) or drop --capture-video")
+        problem = f"{type(e).__name__}: {e}"
+    finally:
+        probe = None
+        gc.collect()
+        sys.unraisablehook = hook
+    if problem is None:
+        return
+    fail(f"--capture-video: {env_id} cannot render with MUJOCO_GL={os.environ['MUJOCO_GL']} ({problem}); "
+         "try another MUJOCO_GL (egl, osmesa, glfw) or drop --capture-video")
 
 
 def make_eval_envs(args, video_dir: str, video: dict) -> gym.vector.SyncVectorEnv:

@@ -287,3 +287,39 @@ def test_a_mujoco_gl_that_does_not_load_is_one_line(tmp_path):
     assert out.returncode != 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
     assert out.stderr.strip().splitlines()[-1].startswith("error: --env-id Hopper-v4: the env cannot be made")
     assert not (tmp_path / "runs").exists()
+
+
+def test_a_checkpoint_that_cannot_be_opened_is_refused_not_skipped(tmp_path):
+    """An unreadable newest checkpoint was called "truncated or corrupt" and skipped, so that a later checkpoint
+    would overwrite an intact file. (As root no permission stops a read: a folder in its place stands for any
+    file that open() refuses.)"""
+    (tmp_path / "checkpoints" / "step_00000200.msgpack").mkdir(parents=True)
+    with pytest.raises(SystemExit) as exc:
+        rp.newest_complete_checkpoint(str(tmp_path), sac.SCRIPT)
+    assert "cannot be opened" in str(exc.value) and "left as it is" in str(exc.value)
+
+
+def test_report_lists_a_run_whose_events_cannot_be_read(tmp_path, monkeypatch):
+    """report.py on an unreadable events file ended in a PermissionError traceback."""
+    import report
+    run_dir = tmp_path / "r"
+    run_dir.mkdir()
+    (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(sac.resolve_args(sac.Args(
+        env_id="Hopper-v4", prune_method="dense", total_timesteps=3000, learning_starts=500)))))
+
+    def unreadable(path):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(report, "read_scalars", unreadable)
+    unread = []
+    assert report.load_runs((str(tmp_path),), unread) == [] and "its events cannot be read (Permission denied)" in unread[0][1]
+
+
+def test_a_renderer_that_fails_half_made_is_one_line(tmp_path):
+    """MUJOCO_GL=glx --capture-video gave the right line after a 9-line "Exception ignored" traceback (the
+    half-made renderer's __del__)."""
+    out = subprocess.run([sys.executable, "plad_sac_jax.py", *SCRIPTS["sac"][2], "--capture-video", "--eval-freq", "500",
+                          "--runs-dir", str(tmp_path / "runs")], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "MUJOCO_GL": "glx"})
+    assert_one_line_error(out, "--capture-video", "MUJOCO_GL=glx")
+    assert not (tmp_path / "runs").exists()
