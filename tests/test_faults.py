@@ -323,3 +323,20 @@ def test_a_renderer_that_fails_half_made_is_one_line(tmp_path):
                          env={**os.environ, "MUJOCO_GL": "glx"})
     assert_one_line_error(out, "--capture-video", "MUJOCO_GL=glx")
     assert not (tmp_path / "runs").exists()
+
+
+def test_buffer_rows_of_another_run_or_another_shape_are_refused(tmp_path, tiny_run):
+    """Foreign buffer rows (another run of the same env) were accepted, and the resumed run then differed from the
+    uninterrupted one; rows of another env gave a shape-mismatch traceback."""
+    import glob
+    for case in ("another run", "another shape"):
+        r = copy_of(tiny_run, tmp_path, name=case.replace(" ", "_"))
+        rows = sorted(glob.glob(str(r / "checkpoints" / "buffer" / "*.npz")))[-1]
+        saved = dict(np.load(rows))
+        if case == "another run":
+            saved["run_id"] = np.str_("f" * 32)
+        else:
+            saved["obs"] = np.zeros((len(saved["obs"]), 27), np.float32)  # (Ant's observations in a Hopper run)
+        np.savez(rows, **saved)
+        out = run("plad_sac_jax.py", "--resume", str(r))
+        assert_one_line_error(out, "buffer file", "belongs to run" if case == "another run" else "cannot be used")

@@ -7,10 +7,12 @@ scratch=${1:?usage: bash tools/readme_commands.sh SCRATCH_DIR}
 repo=$(pwd)
 mkdir -p "$scratch" && cd "$scratch" || exit 1
 lscpu | grep "Model name"
+n=0
 timed() {
   local start=$SECONDS
-  (cd "$scratch" && "$@") > "$scratch/$(echo "$*" | tr -c 'a-zA-Z0-9' '_' | cut -c1-80).log" 2>&1
-  echo "rc=$? $((SECONDS - start)) s: $*"
+  n=$((n + 1))
+  (cd "$scratch" && "$@") > "$scratch/command_$n.log" 2>&1
+  echo "rc=$? $((SECONDS - start)) s (log: command_$n.log): $*"
 }
 P="python $repo/plad_sac_jax.py"
 D="python $repo/plad_dqn_jax.py"
