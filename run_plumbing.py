@@ -5,7 +5,9 @@ TRY NOT TO MODIFY. The run folder and its name, the TensorBoard event writer, W&
 checksums, the buffer's row files, keeping the last N), exact resume, the lock that makes one process the
 run folder's only writer, stop signals, the NaN stop, atomic writes, reading a saved model for
 --eval-model, the env state that exact resume needs (gymnasium MuJoCo, the DeepMind Control Suite, ALE),
-and the generic checks of the flags (one definition of a flag "given", the ranges of a script's table).
+making the MuJoCo envs and the evaluation envs, the Atari wrappers gymnasium lacks, the command line and the
+generic checks of the flags (one definition of a flag "given", the ranges and parts of a script's table), and
+the checks of the invariants a copied script could break silently (pruned weights exactly 0, output layers).
 
 A script gives what is its own as arguments, never as globals: a `Script` (its file, algorithm, checkpoint
 format, the folder of its buffer rows, its `Args`, `resolve_args`, `run_label` and the flags a resume may

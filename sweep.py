@@ -333,6 +333,24 @@ def plan(run: Run, sweep_dir: str, args: Args) -> Tuple[str, List[str]]:
     return "start", python + list(run.flags) + ckpt + ["--runs-dir", os.path.join(sweep_dir, "runs"), "--run-name", run.name]
 
 
+def writer_of(run_dir: str) -> Optional[str]:
+    """Who holds the run folder's writer lock (run_plumbing.hold_lock), or None: a live training process of an
+    earlier sweep (its parent killed) still writing it."""
+    import fcntl
+
+    path = os.path.join(run_dir, "writer.lock")
+    if not os.path.exists(path):
+        return None
+    with open(path, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.seek(0)
+            return f.read().strip() or "another process"
+        fcntl.flock(f, fcntl.LOCK_UN)
+    return None
+
+
 def move_aside(run_dir: str):
     if os.path.isdir(run_dir) and not has_checkpoint(run_dir):
         for i in range(1, 1000):
@@ -468,6 +486,10 @@ def run_once(run: Run, sweep_dir: str, args: Args, core: Optional[int], gpu: Opt
     action, cmd = plan(run, sweep_dir, args)
     if action == "skip":
         return 0
+    holder = writer_of(os.path.join(sweep_dir, "runs", run.name))
+    if holder is not None:  # (a worker of an earlier sweep whose parent was killed: never a second writer beside it)
+        say(f"busy   {run.name}: its folder is being written by {holder}; stop that process, then rerun the sweep")
+        return 1
     if action == "start":
         move_aside(os.path.join(sweep_dir, "runs", run.name))
     log_path = os.path.join(sweep_dir, "logs", f"{run.name}.log")
@@ -556,6 +578,9 @@ class TrainingJob:
         action, cmd = plan(self.run, self.sweep_dir, self.args)
         if action == "skip":
             return "done"
+        holder = writer_of(os.path.join(self.sweep_dir, "runs", self.run.name))
+        if holder is not None:
+            raise RuntimeError(f"{self.run.name}: its folder is being written by {holder}; stop that process first")
         if action == "start":
             move_aside(os.path.join(self.sweep_dir, "runs", self.run.name))
         with open(os.path.join(self.sweep_dir, "logs", f"{self.run.name}.log"), "a") as log:

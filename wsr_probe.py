@@ -305,10 +305,12 @@ def check_one_configuration(runs: List[str]):
 def note_gaps(run_dir: str, steps: List[int]):
     """A checkpoint deleted from the middle of a run makes one WSR span two intervals: said, not hidden."""
     gaps = np.diff(steps)
+    gaps = gaps[gaps > 0]  # (a stop signal's checkpoint may share a step with a periodic one)
     if len(gaps) and len(set(gaps.tolist())) > 1:
         usual = int(gaps.min())  # (the interval the run checkpointed at; a deleted one leaves a multiple of it)
-        for before, after, gap in zip(steps, steps[1:], gaps):
-            if gap != usual:
+        for before, after in zip(steps, steps[1:]):
+            gap = after - before
+            if gap > usual:
                 print(f"note: {run_dir}: {gap} steps between the checkpoints of steps {before} and {after}, where the "
                       f"others are {usual} apart (a checkpoint deleted?): the WSR at {after} spans {gap / usual:g} intervals")
 

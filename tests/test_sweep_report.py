@@ -5,6 +5,7 @@ settings or step counts averaged together, an IQM or probability of improvement 
 and unfinished or missing runs dropped without a word."""
 
 import csv
+import hashlib
 import json
 import os
 import signal
@@ -593,9 +594,10 @@ def test_report_shows_the_env_data_and_plasticity_of_each_cell_and_plots_against
     write_run(tmp_path, "dense3", H, "dense", 3, [0, 100, 350, 350])  # (nor this one: the cell's mean is over two)
     report.main([str(tmp_path), "--last-evals", "2", "--x", "env-steps-taken", "--bootstrap-reps", "50"])
     text = open(tmp_path / "report" / "report.md").read()
-    assert "| HalfCheetah-v4 | plad 0.9 | 3000 | 4000 | 133.3% | 3e+14 | 20.0% |" in text  # of dense's mean 1.5e15
-    assert "| HalfCheetah-v4 | dense | 3000 | 3000 | 100.0% | 1.5e+15 (2 of 3 runs) | 100.0% |" in text
-    assert "| HalfCheetah-v4 | magnitude 0.9 | 3000 | 3000 | 100.0% | - | - |" in text
+    # (plad took more env data: its score at equal data beside the counted one, at its 1500-step evaluation)
+    assert "| HalfCheetah-v4 | plad 0.9 | 3000 | 4000 | 133.3% | 100.0 ± 0.0 / 14.3 ± 0.0 (1500, 1500) | 3e+14 | 20.0% |" in text
+    assert "| HalfCheetah-v4 | dense | 3000 | 3000 | 100.0% | 100.0 ± 0.0 | 1.5e+15 (2 of 3 runs) | 100.0% |" in text
+    assert "| HalfCheetah-v4 | magnitude 0.9 | 3000 | 3000 | 100.0% | 100.0 | - | - |" in text
     assert "| HalfCheetah-v4 | plad 0.9 (n=2) | 0.300 ± 0.141 |" in text
     rows = list(csv.DictReader(open(tmp_path / "report" / "plasticity.csv")))
     plad = next(r for r in rows if r["method"] == "plad" and r["metric"] == "dormant_tau0.025")
@@ -668,3 +670,25 @@ def test_a_cell_that_took_more_env_data_is_scored_at_equal_data_too(tmp_path):
     assert "| 133.3 / 16.7 (1500) |" in line, line
     rows = list(csv.DictReader(open(tmp_path / "r" / "report.csv")))
     assert float(next(r for r in rows if r["method"] == "plad")["normalized_equal_data_mean"]) == pytest.approx(16.667, abs=0.01)
+
+
+def test_a_sweep_never_starts_a_second_writer_beside_a_live_one(tmp_path, capsys):
+    """After kill -9 of a sweep's parent its worker lives on; a rerun of the sweep resumed (or restarted) the
+    same run beside it. The worker holds the run folder's lock: the rerun leaves that run to it, in one line."""
+    import subprocess
+    import sys as _sys
+    run_dir = tmp_path / "runs" / f"Hopper-v4__dense__s1__x{hashlib.sha1(b'--learning-starts 500').hexdigest()[:6]}"
+    run_dir.mkdir(parents=True)
+    holder = subprocess.Popen([_sys.executable, "-c", "import run_plumbing as rp, sys, time; rp.hold_lock(sys.argv[1]); "
+                               "print('held', flush=True); time.sleep(120)", str(run_dir)], cwd=ROOT, stdout=subprocess.PIPE,
+                              text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        rc = sweep.main(["custom", "--envs", "Hopper-v4", "--methods", "dense", "--seeds", "1", "--total-timesteps", "2000",
+                         "--sweep-dir", str(tmp_path), "--retries", "0", "--workers", "1", "--", "--learning-starts", "500"])
+        out = capsys.readouterr().out
+        assert rc != 0 and f"busy   {run_dir.name}: its folder is being written by pid {holder.pid}" in out
+        assert os.listdir(run_dir) == ["writer.lock"] and not os.path.exists(f"{run_dir}.incomplete-1")
+    finally:
+        holder.kill()
+        holder.wait()
