@@ -17,6 +17,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import plasticity as pl  # noqa: E402
+import replay_buffers  # noqa: E402
 import plad_sac_jax as sac  # noqa: E402
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -35,7 +36,7 @@ for env, (obs_dim, act_dim) in SHAPES.items():
         args = sac.resolve_args(sac.Args(env_id=env, **kw))
         agent = sac.make_sac(args, obs_dim, act_dim, np.ones(act_dim), np.zeros(act_dim))
         rng = np.random.default_rng(0)
-        batch = sac.Batch(rng.standard_normal((256, obs_dim), np.float32), rng.uniform(-1, 1, (256, act_dim)).astype(np.float32),
+        batch = replay_buffers.Batch(rng.standard_normal((256, obs_dim), np.float32), rng.uniform(-1, 1, (256, act_dim)).astype(np.float32),
                           rng.standard_normal(256).astype(np.float32), rng.standard_normal((256, obs_dim), np.float32),
                           np.zeros(256, np.float32), np.zeros(256, np.float32))
         state, masks = agent.state, agent.masks
