@@ -121,7 +121,7 @@ def test_the_guides_patch_runs_sweeps_and_reports_beside_the_original(tmp_path):
     assert out.returncode == 0, out.stderr
     tiny = ["--learning-starts", "500", "--batch-size", "32", "--hidden-dim", "16", "--eval-freq", "500",
             "--eval-episodes", "2", "--buffer-size", "5000", "--progress-freq", "1000"]
-    grid = ["custom", "--envs", "Hopper-v4", "--sparsities", "0.9", "--seeds", "1", "--total-timesteps", "2000"]
+    grid = ["custom", "--envs", "Hopper-v4", "--sparsities", "0.9", "--seeds", "1", "--total-timesteps", "1500"]
     for folder, extra in (("original", ["--methods", "dense", "plad-text"]),
                           ("copy", ["--methods", "plad-text", "--script", str(tmp_path / "my_sac_variant.py")])):
         out = subprocess.run([sys.executable, "sweep.py", *grid, *extra, "--sweep-dir", str(tmp_path / folder), "--", *tiny],
