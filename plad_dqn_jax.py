@@ -10,7 +10,8 @@ same rules as `plad_sac_jax.py` (`--prune-method {dense,plad,magnitude,random}`)
     python plad_dqn_jax.py --env-id BreakoutNoFrameskip-v4 --prune-method dense --track-wsr-freq 200000
 
 Reading order: Args, make_env, the Q-network, PlaD's parts, the DQN update, the training loop;
-after it evaluating a saved model, the flag table, and what the run plumbing (run_plumbing.py) needs of
+after it what the loop carries (LoopState) and what it checks and measures (the invariant, FLOPs, probe
+gradient, diagnostics), evaluating a saved model, the flag table, and what the run plumbing (run_plumbing.py) needs of
 this script. The replay memory is replay_buffers.py's.
 """
 
@@ -214,17 +215,6 @@ def prune(state: DQNState, masks: dict, counts: dict, key: jax.Array, args):
                     state.opt_state), new_masks
 
 
-def check_pruned_zero(state: DQNState, masks: dict, step: int):
-    """Eq. 3's invariant, checked after every mask change and every --log-freq steps (as in plad_sac_jax.py):
-    the online and target weights are exactly 0 where the masks are; one line naming the tensor if not."""
-    for what, params in (("Q-network", state.q_params), ("target network", state.target_params)):
-        leaks = rp.unmasked_kernels(params, masks)
-        if leaks:
-            rp.fail(f"step {step}: the {what}'s {leaks[0]} holds nonzero weights where it is pruned: a writer of its "
-                    "parameters did not re-mask them (every write of raw weights, an optimizer step, a prune or one "
-                    "of yours, must end with cp.apply_masks)")
-
-
 # --- PlaD, part 3: dynamic weight rescaling (Eq. 4; common_prune.dwr) -----------------------------
 def used_weights(raw: dict, masks: dict, heads: tuple, args) -> dict:
     """The weights the Q-network computes with (masks, and DWR with --dwr; the head only masked by default).
@@ -268,34 +258,6 @@ def update(dqn: DQN, state: DQNState, masks: dict, batch):
     return state._replace(q_params=q_params, opt_state=opt_state), used_weights(q_params, masks, dqn.heads, dqn.args), loss, q_mean
 
 
-# Training FLOPs as plad_sac_jax.py counts them (common_prune.forward_flops, a conv weight once per output
-# position): per input, one update is the online network's forward and backward (3 passes) and the
-# target network's forward (1); acting, the probe gradient and the diagnostics are not counted.
-def update_flops(args, dqn: DQN, masks: dict) -> float:
-    return args.batch_size * 4 * cp.forward_flops(dqn.state.q_params, masks, dqn.conv_positions)  # (shapes: any params)
-
-
-def probe_gradient(dqn: DQN, state: DQNState, masks: dict, batch):
-    """The TD-loss gradient on the fixed probe batch, w.r.t. the weights as the network uses them."""
-    online_used = used_weights(state.q_params, masks, dqn.heads, dqn.args)
-    target_used = used_weights(state.target_params, masks, dqn.heads, dqn.args)
-    return jax.grad(lambda p: td_loss(dqn, p, target_used, batch)[0])(online_used)
-
-
-def diagnostics(dqn: DQN, state: DQNState, masks: dict, batch) -> dict:
-    """The plasticity metrics of common_prune on a batch: dormant units of every hidden layer (a
-    conv layer's channels are its units), srank, effective rank and norm of fc1's features, the
-    parameter norm, and the norm of the TD-loss gradient w.r.t. the raw weights."""
-    used = used_weights(state.q_params, masks, dqn.heads, dqn.args)
-    _, inter = dqn.q_network.apply(used, batch.obs, capture_intermediates=True, mutable=["intermediates"])
-    activation = ACTIVATIONS[dqn.args.activation]
-    hidden = {name.split("/")[0]: activation(inter["intermediates"][name.split("/")[0]]["__call__"][0])
-              for name in cp.named_kernels(used) if name not in dqn.heads}  # every layer but the output layer
-    target_used = used_weights(state.target_params, masks, dqn.heads, dqn.args)
-    grads = jax.grad(lambda raw: td_loss(dqn, used_weights(raw, masks, dqn.heads, dqn.args), target_used, batch)[0])(state.q_params)
-    return {**pl.activation_metrics([hidden], "q_network"), **pl.norm_metrics(state.q_params, grads, "q_network")}
-
-
 def greedy(dqn: DQN, acting_weights, obs):
     return jnp.argmax(dqn.q_network.apply(acting_weights, obs), axis=-1)
 
@@ -321,19 +283,6 @@ def make_dqn(args, n_actions: int, obs: np.ndarray) -> DQN:
 
 def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> float:
     return max(end_e, start_e + (end_e - start_e) * t / duration)
-
-
-@dataclass
-class LoopState:
-    """What the training loop carries from one step to the next besides the agent, the memory and the
-    env; a checkpoint stores it whole."""
-    global_step: int = 0
-    grad_steps: int = 0
-    memory_resets: int = 0
-    mask_updates: int = 0
-    prune_due: bool = False  # a mask update of the schedule waits for the next gradient step
-    last_return: float = float("nan")
-    train_flops: float = 0.0  # update_flops summed over the run
 
 
 def train(args, resumed: Optional[dict], stop) -> str:
@@ -482,6 +431,59 @@ def train(args, resumed: Optional[dict], stop) -> str:
     run.finish(serialization.to_bytes(used_weights(state.q_params, masks, agent.heads, args)) if args.save_model else None)
     env.close()
     return run.dir
+
+
+@dataclass
+class LoopState:
+    """What the training loop carries from one step to the next besides the agent, the memory and the
+    env; a checkpoint stores it whole."""
+    global_step: int = 0
+    grad_steps: int = 0
+    memory_resets: int = 0
+    mask_updates: int = 0
+    prune_due: bool = False  # a mask update of the schedule waits for the next gradient step
+    last_return: float = float("nan")
+    train_flops: float = 0.0  # update_flops summed over the run
+
+
+# --- What the loop checks and measures: Eq. 3's invariant, the FLOPs count, the plasticity metrics' inputs --
+def check_pruned_zero(state: DQNState, masks: dict, step: int):
+    """Eq. 3's invariant, checked after every mask change and every --log-freq steps (as in plad_sac_jax.py):
+    the online and target weights are exactly 0 where the masks are; one line naming the tensor if not."""
+    for what, params in (("Q-network", state.q_params), ("target network", state.target_params)):
+        leaks = rp.unmasked_kernels(params, masks)
+        if leaks:
+            rp.fail(f"step {step}: the {what}'s {leaks[0]} holds nonzero weights where it is pruned: a writer of its "
+                    "parameters did not re-mask them (every write of raw weights, an optimizer step, a prune or one "
+                    "of yours, must end with cp.apply_masks)")
+
+
+# Training FLOPs as plad_sac_jax.py counts them (common_prune.forward_flops, a conv weight once per output
+# position): per input, one update is the online network's forward and backward (3 passes) and the
+# target network's forward (1); acting, the probe gradient and the diagnostics are not counted.
+def update_flops(args, dqn: DQN, masks: dict) -> float:
+    return args.batch_size * 4 * cp.forward_flops(dqn.state.q_params, masks, dqn.conv_positions)  # (shapes: any params)
+
+
+def probe_gradient(dqn: DQN, state: DQNState, masks: dict, batch):
+    """The TD-loss gradient on the fixed probe batch, w.r.t. the weights as the network uses them."""
+    online_used = used_weights(state.q_params, masks, dqn.heads, dqn.args)
+    target_used = used_weights(state.target_params, masks, dqn.heads, dqn.args)
+    return jax.grad(lambda p: td_loss(dqn, p, target_used, batch)[0])(online_used)
+
+
+def diagnostics(dqn: DQN, state: DQNState, masks: dict, batch) -> dict:
+    """The plasticity metrics of common_prune on a batch: dormant units of every hidden layer (a
+    conv layer's channels are its units), srank, effective rank and norm of fc1's features, the
+    parameter norm, and the norm of the TD-loss gradient w.r.t. the raw weights."""
+    used = used_weights(state.q_params, masks, dqn.heads, dqn.args)
+    _, inter = dqn.q_network.apply(used, batch.obs, capture_intermediates=True, mutable=["intermediates"])
+    activation = ACTIVATIONS[dqn.args.activation]
+    hidden = {name.split("/")[0]: activation(inter["intermediates"][name.split("/")[0]]["__call__"][0])
+              for name in cp.named_kernels(used) if name not in dqn.heads}  # every layer but the output layer
+    target_used = used_weights(state.target_params, masks, dqn.heads, dqn.args)
+    grads = jax.grad(lambda raw: td_loss(dqn, used_weights(raw, masks, dqn.heads, dqn.args), target_used, batch)[0])(state.q_params)
+    return {**pl.activation_metrics([hidden], "q_network"), **pl.norm_metrics(state.q_params, grads, "q_network")}
 
 
 # --- Evaluating a saved model (--eval-model; CleanRL's dqn_eval) --------------------------------------

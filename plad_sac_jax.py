@@ -10,11 +10,11 @@ docs/readings.md). `--prune-method` and the toggles give the baselines and the a
 
     python plad_sac_jax.py --env-id Ant-v4 --target-sparsity 0.9
 
-Reading order: Args, make_env, the networks, PlaD's three parts, the baselines, the SAC update,
-the training loop; after it evaluating a saved model, what the loop checks and counts, the diagnostics,
-RLx2's n-step target and dynamic buffer, the flag table, and what the run plumbing (run_plumbing.py: run
-folder, checkpoints, resume; a copier need not open it) needs of this script. Copying this file and
-changing it: docs/copy-and-modify.md.
+Reading order: Args, make_env, the networks, PlaD's three parts, the SAC update, the training loop;
+after it what the loop carries (LoopState), the sparse-to-sparse baselines (Static, SET, RigL, RLx2),
+evaluating a saved model, what the loop checks and counts, the diagnostics, RLx2's n-step target and
+dynamic buffer, the flag table, and what the run plumbing (run_plumbing.py: run folder, checkpoints,
+resume; a copier need not open it) needs of this script. Copying it and changing it: docs/copy-and-modify.md.
 """
 
 import dataclasses
@@ -339,64 +339,6 @@ def used_weights(raw: dict, net_masks: dict, heads: tuple, args) -> dict:
                            masked=True)
 
 
-# --- Baselines: sparse-to-sparse training (Static, SET, RigL, RLx2; Section 6.1) ---------------
-# The initial mask at the target sparsity: RLx2 keeps the largest initial weights; static sparse
-# (Lee et al. 2019, as the paper uses it), SET and RigL draw it at random.
-INITIAL_MASKS = {
-    "static": lambda key, params, counts: cp.random_masks(key, params, counts),
-    "set": lambda key, params, counts: cp.random_masks(key, params, counts),
-    "rigl": lambda key, params, counts: cp.random_masks(key, params, counts),
-    "rlx2": lambda key, params, counts: cp.magnitude_prune(params, cp.init_masks(params), counts),
-}
-
-
-def set_drop_and_grow(sac, state, masks, batch, drop_fraction, key):
-    """SET (Mocanu et al. 2018): drop the smallest weights, grow as many at random."""
-    ka, kc = jax.random.split(key)
-    return (cp.set_update(ka, state.actor_params, masks.actor, drop_fraction),
-            cp.set_update(kc, state.critic_params, masks.critic, drop_fraction))
-
-
-def rigl_drop_and_grow(sac, state, masks, batch, drop_fraction, key):
-    """RigL (Evci et al. 2020; RLx2 grows as it does): drop the smallest weights, grow where the
-    gradient of this batch's losses w.r.t. the dense weights, as the networks use them, is largest."""
-    key, next_key, pi_key = jax.random.split(key, 3)
-    args = sac.args
-    actor_used = used_weights(state.actor_params, masks.actor, sac.heads.actor, args)
-    critic_used = used_weights(state.critic_params, masks.critic, sac.heads.critic, args)
-    td_target = soft_td_target(sac, state, masks, batch, next_key)
-    critic_grads = jax.grad(lambda p: critic_loss(sac, p, batch, td_target)[0])(critic_used)
-    actor_grads = jax.grad(lambda p: actor_loss(sac, p, critic_used, batch, jnp.exp(state.log_alpha), pi_key)[0])(actor_used)
-    return (cp.rigl_update(state.actor_params, masks.actor, actor_grads, drop_fraction),
-            cp.rigl_update(state.critic_params, masks.critic, critic_grads, drop_fraction))
-
-
-DROP_AND_GROW = {"set": set_drop_and_grow, "rigl": rigl_drop_and_grow, "rlx2": rigl_drop_and_grow}
-GROWS_BY_GRADIENT = ("rigl", "rlx2")  # their topology update costs a dense gradient (update_flops)
-# every method is dense, dense-to-sparse (a prune rule) or sparse-to-sparse (an initial mask); a
-# method without its entries is refused at the start (resolve_args), never a fall-through
-DENSE_TO_SPARSE, SPARSE_TO_SPARSE = tuple(cp.PRUNE_RULES), tuple(INITIAL_MASKS)
-assert set(PruneMethod.__args__) == {"dense", *DENSE_TO_SPARSE, *SPARSE_TO_SPARSE} and set(DROP_AND_GROW) <= set(INITIAL_MASKS)
-assert set(GROWS_BY_GRADIENT) <= set(DROP_AND_GROW)
-
-
-def topology_update(sac, state: SACState, masks: PerNetwork, batch, drop_fraction: jax.Array, key: jax.Array):
-    """SET / RigL / RLx2: drop and grow in every kernel; replaces the gradient step of its env step.
-    Grown weights start at 0 with zeroed Adam moments, in the target critics too."""
-    (actor_masks, actor_grown), (critic_masks, critic_grown) = DROP_AND_GROW[sac.args.prune_method](
-        sac, state, masks, batch, drop_fraction, key)
-    actor_keep = cp.restart_multipliers(state.actor_params, actor_masks, actor_grown)
-    critic_keep = cp.restart_multipliers(state.critic_params, critic_masks, critic_grown)
-    mul = lambda tree, keep: jax.tree_util.tree_map(jnp.multiply, tree, keep)  # noqa: E731
-    state = state._replace(
-        actor_params=mul(state.actor_params, actor_keep), critic_params=mul(state.critic_params, critic_keep),
-        target_params=mul(state.target_params, critic_keep),
-        actor_opt_state=cp.restart_moments(sac.actor_tx, state.actor_opt_state, actor_keep),
-        critic_opt_state=cp.restart_moments(sac.critic_tx, state.critic_opt_state, critic_keep))
-    new_masks = PerNetwork(actor_masks, critic_masks)
-    return state, new_masks, used_weights(state.actor_params, new_masks.actor, sac.heads.actor, sac.args)
-
-
 # --- SAC (Haarnoja et al. 2018; the jaxrl/CleanRL update, Table 7) ------------------------------
 class SAC(NamedTuple):
     """One configured SAC agent: its networks and optimizers, the initial state and masks, and its
@@ -575,21 +517,6 @@ def make_sac(args, obs_dim: int, action_dim: int, action_scale: np.ndarray, acti
                         prune=jax.jit(lambda *a: prune(*a, args)), topology_update=bind(topology_update),
                         used_weights_of=bind(used_weights_of), diagnostics=bind(diagnostics),
                         probe_gradient=bind(probe_gradient))
-
-
-@dataclass
-class LoopState:
-    """What the training loop carries from one step to the next besides the agent, the buffer and the
-    envs; a checkpoint stores it whole."""
-    global_step: int = 0
-    grad_steps: int = 0
-    memory_resets: int = 0
-    mask_updates: int = 0
-    extra_env_steps: int = 0  # the uncounted refills' env steps (--no-collection-counts-steps)
-    train_flops: float = 0.0  # update_flops summed over the run
-    prune_due: bool = False  # a mask update of the schedule waits for the next gradient step
-    last_return: float = float("nan")
-    last_eval: float = float("nan")
 
 
 def train(args, resumed: Optional[dict], stop) -> str:
@@ -789,6 +716,79 @@ def train(args, resumed: Optional[dict], stop) -> str:
     env.close()
     eval_envs.close()
     return run.dir
+
+
+@dataclass
+class LoopState:
+    """What the training loop carries from one step to the next besides the agent, the buffer and the
+    envs; a checkpoint stores it whole."""
+    global_step: int = 0
+    grad_steps: int = 0
+    memory_resets: int = 0
+    mask_updates: int = 0
+    extra_env_steps: int = 0  # the uncounted refills' env steps (--no-collection-counts-steps)
+    train_flops: float = 0.0  # update_flops summed over the run
+    prune_due: bool = False  # a mask update of the schedule waits for the next gradient step
+    last_return: float = float("nan")
+    last_eval: float = float("nan")
+
+
+# --- Baselines: sparse-to-sparse training (Static, SET, RigL, RLx2; Section 6.1) ---------------
+# The initial mask at the target sparsity: RLx2 keeps the largest initial weights; static sparse
+# (Lee et al. 2019, as the paper uses it), SET and RigL draw it at random.
+INITIAL_MASKS = {
+    "static": lambda key, params, counts: cp.random_masks(key, params, counts),
+    "set": lambda key, params, counts: cp.random_masks(key, params, counts),
+    "rigl": lambda key, params, counts: cp.random_masks(key, params, counts),
+    "rlx2": lambda key, params, counts: cp.magnitude_prune(params, cp.init_masks(params), counts),
+}
+
+
+def set_drop_and_grow(sac, state, masks, batch, drop_fraction, key):
+    """SET (Mocanu et al. 2018): drop the smallest weights, grow as many at random."""
+    ka, kc = jax.random.split(key)
+    return (cp.set_update(ka, state.actor_params, masks.actor, drop_fraction),
+            cp.set_update(kc, state.critic_params, masks.critic, drop_fraction))
+
+
+def rigl_drop_and_grow(sac, state, masks, batch, drop_fraction, key):
+    """RigL (Evci et al. 2020; RLx2 grows as it does): drop the smallest weights, grow where the
+    gradient of this batch's losses w.r.t. the dense weights, as the networks use them, is largest."""
+    key, next_key, pi_key = jax.random.split(key, 3)
+    args = sac.args
+    actor_used = used_weights(state.actor_params, masks.actor, sac.heads.actor, args)
+    critic_used = used_weights(state.critic_params, masks.critic, sac.heads.critic, args)
+    td_target = soft_td_target(sac, state, masks, batch, next_key)
+    critic_grads = jax.grad(lambda p: critic_loss(sac, p, batch, td_target)[0])(critic_used)
+    actor_grads = jax.grad(lambda p: actor_loss(sac, p, critic_used, batch, jnp.exp(state.log_alpha), pi_key)[0])(actor_used)
+    return (cp.rigl_update(state.actor_params, masks.actor, actor_grads, drop_fraction),
+            cp.rigl_update(state.critic_params, masks.critic, critic_grads, drop_fraction))
+
+
+DROP_AND_GROW = {"set": set_drop_and_grow, "rigl": rigl_drop_and_grow, "rlx2": rigl_drop_and_grow}
+GROWS_BY_GRADIENT = ("rigl", "rlx2")  # their topology update costs a dense gradient (update_flops)
+# every method is dense, dense-to-sparse (a prune rule) or sparse-to-sparse (an initial mask); a
+# method without its entries is refused at the start (resolve_args), never a fall-through
+DENSE_TO_SPARSE, SPARSE_TO_SPARSE = tuple(cp.PRUNE_RULES), tuple(INITIAL_MASKS)
+assert set(PruneMethod.__args__) == {"dense", *DENSE_TO_SPARSE, *SPARSE_TO_SPARSE} and set(DROP_AND_GROW) <= set(INITIAL_MASKS)
+assert set(GROWS_BY_GRADIENT) <= set(DROP_AND_GROW)
+
+
+def topology_update(sac, state: SACState, masks: PerNetwork, batch, drop_fraction: jax.Array, key: jax.Array):
+    """SET / RigL / RLx2: drop and grow in every kernel; replaces the gradient step of its env step.
+    Grown weights start at 0 with zeroed Adam moments, in the target critics too."""
+    (actor_masks, actor_grown), (critic_masks, critic_grown) = DROP_AND_GROW[sac.args.prune_method](
+        sac, state, masks, batch, drop_fraction, key)
+    actor_keep = cp.restart_multipliers(state.actor_params, actor_masks, actor_grown)
+    critic_keep = cp.restart_multipliers(state.critic_params, critic_masks, critic_grown)
+    mul = lambda tree, keep: jax.tree_util.tree_map(jnp.multiply, tree, keep)  # noqa: E731
+    state = state._replace(
+        actor_params=mul(state.actor_params, actor_keep), critic_params=mul(state.critic_params, critic_keep),
+        target_params=mul(state.target_params, critic_keep),
+        actor_opt_state=cp.restart_moments(sac.actor_tx, state.actor_opt_state, actor_keep),
+        critic_opt_state=cp.restart_moments(sac.critic_tx, state.critic_opt_state, critic_keep))
+    new_masks = PerNetwork(actor_masks, critic_masks)
+    return state, new_masks, used_weights(state.actor_params, new_masks.actor, sac.heads.actor, sac.args)
 
 
 # --- Evaluating a saved model (--eval-model) ------------------------------------------------------
