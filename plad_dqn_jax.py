@@ -16,12 +16,10 @@ this script. The replay memory is replay_buffers.py's.
 """
 
 import dataclasses
-import json
 import os
 import random
 import sys
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Annotated, Literal, NamedTuple, Optional
 
 import ale_py
@@ -233,7 +231,7 @@ class DQN(NamedTuple):
     masks: dict
     target_density: dict
     conv_positions: dict  # conv kernel name -> its output height x width (a conv weight's uses per input)
-    heads: tuple  # the output layer (left out of DWR unless --dwr-heads), found from the network: cp.output_layers
+    heads: tuple  # the output layer (left out of DWR unless --dwr-heads), found from the network: rp.output_layers
     update: callable = None
     probe_gradient: callable = None
     diagnostics: callable = None
@@ -274,7 +272,7 @@ def make_dqn(args, n_actions: int, obs: np.ndarray) -> DQN:
     conv_positions = {f"{name}/kernel": int(np.prod(out["__call__"][0].shape[1:-1]))
                       for name, out in layers["intermediates"].items() if name.startswith("conv")}
     dqn = DQN(args, q_network, tx, DQNState(q_params, q_params, tx.init(q_params)), masks, target_density, conv_positions,
-              rp.output_layers(q_network.apply, q_params, obs[None]))
+              rp.output_layers(q_network, obs[None]))
     bind = lambda fn: jax.jit(lambda *a: fn(dqn, *a))  # noqa: E731
     return dqn._replace(update=bind(update), probe_gradient=bind(probe_gradient), diagnostics=bind(diagnostics),
                         greedy=bind(greedy),
@@ -311,15 +309,13 @@ def train(args, resumed: Optional[dict], stop) -> str:
     probe_batch, wsr_reference = None, None  # fixed probe batch; (weights, gradient, shrinking set) of the last measurement
     loop, pending = LoopState(), None  # pending: (loss, q mean) of the last update, logged at the next --log-freq step
     if resumed is not None:  # put everything back as it was after step N
-        with rp.restoring(resumed["path"]):
+        with run.restoring():
             state, masks, acting_weights, probe_batch, wsr_reference, obs, pending = restore_checkpoint(
                 resumed, agent, acting_weights, loop, rb, diagnostics_rng, env, run)
 
     flops = update_flops(args, agent, masks)  # (one update's, at the current masks)
-    start_step = loop.global_step
-    start_time = window_time = time.time()
-    window_step = start_step
-    for global_step in range(start_step + 1, args.total_timesteps + 1):
+    clock = rp.Clock(loop.global_step, args.total_timesteps)  # charts/SPS and the progress line
+    for global_step in range(loop.global_step + 1, args.total_timesteps + 1):
         loop.global_step = global_step
         epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_steps, global_step)
         if random.random() < epsilon:
@@ -393,9 +389,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
 
         # TRY NOT TO MODIFY: logging, checkpoints, progress
         if global_step % args.log_freq == 0:
-            now = time.time()
-            writer.add_scalar("charts/SPS", (global_step - window_step) / (now - window_time), global_step)
-            window_time, window_step = now, global_step
+            writer.add_scalar("charts/SPS", clock.window_sps(global_step), global_step)
             writer.add_scalar("charts/epsilon", epsilon, global_step)
             writer.add_scalar("charts/buffer_size", rb.size, global_step)
             if np.isfinite(loop.train_flops):  # (unknown for a run resumed from before the count)
@@ -415,18 +409,14 @@ def train(args, resumed: Optional[dict], stop) -> str:
                 check_pruned_zero(state, masks, global_step)
                 writer.add_scalar("sparsity/q_network", cp.sparsity_report(masks)["total"], global_step)
         if rp.checkpoint_due(args, global_step) or stop.signum is not None:
-            run.checkpoint(global_step, checkpoint_payload(args, loop, state, masks, acting_weights, probe_batch,
+            run.checkpoint(global_step, checkpoint_payload(loop, state, masks, acting_weights, probe_batch,
                                                            wsr_reference, obs, pending, rb, diagnostics_rng, env),
                            rb, finite=(state,))
         run.stop_if_asked(stop, global_step)
         if global_step % args.progress_freq == 0:
             sparsity = cp.sparsity_report(masks)["total"] if sparse else 0.0
-            elapsed = time.time() - start_time
-            eta = elapsed / (global_step - start_step) * (args.total_timesteps - global_step)
-            print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {(global_step - start_step) / elapsed:6.1f}  "
-                  f"elapsed {rp.format_duration(elapsed)}  ETA {rp.format_duration(eta)}  "
-                  f"return {loop.last_return:7.1f}  epsilon {epsilon:.3f}  sparsity {sparsity:.3f}  memory {rb.size}  "
-                  f"resets {loop.memory_resets}", flush=True)
+            print(f"{clock.progress(global_step)}  return {loop.last_return:7.1f}  epsilon {epsilon:.3f}  "
+                  f"sparsity {sparsity:.3f}  memory {rb.size}  resets {loop.memory_resets}", flush=True)
 
     run.finish(serialization.to_bytes(used_weights(state.q_params, masks, agent.heads, args)) if args.save_model else None)
     env.close()
@@ -450,12 +440,7 @@ class LoopState:
 def check_pruned_zero(state: DQNState, masks: dict, step: int):
     """Eq. 3's invariant, checked after every mask change and every --log-freq steps (as in plad_sac_jax.py):
     the online and target weights are exactly 0 where the masks are; one line naming the tensor if not."""
-    for what, params in (("Q-network", state.q_params), ("target network", state.target_params)):
-        leaks = rp.unmasked_kernels(params, masks)
-        if leaks:
-            rp.fail(f"step {step}: the {what}'s {leaks[0]} holds nonzero weights where it is pruned: a writer of its "
-                    "parameters did not re-mask them (every write of raw weights, an optimizer step, a prune or one "
-                    "of yours, must end with cp.apply_masks)")
+    rp.check_pruned_zero(step, {"Q-network": (state.q_params, masks), "target network": (state.target_params, masks)})
 
 
 # Training FLOPs as plad_sac_jax.py counts them (common_prune.forward_flops, a conv weight once per output
@@ -519,10 +504,11 @@ def evaluate_saved_model(args) -> str:
 
 
 # --- The flags: method defaults and checks (nothing is written before they pass) --------------------
-# Every flag of Args, one line each: (its allowed values, a run_plumbing.RANGES key or None; the part of the run
-# it belongs to, a key of PARTS or None), as in plad_sac_jax.py. A flag missing here fails tests/test_flags.py.
+# Every flag of Args (the plumbing's from rp.PLUMBING_FLAGS): (its allowed values, a run_plumbing.RANGES key or
+# None; the part of the run it belongs to, a key of PARTS or None), as in plad_sac_jax.py. A flag missing here fails
+# tests/test_house.py.
 FLAGS = {
-    "exp_name": (None, None), "seed": ("seed", None), "env_id": (None, None), "total_timesteps": ("int>0", None),
+    "env_id": (None, None),
     # DQN
     "learning_rate": ("float>0", None), "buffer_size": ("int>0", None), "gamma": ("[0,1]", None),
     "target_network_frequency": ("int>0", None), "batch_size": ("int>0", None), "start_e": ("[0,1]", None),
@@ -535,13 +521,9 @@ FLAGS = {
     "memory_reset": (None, None), "memory_reset_interval": ("int>0", "memory reset"),
     "collection_after_reset": ("int>=0", "memory reset"),
     "dwr": (None, None), "dwr_gain": (None, "DWR"), "dwr_eps": ("float>0", "DWR"), "dwr_heads": (None, "DWR"),
-    # logging, evaluating a saved model, checkpoints
-    "log_freq": ("int>0", None), "progress_freq": ("int>0", None), "track_wsr_freq": ("int>=0", None),
-    "probe_batch_size": ("int>0", None), "checkpoint_freq": ("int>=0", None), "track": (None, None),
-    "wandb_project_name": (None, "W&B"), "wandb_entity": (None, "W&B"), "save_model": (None, None),
-    "eval_model": (None, None), "eval_episodes": ("int>0", "evaluation games"),
-    "eval_epsilon": ("[0,1]", "evaluation games"), "capture_video": (None, None),
-    "keep_checkpoints": ("int>=0", None), "runs_dir": (None, None), "run_name": (None, None), "resume": (None, None),
+    # the plasticity metrics, evaluating a saved model; the flags of the run plumbing (run folder, logging, checkpoints)
+    "track_wsr_freq": ("int>=0", None), "probe_batch_size": ("int>0", None), "eval_episodes": ("int>0", "evaluation games"),
+    "eval_epsilon": ("[0,1]", "evaluation games"), "capture_video": (None, None), **rp.PLUMBING_FLAGS,
 }
 PARTS = {  # a part of a run -> whether this run has it, and the line that refuses its flags when it has not
     "pruning schedule": rp.Part(lambda a: a.prune_method != "dense", "{flags} set the pruning schedule of "
@@ -559,6 +541,7 @@ PARTS = {  # a part of a run -> whether this run has it, and the line that refus
 def resolve_args(args: Args) -> Args:
     """Fill method-dependent defaults and reject bad input with one line naming the flag."""
     given, args = args, dataclasses.replace(args)
+    rp.check_choices(args)  # (from Python: tyro checks the command line)
     if len(rp.given_flags(given, ["exploration_steps", "exploration_fraction"])) == 2 and not args.resume:
         rp.fail("--exploration-steps and --exploration-fraction both set the epsilon decay's length; give one")
     if args.exploration_steps is None and args.total_timesteps > 0:
@@ -573,8 +556,6 @@ def resolve_args(args: Args) -> Args:
     if "ale_py" not in str(spec.entry_point) or spec.kwargs.get("frameskip", 1) != 1:
         rp.fail(f"--env-id {args.env_id!r} is not an ale-py Atari id without frame skip; allowed: *NoFrameskip-v4 ids "
                 "such as BreakoutNoFrameskip-v4")
-    if args.eval_model is not None and not os.path.isfile(args.eval_model):
-        rp.fail(f"--eval-model {args.eval_model!r} is not a file (a run's {args.exp_name}.cleanrl_model, from --save-model)")
     if args.capture_video and args.eval_model is None:
         rp.fail("--capture-video records the games of --eval-model; this script runs no evaluation games while training")
     try:
@@ -597,35 +578,27 @@ def resolve_args(args: Args) -> Args:
 
 
 # --- What the run plumbing needs of this script, and what a DQN checkpoint holds -------------------------
-def run_label(args: Args) -> str:
-    """The method part of the default run name: dense, or the method and its target sparsity."""
-    return args.prune_method if args.prune_method == "dense" else f"{args.prune_method}{args.target_sparsity:g}"
-
-
 SCRIPT = rp.Script(
     file=os.path.basename(__file__), algorithm="dqn", checkpoint_format=4,  # 4: the env state as plain data (3: a pickle)
-    rows_dir="memory", args_type=Args, resolve_args=resolve_args, run_label=run_label,
-    resumable_flags=("total_timesteps", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
-                     "keep_checkpoints", "save_model", "track", "wandb_project_name", "wandb_entity"),
+    rows_dir="memory", args_type=Args, resolve_args=resolve_args,
+    resumable_flags=rp.RESUMABLE_FLAGS + ("track_wsr_freq",),
     eval_model_flags=("eval_episodes", "capture_video", "eval_epsilon"),
     older_formats={3: "its env state is a pickle, which loading could run as code: start the run again"})
 
 
-def checkpoint_payload(args, loop, state, masks, acting_weights, probe_batch, wsr_reference, obs, pending, rb,
+def checkpoint_payload(loop, state, masks, acting_weights, probe_batch, wsr_reference, obs, pending, rb,
                        diagnostics_rng, env) -> dict:
     to_dict = serialization.to_state_dict
     return {
-        "format_version": SCRIPT.checkpoint_format, "algorithm": SCRIPT.algorithm, "step": loop.global_step,
-        "args": json.dumps(asdict(args)), "state": to_dict(state._asdict()), "masks": {"q_network": to_dict(masks)},
+        "state": to_dict(state._asdict()), "masks": {"q_network": to_dict(masks)},
         "acting_weights": to_dict(acting_weights), "loop": vars(loop), "obs": np.asarray(obs),
         "pending": None if pending is None else {"loss": np.asarray(pending[0]), "q_mean": np.asarray(pending[1])},
         "probe_batch": None if probe_batch is None else probe_batch._asdict(),
         "wsr_reference": None if wsr_reference is None else to_dict(
             {"weights": wsr_reference[0], "grads": wsr_reference[1], "shrinking": wsr_reference[2]}),
         "probe_gradients": None if wsr_reference is None else to_dict(wsr_reference[1]),  # (for wsr_probe.py)
-        "numpy_rng": rp.rng_state(rb.rng), "diagnostics_rng": rp.rng_state(diagnostics_rng), "env": rp.ale_env_state(env),
-        "buffer": {"next_slot": rb.next_slot, "oldest": rb.oldest, "current_start": rb.current_start},
-    }
+        "diagnostics_rng": rp.rng_state(diagnostics_rng), "env": rp.ale_env_state(env),
+    }  # (the plumbing adds the memory's counters and RNG, the step, the args, the format)
 
 
 def restore_checkpoint(ckpt, agent, acting_weights, loop, rb, diagnostics_rng, env, run):
@@ -644,14 +617,9 @@ def restore_checkpoint(ckpt, agent, acting_weights, loop, rb, diagnostics_rng, e
         ref, like = ckpt["wsr_reference"], jax.device_get(acting_weights)
         wsr_reference = (serialization.from_state_dict(like, ref["weights"]), serialization.from_state_dict(like, ref["grads"]),
                          None if ref["shrinking"] is None else np.asarray(ref["shrinking"]))
-    rp.set_rng_state(rb.rng, ckpt["numpy_rng"])
-    if "diagnostics_rng" in ckpt:  # (format-3 checkpoints written before the plasticity metrics have none)
-        rp.set_rng_state(diagnostics_rng, ckpt["diagnostics_rng"])
+    rp.set_rng_state(diagnostics_rng, ckpt["diagnostics_rng"])
     rp.restore_ale_env_state(env, ckpt["env"])
-    run.restore_buffer(rb)
-    mem = ckpt["buffer"]
-    rb.next_slot, rb.oldest, rb.current_start = int(mem["next_slot"]), int(mem["oldest"]), int(mem["current_start"])
-    print(f"resumed from {ckpt['path']} at step {loop.global_step} (of {run.args.total_timesteps})", flush=True)
+    run.restore_buffer(rb)  # (its rows, counters and RNG)
     return state, masks, acting_weights, probe_batch, wsr_reference, np.asarray(ckpt["obs"]), pending
 
 

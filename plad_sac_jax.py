@@ -13,17 +13,15 @@ docs/readings.md). `--prune-method` and the toggles give the baselines and the a
 Reading order: Args, make_env, the networks, PlaD's three parts, the SAC update, the training loop;
 after it what the loop carries (LoopState), the sparse-to-sparse baselines (Static, SET, RigL, RLx2),
 evaluating a saved model, what the loop checks and counts, the diagnostics, RLx2's n-step target and
-dynamic buffer, the flag table, and what the run plumbing (run_plumbing.py: run folder, checkpoints,
-resume; a copier need not open it) needs of this script. Copying it and changing it: docs/copy-and-modify.md.
+dynamic buffer, the flags (their table, PlaD's two readings as data, the methods' defaults, the checks), and
+what the run plumbing (run_plumbing.py: run folder, checkpoints, resume; a copier need not open it) needs. Copying it and changing it: docs/copy-and-modify.md.
 """
 
 import dataclasses
-import json
 import os
 import random
 import sys
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Annotated, Literal, NamedTuple, Optional
 
 import flax.linen as nn
@@ -198,30 +196,6 @@ class Args:
     arguments come from the checkpoint: only --total-timesteps and logging/output flags may be given"""
 
 
-# PlaD's two readings as data: the values each gives the flags of PlaD's components left unset.
-# A float is a fraction of --total-timesteps (at least 1 step); ints are steps. At 1M steps the
-# reference reading's values are the reference code's (louieworth/jaxrl, branch sparse).
-PLAD_READINGS = {
-    # Section 5 and Table 7 as printed: Eq. 4's weight standardization; the buffer emptied every 20k
-    # env steps, then 5k transitions collected as part of the run's steps with updates paused;
-    # pruning from 20% to 80% of the run, a mask update every 1000 env steps
-    "text": dict(dwr_form="weights", memory_reset_interval=20_000, collection_after_reset=5000,
-                 collection_counts_steps=True, schedule_clock="env", prune_start=0.2, prune_end=0.8, prune_freq=1000),
-    # the public reference code: a LayerNorm on each hidden pre-activation; a reset every 20% of the
-    # run (its 200k of 1M) and 10k transitions collected outside the step counter; pruning on the
-    # optimizer-step clock from 1% to 100% of the run, every 1% (its 10k to 1M, every 10k)
-    "reference": dict(dwr_form="layernorm", memory_reset_interval=0.2, collection_after_reset=10_000,
-                      collection_counts_steps=False, schedule_clock="grad", prune_start=0.01, prune_end=1.0,
-                      prune_freq=0.01),
-}
-DEFAULT_PLAD_READING: PladReading = "reference"  # decided by measurement: docs/readings.md
-
-
-def plad_reading_defaults(reading: PladReading, total_timesteps: int) -> dict:
-    """The flag values of PLAD_READINGS[reading] for a run of `total_timesteps` steps."""
-    return {k: max(1, int(v * total_timesteps)) if isinstance(v, float) else v for k, v in PLAD_READINGS[reading].items()}
-
-
 def make_env(env_id: str, seed: int) -> gym.Env:
     env = rp.gym_make(env_id)
     env = gym.wrappers.RecordEpisodeStatistics(env)
@@ -389,9 +363,7 @@ def act_deterministic(sac: SAC, acting_weights, obs):
 
 
 def soft_td_target(sac: SAC, state: SACState, masks: PerNetwork, batch, key: jax.Array):
-    """Eq. 1 with SAC's entropy term, from the target critics. For an n-step batch (RLx2): the soft
-    n-step return, i.e. the next n rewards and entropy bonuses, cut at a termination or an episode's
-    end, then the bootstrap from the last state reached."""
+    """Eq. 1 with SAC's entropy term, from the target critics; for an n-step batch, RLx2's (rlx2_td_target)."""
     args, qf = sac.args, sac.qf
     alpha = jnp.exp(state.log_alpha)
     next_mean, next_log_std = sac.actor.apply(used_weights(state.actor_params, masks.actor, sac.heads.actor, args),
@@ -399,15 +371,10 @@ def soft_td_target(sac: SAC, state: SACState, masks: PerNetwork, batch, key: jax
     next_actions, next_log_prob = sample_action(sac, next_mean, next_log_std, key)
     target_p = used_weights(state.target_params, masks.critic, sac.heads.critic, args)
     min_q = lambda o, a: jnp.minimum(qf.apply(target_p["qf1"], o, a), qf.apply(target_p["qf2"], o, a))  # noqa: E731
-    if batch.rewards.ndim == 1:
-        next_q = min_q(batch.next_obs, next_actions)
-        return batch.rewards + (1.0 - batch.terminations) * args.gamma * (next_q - alpha * next_log_prob)
-    # n-step: the entropy bonus needs log pi at every state reached, Q' only at the last one
-    last = nstep_last(batch.episode_ends)[:, None, None]
-    at_last = lambda x: jnp.take_along_axis(x, last, axis=1)[:, 0]  # noqa: E731
-    last_q = min_q(at_last(batch.next_obs), at_last(next_actions))
-    return soft_nstep_target(batch.rewards, batch.terminations, batch.episode_ends, last_q, next_log_prob,
-                             alpha, args.gamma)
+    if batch.rewards.ndim == 2:  # (B, n): n consecutive transitions a row
+        return rlx2_td_target(batch, min_q, next_actions, next_log_prob, alpha, args.gamma)
+    next_q = min_q(batch.next_obs, next_actions)
+    return batch.rewards + (1.0 - batch.terminations) * args.gamma * (next_q - alpha * next_log_prob)
 
 
 def critic_loss(sac: SAC, critic_used: dict, batch, td_target: jax.Array):
@@ -498,9 +465,7 @@ def make_sac(args, obs_dim: int, action_dim: int, action_scale: np.ndarray, acti
     distribution = cp.SPARSITY_DISTRIBUTIONS[args.sparsity_distribution]
     target_density = PerNetwork(distribution(actor_params, args.target_sparsity), distribution(critic_params, args.target_sparsity))
     if args.prune_method in SPARSE_TO_SPARSE:  # sparse at the target from the start
-        mask_keys = jax.random.split(jax.random.fold_in(key, 3))
-        masks = PerNetwork(*(INITIAL_MASKS[args.prune_method](k, p, cp.target_counts(d, cp.init_masks(p), 1, 0, 1))
-                             for k, p, d in zip(mask_keys, (actor_params, critic_params), target_density)))
+        masks = sparse_start(args.prune_method, jax.random.fold_in(key, 3), actor_params, critic_params, target_density)
         actor_params, critic_params = cp.apply_masks(actor_params, masks.actor), cp.apply_masks(critic_params, masks.critic)
     elif args.prune_method in DENSE_TO_SPARSE or (args.dwr and args.dwr_form == "weights"):  # all ones at the start
         masks = PerNetwork(cp.init_masks(actor_params), cp.init_masks(critic_params))
@@ -541,8 +506,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
         cp.warn_if_unreachable(args.target_sparsity, agent.state.critic_params, agent.target_density.critic, "critics")
     run = rp.Run(SCRIPT, args, resumed)
     writer = run.writer
-    video = {"due": False}  # --capture-video: record the next evaluation episode of eval env 0
-    eval_envs = rp.make_eval_envs(args, os.path.join(run.dir, "videos"), video)
+    eval_envs = rp.EvalEnvs(args, os.path.join(run.dir, "videos"), seed=args.seed + 10_000)  # (their own seeds)
     state, masks = agent.state, agent.masks
     use_masks = bool(cp.named_kernels(masks.actor))
     print(f"run: {run.dir}  method={args.prune_method} target_sparsity={args.target_sparsity} reading={args.plad_reading} "
@@ -555,20 +519,12 @@ def train(args, resumed: Optional[dict], stop) -> str:
     collect_key = jax.random.fold_in(jax.random.PRNGKey(args.seed), 4)
     diagnostics_rng = np.random.default_rng([args.seed, 5])
     obs, _ = env.reset(seed=args.seed)
-    eval_envs.reset(seed=args.seed + 10_000)  # evaluation episodes: their own seed stream
     loop, info = LoopState(), None  # info: the losses of the last update, logged at the next --log-freq step
     if resumed is not None:  # put everything back as it was after step N
-        with rp.restoring(resumed["path"]):
+        with run.restoring():
             state, masks, acting_weights, wsr_reference, obs, info = restore_checkpoint(
                 resumed, agent, acting_weights, wsr_reference, loop, rb, diagnostics_rng, env, eval_envs, run)
     flops, dense_flops = network_flops(state, masks), network_flops(state, PerNetwork(None, None))  # (per input)
-
-    def evaluate(acting_weights) -> float:
-        """Mean return of the deterministic policy over --eval-episodes parallel episodes."""
-        video["due"] = args.capture_video and (global_step // args.eval_freq - 1) % args.video_freq == 0
-        if video["due"]:
-            eval_envs.envs[0].name_prefix = f"eval-step{global_step:08d}"  # (RecordVideo's file name)
-        return float(rp.episode_returns(eval_envs, lambda o: agent.act_deterministic(acting_weights, o)).mean())
 
     def env_step(action, policy_action, global_step: int):
         """One step of the training env into the buffer; a finished episode is logged and restarted."""
@@ -591,10 +547,8 @@ def train(args, resumed: Optional[dict], stop) -> str:
         loop.extra_env_steps += 1
         env_step(*policy_step(collect_key, loop.extra_env_steps), global_step)
 
-    start_step = loop.global_step
-    start_time = window_time = time.time()
-    window_step = start_step
-    for global_step in range(start_step + 1, args.total_timesteps + 1):
+    clock = rp.Clock(loop.global_step, args.total_timesteps)  # charts/SPS and the progress line
+    for global_step in range(loop.global_step + 1, args.total_timesteps + 1):
         loop.global_step = global_step
         # Act: uniform random actions before learning starts, the stochastic policy after
         if global_step <= args.learning_starts:
@@ -655,9 +609,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
 
         # TRY NOT TO MODIFY: logging, the plasticity metrics, evaluation, checkpoints, progress
         if global_step % args.log_freq == 0:
-            now = time.time()
-            writer.add_scalar("charts/SPS", (global_step - window_step) / (now - window_time), global_step)
-            window_time, window_step = now, global_step
+            writer.add_scalar("charts/SPS", clock.window_sps(global_step), global_step)
             writer.add_scalar("charts/buffer_size", rb.size, global_step)
             writer.add_scalar("charts/mask_updates", loop.mask_updates, global_step)
             if np.isfinite(loop.train_flops):  # (unknown for a run resumed from before the count)
@@ -665,10 +617,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
             if info is not None:  # losses of the last update, if one happened since the last log
                 if rb.size:  # (not right after a memory reset)
                     info.update(agent.diagnostics(state, masks, rb.sample(args.batch_size, rng=diagnostics_rng)))
-                for tag, value in jax.device_get(info).items():
-                    if not np.isfinite(value):
-                        run.stop_nonfinite(tag, global_step)
-                    writer.add_scalar(tag, value, global_step)
+                run.add_scalars(jax.device_get(info), global_step)  # (a NaN or inf stops the run)
                 info = None
             if use_masks:
                 check_pruned_zero(state, masks, global_step)
@@ -684,27 +633,22 @@ def train(args, resumed: Optional[dict], stop) -> str:
                     writer.add_scalar(f"plasticity/wsr_{net}/{name}", value, global_step)
             wsr_reference = current
             if rb.size:  # App. B.2: how far the oldest data in the buffer is from the current policy
-                oldest_obs, oldest_actions, _ = rb.oldest(POLICY_DISTANCE_K)
-                distance = policy_distance(np.asarray(agent.act_deterministic(acting_weights, oldest_obs)), oldest_actions)
+                oldest_obs, oldest_actions, _ = rb.oldest(pl.POLICY_DISTANCE_K)
+                distance = pl.policy_distance(np.asarray(agent.act_deterministic(acting_weights, oldest_obs)), oldest_actions)
                 writer.add_scalar("plasticity/policy_distance", distance, global_step)
         if args.eval_freq and global_step % args.eval_freq == 0:
-            t0 = time.time()
-            loop.last_eval = evaluate(acting_weights)
+            with clock.paused():  # (evaluations are not training speed)
+                loop.last_eval = eval_envs.mean_return(lambda o: agent.act_deterministic(acting_weights, o), global_step)
             writer.add_scalar("eval/episodic_return", loop.last_eval, global_step)
-            window_time += time.time() - t0  # keep evaluation out of the training SPS
         if rp.checkpoint_due(args, global_step) or stop.signum is not None:
-            run.checkpoint(global_step, checkpoint_payload(args, loop, state, masks, acting_weights, wsr_reference, obs,
+            run.checkpoint(global_step, checkpoint_payload(loop, state, masks, acting_weights, wsr_reference, obs,
                                                            info, rb, diagnostics_rng, env, eval_envs),
                            rb, finite=(state, acting_weights))
         run.stop_if_asked(stop, global_step)
         if global_step % args.progress_freq == 0:
             sparsity = cp.sparsity_report(masks.actor)["total"] if use_masks else 0.0
-            elapsed = time.time() - start_time
-            eta = elapsed / (global_step - start_step) * (args.total_timesteps - global_step)
-            print(f"step {global_step:>8d}/{args.total_timesteps}  SPS {(global_step - start_step) / elapsed:6.1f}  "
-                  f"elapsed {rp.format_duration(elapsed)}  ETA {rp.format_duration(eta)}  "
-                  f"return {loop.last_return:8.1f}  eval {loop.last_eval:8.1f}  sparsity(actor) {sparsity:.3f}  "
-                  f"buffer {rb.size}  resets {loop.memory_resets}", flush=True)
+            print(f"{clock.progress(global_step)}  return {loop.last_return:8.1f}  eval {loop.last_eval:8.1f}  "
+                  f"sparsity(actor) {sparsity:.3f}  buffer {rb.size}  resets {loop.memory_resets}", flush=True)
 
     # The networks as they compute (masked weights exactly 0, DWR applied): load with
     # flax.serialization.from_bytes and run with a plain Actor(...).apply
@@ -736,12 +680,16 @@ class LoopState:
 # --- Baselines: sparse-to-sparse training (Static, SET, RigL, RLx2; Section 6.1) ---------------
 # The initial mask at the target sparsity: RLx2 keeps the largest initial weights; static sparse
 # (Lee et al. 2019, as the paper uses it), SET and RigL draw it at random.
-INITIAL_MASKS = {
-    "static": lambda key, params, counts: cp.random_masks(key, params, counts),
-    "set": lambda key, params, counts: cp.random_masks(key, params, counts),
-    "rigl": lambda key, params, counts: cp.random_masks(key, params, counts),
+INITIAL_MASKS = {  # (key, params, the kept counts) -> masks
+    "static": cp.random_masks, "set": cp.random_masks, "rigl": cp.random_masks,
     "rlx2": lambda key, params, counts: cp.magnitude_prune(params, cp.init_masks(params), counts),
 }
+
+
+def sparse_start(method: PruneMethod, key: jax.Array, actor_params, critic_params, target_density: PerNetwork):
+    """The initial masks of a sparse-to-sparse method, each network at its target density."""
+    return PerNetwork(*(INITIAL_MASKS[method](k, p, cp.target_counts(d, cp.init_masks(p), 1, 0, 1))
+                        for k, p, d in zip(jax.random.split(key), (actor_params, critic_params), target_density)))
 
 
 def set_drop_and_grow(sac, state, masks, batch, drop_fraction, key):
@@ -752,17 +700,11 @@ def set_drop_and_grow(sac, state, masks, batch, drop_fraction, key):
 
 
 def rigl_drop_and_grow(sac, state, masks, batch, drop_fraction, key):
-    """RigL (Evci et al. 2020; RLx2 grows as it does): drop the smallest weights, grow where the
-    gradient of this batch's losses w.r.t. the dense weights, as the networks use them, is largest."""
-    key, next_key, pi_key = jax.random.split(key, 3)
-    args = sac.args
-    actor_used = used_weights(state.actor_params, masks.actor, sac.heads.actor, args)
-    critic_used = used_weights(state.critic_params, masks.critic, sac.heads.critic, args)
-    td_target = soft_td_target(sac, state, masks, batch, next_key)
-    critic_grads = jax.grad(lambda p: critic_loss(sac, p, batch, td_target)[0])(critic_used)
-    actor_grads = jax.grad(lambda p: actor_loss(sac, p, critic_used, batch, jnp.exp(state.log_alpha), pi_key)[0])(actor_used)
-    return (cp.rigl_update(state.actor_params, masks.actor, actor_grads, drop_fraction),
-            cp.rigl_update(state.critic_params, masks.critic, critic_grads, drop_fraction))
+    """RigL (Evci et al. 2020; RLx2 grows as it does): drop the smallest weights, grow where the gradient of
+    this batch's losses w.r.t. the dense weights, as the networks use them, is largest (probe_gradient)."""
+    grads = probe_gradient(sac, state, masks, batch, key)
+    return (cp.rigl_update(state.actor_params, masks.actor, grads["actor"], drop_fraction),
+            cp.rigl_update(state.critic_params, masks.critic, grads["critic"], drop_fraction))
 
 
 DROP_AND_GROW = {"set": set_drop_and_grow, "rigl": rigl_drop_and_grow, "rlx2": rigl_drop_and_grow}
@@ -793,57 +735,31 @@ def topology_update(sac, state: SACState, masks: PerNetwork, batch, drop_fractio
 
 # --- Evaluating a saved model (--eval-model) ------------------------------------------------------
 def evaluate_saved_model(args) -> str:
-    """--eval-model: the saved actor's deterministic policy for --eval-episodes episodes of the run's env."""
-    path = args.eval_model
-    try:
-        run_dir, run_args, model = rp.read_saved_model(path, Args)
-        actor_params = model["actor"]
-        probe = rp.gym_make(run_args.env_id)
-        space = probe.action_space
+    """--eval-model: the saved actor's deterministic policy (its squashed mean action) for --eval-episodes episodes
+    of the run's env (run_plumbing.evaluate_saved_policy runs them and prints the returns)."""
+    def policy_of(run_args: Args, model: dict, space: gym.spaces.Box):
         actor = Actor(int(np.prod(space.shape)), run_args.hidden_dim, run_args.activation, has_layer_norm(run_args),
                       run_args.dwr_eps)
         scale, bias = (space.high - space.low) / 2.0, (space.high + space.low) / 2.0
         policy = jax.jit(lambda p, o: jnp.tanh(actor.apply(p, o)[0]) * scale + bias)
-        policy(actor_params, np.zeros((1, *probe.observation_space.shape), np.float32))  # (the model fits the env)
-    except Exception as e:  # (a file of another script, or damaged: flax and the env raise many kinds)
-        rp.fail(f"--eval-model {path!r}: not a saved model of this script beside its run's args.json ({type(e).__name__}: {e})")
-    if args.capture_video:
-        rp.check_rendering(run_args.env_id)
-    video = {"due": args.capture_video}
-    envs = rp.make_eval_envs(dataclasses.replace(run_args, eval_episodes=args.eval_episodes, capture_video=args.capture_video),
-                          os.path.join(run_dir, "videos", "eval-model"), video)
-    # episodes of their own seeds, unlike training's evaluations
-    returns = rp.episode_returns(envs, lambda o: policy(actor_params, o), seed=run_args.seed + 20_000)
-    envs.close()
-    sparsity = {net: cp.weight_sparsity(model[net]) for net in ("actor", "critic")}
-    print(f"{path}: {run_args.env_id}, {args.eval_episodes} episodes: return {returns.mean():.1f} ± {returns.std():.1f} "
-          f"(min {returns.min():.1f}, max {returns.max():.1f}); sparsity actor {sparsity['actor']:.3f}, "
-          f"critic {sparsity['critic']:.3f}" + (f"; videos in {os.path.join(run_dir, 'videos', 'eval-model')}" if args.capture_video else ""))
-    return run_dir
+        return lambda o: policy(model["actor"], o)
+    return rp.evaluate_saved_policy(args, Args, policy_of)
 
 
 # --- What the loop checks and counts: Eq. 3's invariant, the output layers, the training FLOPs ----------------
 def check_pruned_zero(state: SACState, masks: PerNetwork, step: int):
-    """Eq. 3's invariant, checked after every mask change and every --log-freq steps: each raw tree is exactly 0
-    where its mask is (used_weights relies on it). A writer of parameters that does not re-mask un-prunes the
-    network silently; this stops the run in one line naming the tensor instead."""
-    for what, params, net_masks in (("actor", state.actor_params, masks.actor), ("critic", state.critic_params, masks.critic),
-                                    ("target critic", state.target_params, masks.critic)):
-        leaks = rp.unmasked_kernels(params, net_masks)
-        if leaks:
-            rp.fail(f"step {step}: the {what}'s {leaks[0]} holds nonzero weights where it is pruned: a writer of its "
-                    "parameters did not re-mask them (every write of raw weights, an optimizer step, the Polyak update, "
-                    "a prune, a topology update or one of yours, must end with cp.apply_masks)")
+    """Eq. 3's invariant, which used_weights relies on, checked after every mask change and every --log-freq
+    steps: each raw tree is exactly 0 where its mask is (a writer that does not re-mask stops the run)."""
+    rp.check_pruned_zero(step, {"actor": (state.actor_params, masks.actor), "critic": (state.critic_params, masks.critic),
+                                "target critic": (state.target_params, masks.critic)})
 
 
 def network_heads(actor: Actor, qf: QNetwork, obs_dim: int, action_dim: int) -> PerNetwork:
     """The output layers of actor and critics (kernel names), found from the networks' computation
-    (cp.output_layers), so that a layer added or renamed in Actor or QNetwork is still told from a head."""
+    (rp.output_layers), so that a layer added or renamed in Actor or QNetwork is still told from a head."""
     obs, action = jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))
-    actor_params = jax.eval_shape(actor.init, jax.random.PRNGKey(0), obs)
-    qf_params = jax.eval_shape(qf.init, jax.random.PRNGKey(0), obs, action)
-    critic = rp.output_layers(qf.apply, qf_params, obs, action)
-    return PerNetwork(rp.output_layers(actor.apply, actor_params, obs), tuple(f"{m}/{k}" for m in ("qf1", "qf2") for k in critic))
+    critic = rp.output_layers(qf, obs, action)
+    return PerNetwork(rp.output_layers(actor, obs), tuple(f"{m}/{k}" for m in ("qf1", "qf2") for k in critic))
 
 
 # Training FLOPs as the sparse-training papers count them (RigL App. H, RLx2): forward passes of each
@@ -900,24 +816,16 @@ def diagnostics(sac: SAC, state: SACState, masks: PerNetwork, batch) -> dict:
 
 
 def probe_gradient(sac: SAC, state: SACState, masks: PerNetwork, batch, key) -> dict:
-    """The gradient shrinkage ratio's gradients (App. A, Figs. 15-17; wsr_probe.py curves): the critic loss's
-    and the actor loss's gradients on a fixed batch, w.r.t. the weights as each network uses them, with a
-    fixed `key` for the sampled actions, so that from checkpoint to checkpoint only the weights change."""
+    """The critic loss's and the actor loss's gradients on `batch` w.r.t. the weights as each network uses them
+    (the sampled actions drawn from `key`): where RigL and RLx2 grow, and the gradient shrinkage ratio's
+    gradients (App. A, Figs. 15-17; wsr_probe.py curves, on a fixed batch and key, so that from checkpoint to
+    checkpoint only the weights change)."""
     actor_used, critic_used = used_weights_of(sac, state, masks)
-    td_key, pi_key = jax.random.split(key)
+    _, td_key, pi_key = jax.random.split(key, 3)
     td_target = soft_td_target(sac, state, masks, batch, td_key)
     critic_grads = jax.grad(lambda used: critic_loss(sac, used, batch, td_target)[0])(critic_used)
     actor_grads = jax.grad(lambda used: actor_loss(sac, used, critic_used, batch, jnp.exp(state.log_alpha), pi_key)[0])(actor_used)
     return {"actor": actor_grads, "critic": critic_grads}
-
-
-POLICY_DISTANCE_K = 256  # App. B.2: K = the batch size
-
-
-def policy_distance(policy_actions: np.ndarray, buffer_actions: np.ndarray) -> float:
-    """App. B.2: D(B, phi) = 1/K sum over OldK(B) of ||pi(s_i; phi) - a_i||_2, with pi the
-    deterministic (mean) action of the current policy."""
-    return float(np.mean(np.linalg.norm(policy_actions - buffer_actions, axis=-1)))
 
 
 # --- Baseline RLx2 (Tan et al. 2023): the delayed multi-step TD target and the dynamic buffer ------
@@ -950,6 +858,16 @@ def soft_nstep_target(rewards, terminations, episode_ends, last_q, next_log_prob
     last = nstep_last(episode_ends)
     alive_at_last = jnp.take_along_axis(alive, last[:, None], axis=1)[:, 0]
     return returns + alive_at_last * gamma ** (last + 1) * last_q
+
+
+def rlx2_td_target(batch, min_q, next_actions, next_log_prob, alpha, gamma):
+    """soft_td_target of an n-step batch: the soft n-step return, i.e. the next n rewards and entropy bonuses, cut
+    at a termination or an episode's end, then the bootstrap min_q (the target critics') from the last state
+    reached. The entropy bonus needs log pi at every state reached, Q' only at the last one."""
+    last = nstep_last(batch.episode_ends)[:, None, None]
+    at_last = lambda x: jnp.take_along_axis(x, last, axis=1)[:, 0]  # noqa: E731
+    last_q = min_q(at_last(batch.next_obs), at_last(next_actions))
+    return soft_nstep_target(batch.rewards, batch.terminations, batch.episode_ends, last_q, next_log_prob, alpha, gamma)
 
 
 def rlx2_buffer_distance(policy_actions: np.ndarray, behaviour_actions: np.ndarray, action_scale: np.ndarray) -> float:
@@ -987,11 +905,12 @@ def gradient_steps_in_run(args) -> int:
     return steps
 
 
-# Every flag of Args, one line each: (its allowed values, a run_plumbing.RANGES key or None; the part of the run
-# it belongs to, a key of PARTS or None). run_plumbing.check_flags refuses a value out of range, and a flag given
-# to a part this run does not have (it would change nothing). A flag missing here fails tests/test_flags.py.
+# Every flag of Args (the plumbing's from rp.PLUMBING_FLAGS): (its allowed values, a run_plumbing.RANGES key or
+# None; the part of the run it belongs to, a key of PARTS or None). run_plumbing.check_flags refuses a value out of
+# range, and a flag given to a part this run does not have (it would change nothing). A flag missing here fails
+# tests/test_house.py.
 FLAGS = {
-    "exp_name": (None, None), "seed": ("seed", None), "env_id": (None, None), "total_timesteps": ("int>0", None),
+    "env_id": (None, None),
     # SAC
     "buffer_size": ("int>0", None), "gamma": ("[0,1]", None), "tau": ("(0,1]", None), "batch_size": ("int>0", None),
     "learning_starts": ("int>=0", None), "policy_lr": ("float>0", None), "q_lr": ("float>0", None),
@@ -1012,13 +931,9 @@ FLAGS = {
     "collection_after_reset": ("int>=0", "memory reset"), "collection_counts_steps": (None, "memory reset"),
     "dwr": (None, None), "dwr_form": (None, "DWR"), "dwr_eps": ("float>0", "DWR"),
     "dwr_gain": (None, "Eq. 4"), "dwr_heads": (None, "Eq. 4"),
-    # evaluation, logging, checkpoints
+    # evaluation and the plasticity metrics; the flags of the run plumbing (run folder, logging, checkpoints, W&B)
     "eval_freq": ("int>=0", None), "eval_episodes": ("int>0", "evaluations"), "capture_video": (None, None),
-    "video_freq": ("int>0", "videos"), "eval_model": (None, None), "log_freq": ("int>0", None),
-    "progress_freq": ("int>0", None), "track_wsr_freq": ("int>=0", None), "checkpoint_freq": ("int>=0", None),
-    "track": (None, None), "wandb_project_name": (None, "W&B"), "wandb_entity": (None, "W&B"),
-    "save_model": (None, None), "keep_checkpoints": ("int>=0", None), "runs_dir": (None, None),
-    "run_name": (None, None), "resume": (None, None),
+    "video_freq": ("int>0", "videos"), "track_wsr_freq": ("int>=0", None), **rp.PLUMBING_FLAGS,
 }
 PARTS = {  # a part of a run -> whether this run has it, and the line that refuses its flags when it has not
     "pruning schedule": rp.Part(lambda a: a.prune_method in DENSE_TO_SPARSE, "{flags} set the pruning schedule of "
@@ -1047,6 +962,30 @@ PARTS = {  # a part of a run -> whether this run has it, and the line that refus
 }
 
 
+# PlaD's two readings as data: the values each gives the flags of PlaD's components left unset.
+# A float is a fraction of --total-timesteps (at least 1 step); ints are steps. At 1M steps the
+# reference reading's values are the reference code's (louieworth/jaxrl, branch sparse).
+PLAD_READINGS = {
+    # Section 5 and Table 7 as printed: Eq. 4's weight standardization; the buffer emptied every 20k
+    # env steps, then 5k transitions collected as part of the run's steps with updates paused;
+    # pruning from 20% to 80% of the run, a mask update every 1000 env steps
+    "text": dict(dwr_form="weights", memory_reset_interval=20_000, collection_after_reset=5000,
+                 collection_counts_steps=True, schedule_clock="env", prune_start=0.2, prune_end=0.8, prune_freq=1000),
+    # the public reference code: a LayerNorm on each hidden pre-activation; a reset every 20% of the
+    # run (its 200k of 1M) and 10k transitions collected outside the step counter; pruning on the
+    # optimizer-step clock from 1% to 100% of the run, every 1% (its 10k to 1M, every 10k)
+    "reference": dict(dwr_form="layernorm", memory_reset_interval=0.2, collection_after_reset=10_000,
+                      collection_counts_steps=False, schedule_clock="grad", prune_start=0.01, prune_end=1.0,
+                      prune_freq=0.01),
+}
+DEFAULT_PLAD_READING: PladReading = "reference"  # decided by measurement: docs/readings.md
+
+
+def plad_reading_defaults(reading: PladReading, total_timesteps: int) -> dict:
+    """The flag values of PLAD_READINGS[reading] for a run of `total_timesteps` steps."""
+    return {k: max(1, int(v * total_timesteps)) if isinstance(v, float) else v for k, v in PLAD_READINGS[reading].items()}
+
+
 def method_defaults(args: Args) -> dict:
     """The values each method gives its flags left unset (after the reading's, PLAD_READINGS)."""
     rlx2, plad = args.prune_method == "rlx2", args.prune_method == "plad"
@@ -1058,10 +997,8 @@ def method_defaults(args: Args) -> dict:
 def resolve_args(args: Args) -> Args:
     """Fill the reading's and the method's defaults, then refuse bad input with one line naming the flag."""
     given, args = args, dataclasses.replace(args)  # the caller's object is left as it was
+    rp.check_choices(args)  # (from Python: tyro checks the command line)
     method = args.prune_method
-    if method not in PruneMethod.__args__ or args.plad_reading not in (None, *PLAD_READINGS):  # (tyro checks both)
-        rp.fail(f"--prune-method must be one of {', '.join(PruneMethod.__args__)} and --plad-reading text or reference; "
-                f"got {method!r} and {args.plad_reading!r}")
     if args.plad_reading == "reference" and method not in DENSE_TO_SPARSE + ("dense",):
         rp.fail(f"--plad-reading reference sets a pruning schedule and PlaD's components, for --prune-method "
              f"{', '.join(DENSE_TO_SPARSE)} or dense, not {method}")
@@ -1077,8 +1014,6 @@ def resolve_args(args: Args) -> Args:
     rp.check_mujoco_env_id(args.env_id)
     if args.capture_video and not args.eval_freq and not args.eval_model:
         rp.fail("--capture-video records evaluation episodes; --eval-freq 0 runs none")
-    if args.eval_model is not None and not os.path.isfile(args.eval_model):
-        rp.fail(f"--eval-model {args.eval_model!r} is not a file (a run's {args.exp_name}.cleanrl_model, from --save-model)")
     try:
         args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
             method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end, resumed=bool(args.resume))
@@ -1135,33 +1070,24 @@ def check_grad_clock(args: Args) -> list:
 
 
 # --- What the run plumbing needs of this script, and what a SAC checkpoint holds -------------------------
-def run_label(args: Args) -> str:
-    """The method part of the default run name: dense, or the method and its target sparsity."""
-    return args.prune_method if args.prune_method == "dense" else f"{args.prune_method}{args.target_sparsity:g}"
-
-
 SCRIPT = rp.Script(
     file=os.path.basename(__file__), algorithm="sac", checkpoint_format=3,  # 3: one loop state (2: counters and loop apart)
-    rows_dir="buffer", args_type=Args, resolve_args=resolve_args, run_label=run_label,
-    resumable_flags=("total_timesteps", "eval_freq", "log_freq", "progress_freq", "track_wsr_freq", "checkpoint_freq",
-                     "keep_checkpoints", "save_model", "track", "wandb_project_name", "wandb_entity",
-                     "capture_video", "video_freq"))  # the rest must match the run's
+    rows_dir="buffer", args_type=Args, resolve_args=resolve_args,
+    resumable_flags=rp.RESUMABLE_FLAGS + ("eval_freq", "track_wsr_freq", "capture_video", "video_freq"))
 
 
-def checkpoint_payload(args, loop, state, masks, acting_weights, wsr_reference, obs, info, rb, diagnostics_rng, env,
+def checkpoint_payload(loop, state, masks, acting_weights, wsr_reference, obs, info, rb, diagnostics_rng, env,
                        eval_envs) -> dict:
     to_dict = serialization.to_state_dict
     return {
-        "format_version": SCRIPT.checkpoint_format, "algorithm": SCRIPT.algorithm, "step": loop.global_step,
-        "args": json.dumps(asdict(args)), "state": to_dict(state._asdict()), "masks": to_dict(masks._asdict()),
+        "state": to_dict(state._asdict()), "masks": to_dict(masks._asdict()),
         "acting_weights": to_dict(acting_weights),
         "wsr_reference": None if wsr_reference is None else to_dict(wsr_reference),
         "loop": vars(loop), "obs": obs,
         "pending_info": None if info is None else {k: np.asarray(v) for k, v in jax.device_get(info).items()},
-        "numpy_rng": rp.rng_state(rb.rng), "diagnostics_rng": rp.rng_state(diagnostics_rng), "env": rp.mujoco_env_state(env),
-        "eval_envs": [rp.env_rng_state(e.unwrapped.np_random) for e in eval_envs.envs],
-        "buffer": {"written": rb.written, "size": rb.size},
-    }
+        "diagnostics_rng": rp.rng_state(diagnostics_rng), "env": rp.mujoco_env_state(env),
+        "eval_envs": eval_envs.rng_states(),
+    }  # (the plumbing adds the buffer's counters and RNG, the step, the args, the format)
 
 
 def restore_checkpoint(ckpt, agent, acting_weights, wsr_reference, loop, rb, diagnostics_rng, env, eval_envs, run):
@@ -1176,14 +1102,10 @@ def restore_checkpoint(ckpt, agent, acting_weights, wsr_reference, loop, rb, dia
     if "train_flops" not in ckpt["loop"]:  # a checkpoint from before the FLOPs count
         loop.train_flops = float("nan")
     info = None if ckpt["pending_info"] is None else {k: jnp.asarray(v) for k, v in ckpt["pending_info"].items()}
-    rp.set_rng_state(rb.rng, ckpt["numpy_rng"])
     rp.set_rng_state(diagnostics_rng, ckpt["diagnostics_rng"])
     rp.restore_mujoco_env_state(env, ckpt["env"])
-    for e, saved in zip(eval_envs.envs, ckpt["eval_envs"]):
-        rp.set_env_rng_state(e.unwrapped.np_random, saved)
-    run.restore_buffer(rb)
-    rb.written, rb.size = int(ckpt["buffer"]["written"]), int(ckpt["buffer"]["size"])
-    print(f"resumed from {ckpt['path']} at step {loop.global_step} (of {run.args.total_timesteps})", flush=True)
+    eval_envs.set_rng_states(ckpt["eval_envs"])
+    run.restore_buffer(rb)  # (its rows, counters and RNG)
     return state, masks, acting_weights, wsr_reference, np.asarray(ckpt["obs"]), info
 
 

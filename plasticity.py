@@ -4,7 +4,8 @@ Section 4's own (host floats, measured every k steps): `weight_shrinkage_ratio` 
 `model_wsr`, `shrinking_set`, `overlap_coefficient`, `growing_fraction`; and the field's, on a batch each
 --log-freq steps (jittable): dormant units (`dormant_ratio`), `stable_rank`, `effective_rank`,
 `feature_norm`, the parameter and gradient norms (`activation_metrics`, `norm_metrics`), logged as
-plasticity/{metric}_{net}[/{layer}] (`plasticity_tag`). Definitions and sources:
+plasticity/{metric}_{net}[/{layer}] (`plasticity_tag`); and App. B.2's `policy_distance` of the buffer's oldest
+data from the current policy. Definitions and sources:
 docs/implementation-notes.md, "Plasticity metrics".
 """
 
@@ -175,3 +176,13 @@ def growing_fraction(new_params: PyTree, old_params: PyTree, masks: PyTree) -> f
         grown += int(np.sum((np.abs(np.asarray(new_k[name])) > np.abs(np.asarray(old_k[name]))) & live))
         kept += int(live.sum())
     return grown / kept if kept else 0.0
+
+
+# --- The policy's distance from its buffer (App. B.2) -------------------------------------------
+POLICY_DISTANCE_K = 256  # App. B.2: K = the batch size
+
+
+def policy_distance(policy_actions: np.ndarray, buffer_actions: np.ndarray) -> float:
+    """App. B.2: D(B, phi) = 1/K sum over OldK(B) of ||pi(s_i; phi) - a_i||_2, with pi the
+    deterministic (mean) action of the current policy at the K oldest transitions' states."""
+    return float(np.mean(np.linalg.norm(policy_actions - buffer_actions, axis=-1)))

@@ -29,6 +29,7 @@ class ReplayBuffer:
     its oldest part."""
 
     FIELDS = ("obs", "next_obs", "actions", "policy_actions", "rewards", "terminations", "episode_ends")
+    COUNTERS = ("written", "size")  # with the rows and `rng`, what a checkpoint stores (run_plumbing.Run)
 
     def __init__(self, capacity: int, obs_dim: int, action_dim: int, seed: int):
         self.capacity = capacity
@@ -122,6 +123,7 @@ class FrameReplayMemory:
     are addressed by an ever-growing counter; slot s lives in row s % capacity."""
 
     STACK = 4
+    COUNTERS = ("next_slot", "oldest", "current_start")  # with the rows and `rng`, what a checkpoint stores
 
     def __init__(self, capacity: int, frame_shape=(84, 84), seed: int = 0):
         self.capacity = capacity

@@ -3,16 +3,17 @@ should not need to open (CleanRL's scripts import `cleanrl_utils` the same way).
 
 TRY NOT TO MODIFY. The run folder and its name, the TensorBoard event writer, W&B, checkpoints (format,
 checksums, the buffer's row files, keeping the last N), exact resume, the lock that makes one process the
-run folder's only writer, stop signals, the NaN stop, atomic writes, reading a saved model for
---eval-model, the env state that exact resume needs (gymnasium MuJoCo, the DeepMind Control Suite, ALE),
-making the MuJoCo envs and the evaluation envs, the Atari wrappers gymnasium lacks, the command line and the
-generic checks of the flags (one definition of a flag "given", the ranges and parts of a script's table), and
-the checks of the invariants a copied script could break silently (pruned weights exactly 0, output layers).
+run folder's only writer, stop signals, the NaN stop, atomic writes, the loop's clock (SPS, the progress
+line), reading and evaluating a saved model for --eval-model, the env state that exact resume needs
+(gymnasium MuJoCo, the DeepMind Control Suite, ALE), making the MuJoCo envs and the evaluation envs, the
+Atari wrappers gymnasium lacks, the command line and the generic checks of the flags (one definition of a
+flag "given", the ranges and parts of a script's table, the flags the plumbing itself reads), and the checks
+of the invariants a copied script could break silently (pruned weights exactly 0, output layers).
 
 A script gives what is its own as arguments, never as globals: a `Script` (its file, algorithm, checkpoint
-format, the folder of its buffer rows, its `Args`, `resolve_args`, `run_label` and the flags a resume may
-change), the payload of its checkpoints, and a buffer with `capacity`, `live_rows()`, `rows(first, last)`
-and `write_rows(rows)`. Nothing here imports a training script, and nothing here is the algorithm.
+format, the folder of its buffer rows, its `Args`, `resolve_args`, the flags a resume may change and, if
+not the method and sparsity, its `run_label`), the payload of its checkpoints, and a buffer with `capacity`, `live_rows()`, `rows(first, last)`,
+`write_rows(rows)`, its sampling generator `rng` and the names of its `COUNTERS`. Nothing here imports a training script, and nothing here is the algorithm.
 No file a run reads can run code: checkpoints are msgpack (flax), buffer rows are .npz read without pickle.
 """
 
@@ -35,6 +36,7 @@ import uuid
 import zipfile
 import zlib
 from dataclasses import asdict, dataclass
+import typing
 from typing import Callable, Dict, Optional, Sequence
 
 import gymnasium as gym
@@ -51,6 +53,11 @@ from tensorboard.util import tensor_util
 import common_prune as cp  # (its mask-tree helpers, for the invariants' checks)
 
 
+def method_label(args) -> str:
+    """The method part of a default run name: dense, or the method and its target sparsity ("plad0.9")."""
+    return args.prune_method if args.prune_method == "dense" else f"{args.prune_method}{args.target_sparsity:g}"
+
+
 @dataclass(frozen=True)
 class Script:
     """What the plumbing needs of a training script; each script defines one, SCRIPT."""
@@ -60,10 +67,10 @@ class Script:
     rows_dir: str  # checkpoints/{rows_dir}/: the buffer's row files
     args_type: type  # the script's Args dataclass
     resolve_args: Callable  # Args -> Args: the defaults filled and every check passed (or one line, exit 1)
-    run_label: Callable  # Args -> the method part of the default run name ("plad0.9")
-    resumable_flags: tuple  # the flags a --resume may change; the rest must match the run's
+    resumable_flags: tuple  # the flags a --resume may change (RESUMABLE_FLAGS and the script's); the rest must match
     eval_model_flags: tuple = ("eval_episodes", "capture_video")  # the flags --eval-model takes
     older_formats: Optional[dict] = None  # format -> why this script refuses it (said with the refusal)
+    run_label: Callable = method_label  # Args -> the method part of the default run name
 
 
 EXIT_STOPPED = 75  # stopped by a signal after writing a checkpoint: resume it (EX_TEMPFAIL)
@@ -132,6 +139,14 @@ class Part:
 PLUMBING_PARTS = {  # the parts of a run that are the plumbing's, for the scripts' tables
     "W&B": Part(lambda a: a.track, "{flags} name{s} the W&B project of --track; add --track"),
 }
+PLUMBING_FLAGS = {  # the flags the plumbing reads, every script has, in the scripts' tables (the format of check_flags)
+    "exp_name": (None, None), "seed": ("seed", None), "total_timesteps": ("int>0", None), "log_freq": ("int>0", None),
+    "progress_freq": ("int>0", None), "checkpoint_freq": ("int>=0", None), "keep_checkpoints": ("int>=0", None),
+    "save_model": (None, None), "eval_model": (None, None), "track": (None, None), "wandb_project_name": (None, "W&B"),
+    "wandb_entity": (None, "W&B"), "runs_dir": (None, None), "run_name": (None, None), "resume": (None, None),
+}
+RESUMABLE_FLAGS = ("total_timesteps", "log_freq", "progress_freq", "checkpoint_freq", "keep_checkpoints", "save_model",
+                   "track", "wandb_project_name", "wandb_entity")  # of PLUMBING_FLAGS, those a --resume may change
 
 
 # A flag's allowed values: a name of this table, or None (its type's values; checked elsewhere if at all)
@@ -147,14 +162,39 @@ RANGES = {
 }
 
 
+def choices(annotation) -> Optional[tuple]:
+    """The values a field's Literal type allows (inside Annotated or Optional; None among them if Optional), or
+    None for a type that is not a Literal."""
+    origin, inner = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin is typing.Literal:
+        return inner
+    if origin is typing.Annotated:
+        return choices(inner[0])
+    if origin is typing.Union and type(None) in inner:
+        rest = [choices(t) for t in inner if t is not type(None)]
+        return None if None in rest else (*sum(rest, ()), None)
+    return None
+
+
+def check_choices(args):
+    """Every field of a Literal type holds one of its values: tyro checks the command line, this a call from
+    Python (`Args(prune_method="plad2")`), one line naming the flag before any default is looked up by it."""
+    for field in dataclasses.fields(args):
+        allowed = choices(field.type)
+        value = getattr(args, field.name)
+        if allowed is not None and value not in allowed:
+            fail(f"{flag(field.name)} must be one of {', '.join(str(a) for a in allowed if a is not None)}, got {value!r}")
+
+
 def check_flags(table: Dict[str, tuple], parts: Dict[str, Part], given, resolved):
     """A script's flag table, checked: `table` maps every field of its Args to (allowed values: a key of RANGES
     or None, the name of the part in `parts` it belongs to or None). `given`: the Args as the user gave them;
     `resolved`: with the defaults filled. One line (exit 1) for the first flag given to a part this run does
-    not have (not on --resume: a resumed run's stored flags are its own), then for the first value out of range."""
+    not have (not on --resume: a resumed run's stored flags are its own), then for the first value out of range
+    (and an --eval-model that is not a file)."""
     fields = [f.name for f in dataclasses.fields(given)]
     unknown = sorted(set(fields) ^ set(table))
-    if unknown:  # (tests/test_flags.py catches this before any user does)
+    if unknown:  # (tests/test_house.py catches this before any user does)
         raise AssertionError(f"the flag table and Args disagree on {', '.join(unknown)}")
     if not resolved.resume:
         for name, part in parts.items():
@@ -170,6 +210,8 @@ def check_flags(table: Dict[str, tuple], parts: Dict[str, Part], given, resolved
             ok, rule = RANGES[allowed]
             if not ok(value):
                 fail(f"{flag(name)} {rule}, got {value}")
+    if resolved.eval_model is not None and not os.path.isfile(resolved.eval_model):
+        fail(f"--eval-model {resolved.eval_model!r} is not a file (a run's {resolved.exp_name}.cleanrl_model, from --save-model)")
 
 
 def check_run_flags(total_timesteps: int, learning_starts: int, buffer_size: int, memory_reset: bool,
@@ -256,6 +298,39 @@ def format_duration(seconds: float) -> str:
     m, s = divmod(int(seconds), 60)
     h, m = divmod(m, 60)
     return f"{h}h{m:02d}m{s:02d}s" if h else f"{m}m{s:02d}s"
+
+
+class Clock:
+    """The training loop's speed: charts/SPS over each --log-freq window with the evaluations left out, and the
+    progress line's SPS, elapsed time and ETA over this session (from the step it started or resumed at)."""
+
+    def __init__(self, start_step: int, total_timesteps: int):
+        self.start_step, self.total_timesteps = start_step, total_timesteps
+        self.start_time = self.window_time = time.time()
+        self.window_step = start_step
+
+    def window_sps(self, step: int) -> float:
+        """Env steps per second since the last call (or the start), time spent in `paused()` left out."""
+        now = time.time()
+        sps = (step - self.window_step) / (now - self.window_time)
+        self.window_time, self.window_step = now, step
+        return sps
+
+    @contextlib.contextmanager
+    def paused(self):
+        """What runs inside (an evaluation) is left out of the window's SPS."""
+        start = time.time()
+        try:
+            yield
+        finally:
+            self.window_time += time.time() - start
+
+    def progress(self, step: int) -> str:
+        """The progress line's start: the step, the session's SPS, elapsed time and ETA."""
+        elapsed = time.time() - self.start_time
+        eta = elapsed / (step - self.start_step) * (self.total_timesteps - step)
+        return (f"step {step:>8d}/{self.total_timesteps}  SPS {(step - self.start_step) / elapsed:6.1f}  "
+                f"elapsed {format_duration(elapsed)}  ETA {format_duration(eta)}")
 
 
 def save_atomic(path: str, data):
@@ -492,17 +567,6 @@ def start_run(script: Script, args, named: Optional[set] = None):
 
 
 @contextlib.contextmanager
-def restoring(path: str):
-    """Around a script's restore_checkpoint: a checkpoint that passed its checksum but does not hold what this
-    script's checkpoints hold (crafted, or of another version) is one line, not a KeyError's traceback."""
-    try:
-        yield
-    except (KeyError, TypeError, ValueError, IndexError) as e:
-        fail(f"--resume: checkpoint {path} does not hold what this script's checkpoints hold "
-             f"({type(e).__name__}: {e}); it was written by another script or version")
-
-
-@contextlib.contextmanager
 def allocating():
     """Around the networks' and the buffer's allocation, before the run folder is made: memory that cannot be
     had (XLA's RESOURCE_EXHAUSTED, numpy's MemoryError) is one line, and nothing is written."""
@@ -572,7 +636,7 @@ class Run:
     at the end, done.json. Made (or, resuming, reopened) only after every check has passed."""
 
     def __init__(self, script: Script, args, resumed: Optional[dict]):
-        self.script, self.args = script, args
+        self.script, self.args, self.resumed = script, args, resumed
         if resumed is None:
             self.dir = make_run_dir(args, script.run_label)
         else:
@@ -602,10 +666,23 @@ class Run:
         self.saved_rows = [] if resumed is None else list(resumed["buffer"]["files"])
         self.previous_rows = list(self.saved_rows)
 
+    @contextlib.contextmanager
+    def restoring(self):
+        """Around a script's restore_checkpoint: a checkpoint that passed its checksum but does not hold what this
+        script's checkpoints hold (crafted, or of another version) is one line, not a KeyError's traceback."""
+        path = self.resumed["path"]
+        try:
+            yield
+        except (KeyError, TypeError, ValueError, IndexError) as e:
+            fail(f"--resume: checkpoint {path} does not hold what this script's checkpoints hold "
+                 f"({type(e).__name__}: {e}); it was written by another script or version")
+        print(f"resumed from {path} at step {self.resumed['step']} (of {self.args.total_timesteps})", flush=True)
+
     def checkpoint(self, step: int, payload: dict, buffer, finite: tuple):
-        """Write checkpoint step_{N}: the buffer rows added since the last one, then `payload` with
-        the list of row files (atomically, last). One line and a non-zero exit if a tree in `finite`
-        holds a NaN or inf, or if the disk refuses (the previous checkpoint is left as it was)."""
+        """Write checkpoint step_{N}: the buffer rows added since the last one, then `payload` with the list of
+        row files, the script's format and algorithm, the step, the run's arguments and id (atomically, last).
+        One line and a non-zero exit if a tree in `finite` holds a NaN or inf, or if the disk refuses (the
+        previous checkpoint is left as it was)."""
         for tree in finite:
             if not all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(tree)):
                 self.stop_nonfinite("a parameter", step)
@@ -621,8 +698,10 @@ class Run:
                 save_atomic(os.path.join(rows_dir, new[-1]), lambda f: np.savez(f, run_id=np.str_(self.run_id),
                                                                                 **buffer.rows(a, b)))
             files = [f for f in self.saved_rows if rows_range(f)[1] > floor] + new
-            payload["buffer"]["files"] = files
-            payload["run_id"] = self.run_id
+            payload["buffer"] = {**{k: int(getattr(buffer, k)) for k in buffer.COUNTERS}, "files": files}
+            payload["numpy_rng"] = rng_state(buffer.rng)
+            payload.update(format_version=self.script.checkpoint_format, algorithm=self.script.algorithm, step=step,
+                           args=json.dumps(asdict(self.args)), run_id=self.run_id)
             save_atomic(os.path.join(self.ckpt_dir, f"step_{step:08d}.msgpack"), checkpoint_bytes(payload))
             for f in os.listdir(rows_dir):  # keep what this and the previous checkpoint list
                 if f.endswith(".npz") and f not in files and f not in self.previous_rows:
@@ -637,7 +716,7 @@ class Run:
             fail(f"step {step}: checkpoint not written to {self.ckpt_dir} ({e.strerror}); {kept}")
 
     def restore_buffer(self, buffer):
-        """Put back the rows of the checkpoint this run resumed from."""
+        """Put back the buffer of the checkpoint this run resumed from: its rows, counters and sampling generator."""
         for f in self.saved_rows:
             path = os.path.join(self.ckpt_dir, self.script.rows_dir, f)
             try:
@@ -650,6 +729,16 @@ class Run:
             except (ValueError, KeyError, OSError, zipfile.BadZipFile) as e:
                 fail(f"--resume: the buffer file {path} cannot be used ({type(e).__name__}: {e}); this folder's "
                      "checkpoints are kept as they are")
+        for k in buffer.COUNTERS:
+            setattr(buffer, k, int(self.resumed["buffer"][k]))
+        set_rng_state(buffer.rng, self.resumed["numpy_rng"])
+
+    def add_scalars(self, scalars: dict, step: int):
+        """Log each of `scalars` (tag -> value); a value that is NaN or inf stops the run (EXIT_NONFINITE)."""
+        for tag, value in scalars.items():
+            if not np.isfinite(value):
+                self.stop_nonfinite(tag, step)
+            self.writer.add_scalar(tag, value, step)
 
     def stop_nonfinite(self, what: str, step: int):
         self.writer.close()
@@ -756,16 +845,29 @@ def unmasked_kernels(params: cp.PyTree, masks: cp.PyTree) -> list:
     return [n for n, leak in leaks.items() if leak]
 
 
+def check_pruned_zero(step: int, trees: dict):
+    """Eq. 3's invariant, which the scripts check after every mask change and every --log-freq steps: each raw
+    tree (`trees`: its name -> (params, masks)) is exactly 0 where its mask is. A writer of parameters that does
+    not re-mask un-prunes the network silently; this stops the run in one line naming the tensor instead."""
+    for what, (params, masks) in trees.items():
+        leaks = unmasked_kernels(params, masks)
+        if leaks:
+            fail(f"step {step}: the {what}'s {leaks[0]} holds nonzero weights where it is pruned: a writer of its "
+                 "parameters did not re-mask them (every write of raw weights, an optimizer step, a target update, "
+                 "a prune, a topology update or one of yours, must end with cp.apply_masks)")
+
+
 _PRODUCTS = ("dot_general", "conv_general_dilated")  # how a layer's kernel meets its input
 
 
-def output_layers(apply, params: cp.PyTree, *inputs) -> tuple:
-    """The kernels (by layer name) that a network's outputs come from directly, its output layers (kept out
+def output_layers(module, *inputs) -> tuple:
+    """The kernels (by layer name) that a flax network's outputs come from directly, its output layers (kept out
     of DWR): those whose product with their input reaches an output without passing through another kernel's
-    product. Read from the network's computation (its jaxpr), not from names: a layer added, removed or
-    renamed is seen as it is. `apply(params, *inputs)` is the network's forward pass."""
+    product. Read from the network's computation on `inputs` (its jaxpr), not from names: a layer added,
+    removed or renamed is seen as it is. Nothing is computed (the parameters are shapes only)."""
+    params = jax.eval_shape(module.init, jax.random.PRNGKey(0), *inputs)
     leaves, treedef = jax.tree_util.tree_flatten_with_path(params)
-    jaxpr = jax.make_jaxpr(lambda *xs: apply(jax.tree_util.tree_unflatten(treedef, xs), *inputs))(
+    jaxpr = jax.make_jaxpr(lambda *xs: module.apply(jax.tree_util.tree_unflatten(treedef, xs), *inputs))(
         *(leaf for _, leaf in leaves)).jaxpr
     kernel = {v: cp.layer_name(p) for v, (p, leaf) in zip(jaxpr.invars, leaves) if cp.is_prunable(leaf)}
     source = {}  # var -> the kernels whose products it was last computed from
@@ -864,20 +966,45 @@ def check_rendering(env_id: str):
          "try another MUJOCO_GL (egl, osmesa, glfw) or drop --capture-video")
 
 
-def make_eval_envs(args, video_dir: str, video: dict) -> gym.vector.SyncVectorEnv:
-    """--eval-episodes envs stepped in parallel; with --capture-video the first one records its next episode
-    whenever video["due"] is set (gymnasium's RecordVideo; the flag is cleared as the episode starts)."""
-    def due(_episode: int) -> bool:
-        recording, video["due"] = video["due"], False
-        return recording
+class EvalEnvs(gym.vector.SyncVectorEnv):
+    """--eval-episodes envs stepped in parallel (reset with `seed`, if given); with --capture-video the first one
+    (gymnasium's RecordVideo) records the first episode after `record_next()`, into `video_dir`."""
 
-    def recorded():
-        return gym.wrappers.RecordVideo(gym_make(args.env_id, render_mode="rgb_array"), video_dir, episode_trigger=due,
-                                        name_prefix="eval")
-    fns = [lambda: gym_make(args.env_id) for _ in range(args.eval_episodes)]
-    if args.capture_video:
-        fns[0] = recorded
-    return gym.vector.SyncVectorEnv(fns)
+    def __init__(self, args, video_dir: str, seed: Optional[int] = None):
+        self.args, self.video_due = args, False
+
+        def due(_episode: int) -> bool:
+            recording, self.video_due = self.video_due, False
+            return recording
+
+        def recorded():
+            return gym.wrappers.RecordVideo(gym_make(args.env_id, render_mode="rgb_array"), video_dir,
+                                            episode_trigger=due, name_prefix="eval")
+        fns = [lambda: gym_make(args.env_id) for _ in range(args.eval_episodes)]
+        if args.capture_video:
+            fns[0] = recorded
+        super().__init__(fns)
+        if seed is not None:
+            self.reset(seed=seed)
+
+    def record_next(self, name_prefix: str = "eval"):
+        self.video_due = True
+        self.envs[0].name_prefix = name_prefix  # (RecordVideo's file name)
+
+    def mean_return(self, policy, step: int) -> float:
+        """A training evaluation at `step`: the mean return of one episode in each env under `policy`; with
+        --capture-video the first of each --video-freq-th evaluation (the first one included) is recorded."""
+        if self.args.capture_video and (step // self.args.eval_freq - 1) % self.args.video_freq == 0:
+            self.record_next(f"eval-step{step:08d}")
+        return float(episode_returns(self, policy).mean())
+
+    def rng_states(self) -> list:
+        """Each env's RNG state, for a checkpoint (exact resume: the next evaluation's episodes)."""
+        return [env_rng_state(e.unwrapped.np_random) for e in self.envs]
+
+    def set_rng_states(self, states: list):
+        for e, saved in zip(self.envs, states):
+            set_env_rng_state(e.unwrapped.np_random, saved)
 
 
 def episode_returns(envs: gym.vector.SyncVectorEnv, policy, seed: Optional[int] = None) -> np.ndarray:
@@ -889,6 +1016,35 @@ def episode_returns(envs: gym.vector.SyncVectorEnv, policy, seed: Optional[int] 
         returns += rewards * running
         running &= ~(terminations | truncations)
     return returns
+
+
+def evaluate_saved_policy(args, args_type: type, policy_of: Callable) -> str:
+    """--eval-model of a MuJoCo script (SAC): the saved model's deterministic policy, `policy_of(the run's Args,
+    the saved model, the env's action space)` (observations -> actions), for --eval-episodes episodes of the
+    run's env, of their own seeds (unlike training's evaluations); prints the mean ± std return and each saved
+    network's sparsity. Returns the model's run folder."""
+    path = args.eval_model
+    try:
+        run_dir, run_args, model = read_saved_model(path, args_type)
+        probe = gym_make(run_args.env_id)
+        policy = policy_of(run_args, model, probe.action_space)
+        policy(np.zeros((1, *probe.observation_space.shape), np.float32))  # (the model fits the env)
+    except Exception as e:  # (a file of another script, or damaged: flax and the env raise many kinds)
+        fail(f"--eval-model {path!r}: not a saved model of this script beside its run's args.json ({type(e).__name__}: {e})")
+    if args.capture_video:
+        check_rendering(run_args.env_id)
+    video_dir = os.path.join(run_dir, "videos", "eval-model")
+    envs = EvalEnvs(dataclasses.replace(run_args, eval_episodes=args.eval_episodes, capture_video=args.capture_video),
+                    video_dir)
+    if args.capture_video:
+        envs.record_next()
+    returns = episode_returns(envs, policy, seed=run_args.seed + 20_000)
+    envs.close()
+    sparsity = ", ".join(f"{net} {cp.weight_sparsity(weights):.3f}" for net, weights in model.items())
+    print(f"{path}: {run_args.env_id}, {args.eval_episodes} episodes: return {returns.mean():.1f} ± {returns.std():.1f} "
+          f"(min {returns.min():.1f}, max {returns.max():.1f}); sparsity {sparsity}"
+          + (f"; videos in {video_dir}" if args.capture_video else ""))
+    return run_dir
 
 
 # --- The env state exact resume needs: gymnasium MuJoCo and the DeepMind Control Suite (SAC) -----------

@@ -112,7 +112,7 @@ def _dqn_heads(env_id: str, activation: str) -> tuple:
     obs = np.zeros((1, *env.observation_space.shape), np.uint8)
     q_network = dqn.QNetwork(int(env.action_space.n), activation)
     env.close()
-    return rp.output_layers(q_network.apply, jax.eval_shape(q_network.init, jax.random.PRNGKey(0), obs), obs)
+    return rp.output_layers(q_network, obs)
 
 
 def load_checkpoint(path: str, raw: Optional[dict] = None) -> Checkpoint:

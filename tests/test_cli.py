@@ -50,6 +50,20 @@ def test_bad_flag_value_is_refused_before_anything_is_written(tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
+def test_a_choice_outside_a_literal_from_python_is_one_line(tmp_path):
+    """From Python (a notebook, a sweep of one's own) tyro checks nothing: SAC's `Args(activation="tanh")` was a
+    KeyError traceback from the networks, and the DQN's `prune_method="rigl"` made its run folder, then raised one."""
+    import plad_dqn_jax as dqn
+    import plad_sac_jax as sac
+    for script, field, value, allowed in ((sac, "activation", "tanh", "relu, leaky_relu, sigmoid"),
+                                          (sac, "plad_reading", "paper", "text, reference"),
+                                          (dqn, "prune_method", "rigl", "dense, plad, magnitude, random")):
+        args = dataclasses.replace(script.Args(), runs_dir=str(tmp_path / "runs"), **{field: value})
+        with pytest.raises(SystemExit, match=f"^error: --{field.replace('_', '-')} must be one of {allowed}, got '{value}'$"):
+            script.main(args)
+    assert not (tmp_path / "runs").exists()
+
+
 def resolved_args(runs_dir) -> dict:
     (path,) = glob.glob(os.path.join(runs_dir, "*", "args.json"))
     with open(path) as f:

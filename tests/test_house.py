@@ -96,7 +96,7 @@ def test_the_output_layers_are_found_from_the_networks():
     assert not np.array_equal(used["params"]["fc3"]["kernel"], params["params"]["fc3"]["kernel"])
     network = dqn.QNetwork(4, "relu")
     obs = jnp.zeros((1, 4, 84, 84), jnp.uint8)
-    assert rp.output_layers(network.apply, network.init(jax.random.PRNGKey(0), obs), obs) == ("q_head/kernel",)
+    assert rp.output_layers(network, obs) == ("q_head/kernel",)
 
 
 def test_sac_waits_for_a_batch_before_its_first_update():

@@ -131,7 +131,7 @@ def test_a_checkpoint_the_disk_refuses_says_whether_an_earlier_one_exists(tmp_pa
     run = rp.Run(script.SCRIPT, args, None)
 
     class Empty:
-        capacity = 10
+        capacity, COUNTERS, rng = 10, (), np.random.default_rng(0)
 
         def live_rows(self):
             return 0, 0

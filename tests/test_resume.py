@@ -289,11 +289,11 @@ def test_default_run_names_never_clash(tmp_path, monkeypatch):
     import plad_sac_jax as sac
     monkeypatch.setattr(sac.time, "time", lambda: 1797000000.0)
     args = sac.resolve_args(sac.Args(env_id="HalfCheetah-v4", runs_dir=str(tmp_path)))
-    first, second = rp.make_run_dir(args, sac.run_label), rp.make_run_dir(args, sac.run_label)
+    first, second = rp.make_run_dir(args, sac.SCRIPT.run_label), rp.make_run_dir(args, sac.SCRIPT.run_label)
     assert os.path.basename(first) == "HalfCheetah-v4__plad_sac_jax__plad0.9__1__1797000000"
     assert second == first + "-2"
     # a Control Suite id's "/" would have made two folders, the run one level below the others (sweep and
     # report read {runs}/*/)
-    dmc = rp.make_run_dir(sac.resolve_args(sac.Args(env_id="dm_control/cheetah-run-v0", runs_dir=str(tmp_path))), sac.run_label)
+    dmc = rp.make_run_dir(sac.resolve_args(sac.Args(env_id="dm_control/cheetah-run-v0", runs_dir=str(tmp_path))), sac.SCRIPT.run_label)
     assert os.path.dirname(dmc) == str(tmp_path)
     assert os.path.basename(dmc) == "dm_control-cheetah-run-v0__plad_sac_jax__plad0.9__1__1797000000"

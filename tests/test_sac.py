@@ -16,6 +16,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import common_prune as cp
 import plad_sac_jax as sac
+import plasticity as pl
 import replay_buffers
 import run_plumbing as rp
 
@@ -255,7 +256,7 @@ def test_policy_distance_of_the_oldest_transitions():
         rb.add(np.full(1, i), np.full(2, float(i)), 0.0, np.zeros(1), False, False, np.zeros(2))
     obs, actions, _ = rb.oldest(2)
     np.testing.assert_array_equal(obs[:, 0], [2, 3])
-    assert sac.policy_distance(np.zeros((2, 2)), actions) == pytest.approx((np.sqrt(8) + np.sqrt(18)) / 2)
+    assert pl.policy_distance(np.zeros((2, 2)), actions) == pytest.approx((np.sqrt(8) + np.sqrt(18)) / 2)
 
 
 def test_nstep_samples_are_consecutive_and_never_pass_the_newest():

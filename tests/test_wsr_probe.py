@@ -290,7 +290,7 @@ def test_feasible_evaluates_the_policy_the_run_acts_with(tmp_path):
     ckpt = wsr_probe.load_checkpoint(os.path.join(run, "checkpoints", "step_00000600.msgpack"))
     assert sac.has_layer_norm(ckpt.args) and "ln1" in json.dumps(jax.tree_util.tree_map(np.shape, ckpt.networks["actor"]))
     returns = wsr_probe.evaluate_ratios(ckpt, [0.0], 3, 1000)
-    envs = rp.make_eval_envs(dataclasses.replace(ckpt.args, eval_episodes=3), str(tmp_path), {"due": False})
+    envs = rp.EvalEnvs(dataclasses.replace(ckpt.args, eval_episodes=3), str(tmp_path))
     space = envs.single_action_space
     agent = sac.make_sac(ckpt.args, envs.single_observation_space.shape[0], space.shape[0], (space.high - space.low) / 2.0,
                          (space.high + space.low) / 2.0)
