@@ -528,10 +528,8 @@ FLAGS = {
 PARTS = {  # a part of a run -> whether this run has it, and the line that refuses its flags when it has not
     "pruning schedule": rp.Part(lambda a: a.prune_method != "dense", "{flags} set the pruning schedule of "
                                 f"--prune-method {', '.join(cp.PRUNE_RULES)}; {{method}} has none"),
-    "memory reset": rp.Part(lambda a: a.memory_reset, "{flags} set{s} PlaD's memory reset, which this run does not have "
-                            "(--prune-method {method} without --memory-reset); drop {it} or add --memory-reset"),
-    "DWR": rp.Part(lambda a: a.dwr, "{flags} set{s} PlaD's DWR, which this run does not have (--prune-method {method} "
-                   "without --dwr); drop {it} or add --dwr"),
+    "memory reset": rp.optional_part(lambda a: a.memory_reset, "PlaD's memory reset", switch="--memory-reset"),
+    "DWR": rp.optional_part(lambda a: a.dwr, "PlaD's DWR", switch="--dwr"),
     "evaluation games": rp.Part(lambda a: a.eval_model is not None, "{flags} set{s} the games of --eval-model; this "
                                 "script runs no evaluation games while training"),
     **rp.PLUMBING_PARTS,

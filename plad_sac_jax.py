@@ -942,19 +942,13 @@ PARTS = {  # a part of a run -> whether this run has it, and the line that refus
                                 f"--prune-method {', '.join(DROP_AND_GROW)}; {{method}} has none"),
     "RLx2": rp.Part(lambda a: a.prune_method == "rlx2", "{flags} set{s} RLx2's multi-step target or dynamic buffer; "
                     "use {it} with --prune-method rlx2"),
-    "dynamic buffer": rp.Part(lambda a: a.dynamic_buffer, "{flags} set{s} RLx2's dynamic buffer (--prune-method rlx2 "
-                              "--dynamic-buffer), which this run does not have; drop {it}"),
-    "memory reset": rp.Part(lambda a: a.memory_reset, "{flags} set{s} PlaD's memory reset, which this run does not have "
-                            "(--prune-method {method} without --memory-reset); drop {it} or add --memory-reset"),
-    "DWR": rp.Part(lambda a: a.dwr, "{flags} set{s} PlaD's DWR, which this run does not have (--prune-method {method} "
-                   "without --dwr); drop {it} or add --dwr"),
-    "Eq. 4": rp.Part(lambda a: a.dwr and a.dwr_form == "weights", "{flags} set{s} Eq. 4's rescaled weights "
-                     "(--dwr --dwr-form weights), which this run does not have (the LayerNorm form has no gain and "
-                     "rescales no head); drop {it}"),
-    "fixed temperature": rp.Part(lambda a: not a.autotune, "{flags} set{s} a fixed temperature (--no-autotune), which "
-                                 "this run does not have; drop {it}"),
-    "autotuned temperature": rp.Part(lambda a: a.autotune, "{flags} set{s} the autotuned temperature (--autotune), "
-                                     "which this run does not have; drop {it}"),
+    "dynamic buffer": rp.optional_part(lambda a: a.dynamic_buffer, "RLx2's dynamic buffer (--prune-method rlx2 --dynamic-buffer)"),
+    "memory reset": rp.optional_part(lambda a: a.memory_reset, "PlaD's memory reset", switch="--memory-reset"),
+    "DWR": rp.optional_part(lambda a: a.dwr, "PlaD's DWR", switch="--dwr"),
+    "Eq. 4": rp.optional_part(lambda a: a.dwr and a.dwr_form == "weights", "Eq. 4's rescaled weights (--dwr --dwr-form "
+                              "weights)", why=" (the LayerNorm form has no gain and rescales no head)"),
+    "fixed temperature": rp.optional_part(lambda a: not a.autotune, "a fixed temperature (--no-autotune)"),
+    "autotuned temperature": rp.optional_part(lambda a: a.autotune, "the autotuned temperature (--autotune)"),
     "evaluations": rp.Part(lambda a: a.eval_freq or a.eval_model, "{flags} set{s} the evaluations; --eval-freq 0 runs none"),
     "videos": rp.Part(lambda a: a.capture_video, "{flags} set{s} which evaluations --capture-video records; "
                       "add --capture-video"),
@@ -1009,9 +1003,7 @@ def resolve_args(args: Args) -> Args:
             if getattr(args, name) is None:
                 setattr(args, name, value)
     rp.check_flags(FLAGS, PARTS, given, args)
-    if args.capture_video:  # before a renderer is imported: dm_control picks its OpenGL backend at import
-        os.environ.setdefault("MUJOCO_GL", "egl")
-    rp.check_mujoco_env_id(args.env_id)
+    rp.check_mujoco_env_id(args.env_id, args.capture_video)
     if args.capture_video and not args.eval_freq and not args.eval_model:
         rp.fail("--capture-video records evaluation episodes; --eval-freq 0 runs none")
     try:

@@ -136,6 +136,14 @@ class Part:
     refusal: str  # the line that refuses them: {flags}; {s} is "s" for one flag ("sets"), {it} "it" or "them"; {method}
 
 
+def optional_part(has: Callable, what: str, switch: Optional[str] = None, why: str = "") -> Part:
+    """A part a run may lack, its flags refused as "{flags} set{s} `what`, which this run does not have`why`; drop
+    {it}"; when a flag `switch` turns it on, the line names the method and adds "or add `switch`"."""
+    if switch:
+        why, fix = f" (--prune-method {{method}} without {switch})", f"drop {{it}} or add {switch}"
+    return Part(has, f"{{flags}} set{{s}} {what}, which this run does not have{why}; {fix if switch else 'drop {it}'}")
+
+
 PLUMBING_PARTS = {  # the parts of a run that are the plumbing's, for the scripts' tables
     "W&B": Part(lambda a: a.track, "{flags} name{s} the W&B project of --track; add --track"),
 }
@@ -926,8 +934,11 @@ def register_dm_control():
     gym.register_envs(shimmy)
 
 
-def check_mujoco_env_id(env_id: str):
-    """--env-id of the SAC script: a gymnasium MuJoCo env or a DeepMind Control Suite task, or one line."""
+def check_mujoco_env_id(env_id: str, capture_video: bool = False):
+    """--env-id of the SAC script: a gymnasium MuJoCo env or a DeepMind Control Suite task, or one line. With
+    --capture-video MUJOCO_GL is set (egl, unless set) first: dm_control picks its OpenGL backend at import."""
+    if capture_video:
+        os.environ.setdefault("MUJOCO_GL", "egl")
     if env_id.startswith(DM_CONTROL):
         register_dm_control()
     try:

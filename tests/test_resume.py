@@ -287,7 +287,7 @@ def test_default_run_names_never_clash(tmp_path, monkeypatch):
     """Two runs of the same env, method and seed started in the same second get two folders, and
     the name says the method and sparsity."""
     import plad_sac_jax as sac
-    monkeypatch.setattr(sac.time, "time", lambda: 1797000000.0)
+    monkeypatch.setattr(rp.time, "time", lambda: 1797000000.0)
     args = sac.resolve_args(sac.Args(env_id="HalfCheetah-v4", runs_dir=str(tmp_path)))
     first, second = rp.make_run_dir(args, sac.SCRIPT.run_label), rp.make_run_dir(args, sac.SCRIPT.run_label)
     assert os.path.basename(first) == "HalfCheetah-v4__plad_sac_jax__plad0.9__1__1797000000"
