@@ -268,15 +268,11 @@ def make_dqn(args, n_actions: int, obs: np.ndarray) -> DQN:
     tx = optax.adam(args.learning_rate)
     masks = cp.init_masks(q_params) if args.prune_method != "dense" or args.dwr else jax.tree_util.tree_map(lambda _: None, q_params)
     target_density = cp.SPARSITY_DISTRIBUTIONS[args.sparsity_distribution](q_params, args.target_sparsity)
-    _, layers = q_network.apply(q_params, obs[None], capture_intermediates=True, mutable=["intermediates"])
-    conv_positions = {f"{name}/kernel": int(np.prod(out["__call__"][0].shape[1:-1]))
-                      for name, out in layers["intermediates"].items() if name.startswith("conv")}
-    dqn = DQN(args, q_network, tx, DQNState(q_params, q_params, tx.init(q_params)), masks, target_density, conv_positions,
-              rp.output_layers(q_network, obs[None]))
+    dqn = DQN(args, q_network, tx, DQNState(q_params, q_params, tx.init(q_params)), masks, target_density,
+              conv_positions(q_network, q_params, obs[None]), rp.output_layers(q_network, obs[None]))
     bind = lambda fn: jax.jit(lambda *a: fn(dqn, *a))  # noqa: E731
     return dqn._replace(update=bind(update), probe_gradient=bind(probe_gradient), diagnostics=bind(diagnostics),
-                        greedy=bind(greedy),
-                        prune=jax.jit(lambda *a: prune(*a, args)))
+                        greedy=bind(greedy), prune=jax.jit(lambda *a: prune(*a, args)))
 
 
 def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> float:
@@ -446,6 +442,13 @@ def check_pruned_zero(state: DQNState, masks: dict, step: int):
 # Training FLOPs as plad_sac_jax.py counts them (common_prune.forward_flops, a conv weight once per output
 # position): per input, one update is the online network's forward and backward (3 passes) and the
 # target network's forward (1); acting, the probe gradient and the diagnostics are not counted.
+def conv_positions(q_network: QNetwork, q_params: dict, obs) -> dict:
+    """Each conv kernel's output height x width: the positions a conv weight is used at, per input."""
+    _, layers = q_network.apply(q_params, obs, capture_intermediates=True, mutable=["intermediates"])
+    return {f"{name}/kernel": int(np.prod(out["__call__"][0].shape[1:-1]))
+            for name, out in layers["intermediates"].items() if name.startswith("conv")}
+
+
 def update_flops(args, dqn: DQN, masks: dict) -> float:
     return args.batch_size * 4 * cp.forward_flops(dqn.state.q_params, masks, dqn.conv_positions)  # (shapes: any params)
 

@@ -6,6 +6,7 @@ A refactor must not change what a run computes: run the same command (same seed)
 compare the two folders. Wall-clock scalars (charts/SPS) are left out; every other tag must have the same
 steps and bit-identical values, and a tag present in only one run is a difference.
 """
+import os
 import sys
 
 import numpy as np
@@ -36,6 +37,9 @@ def differences(a: dict, b: dict) -> list:
 if __name__ == "__main__":
     if len(sys.argv) != 3:
         raise SystemExit("usage: python tools/same_scalars.py RUN_A RUN_B")
+    for run in sys.argv[1:]:
+        if not os.path.isdir(run):
+            raise SystemExit(f"error: {run} is not a folder")
     a, b = scalars(sys.argv[1]), scalars(sys.argv[2])
     if not a:
         raise SystemExit(f"error: {sys.argv[1]} has no scalars")
