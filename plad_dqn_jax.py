@@ -567,13 +567,9 @@ def resolve_args(args: Args) -> Args:
     if args.memory_reset and args.memory_reset_interval <= args.collection_after_reset:
         rp.fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
                 f"({args.collection_after_reset})")
-    if args.batch_size > args.buffer_size:
-        rp.fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
     if args.end_e > args.start_e:
         rp.fail(f"--start-e and --end-e need 0 <= end <= start <= 1, got {args.start_e} and {args.end_e}")
-    for warning in rp.check_run_flags(args.total_timesteps, args.learning_starts, args.buffer_size, args.memory_reset,
-                                      args.collection_after_reset, {"checkpoint_freq": args.checkpoint_freq,
-                                                                    "track_wsr_freq": args.track_wsr_freq}):
+    for warning in rp.check_run_flags(args, periodic=("checkpoint_freq", "track_wsr_freq")):
         print(warning)
     return args
 

@@ -1013,11 +1013,8 @@ def resolve_args(args: Args) -> Args:
         rp.fail(str(e))
     if method in DROP_AND_GROW and not 0 < args.mask_update_end <= args.total_timesteps:
         rp.fail(f"--mask-update-end must be in (0, --total-timesteps={args.total_timesteps}], got {args.mask_update_end}")
-    if args.batch_size > args.buffer_size:
-        rp.fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({args.buffer_size})")
-    warnings = check_memory_reset(args) + rp.check_run_flags(
-        args.total_timesteps, args.learning_starts, args.buffer_size, args.memory_reset, args.collection_after_reset,
-        {"eval_freq": args.eval_freq, "checkpoint_freq": args.checkpoint_freq, "track_wsr_freq": args.track_wsr_freq})
+    warnings = rp.check_run_flags(args, periodic=("eval_freq", "checkpoint_freq", "track_wsr_freq"))
+    warnings += check_memory_reset(args)
     if args.schedule_clock == "grad" and method in DENSE_TO_SPARSE:
         warnings += check_grad_clock(args)
     for warning in warnings:  # printed once every check has passed: a refused run prints only its error

@@ -222,11 +222,14 @@ def check_flags(table: Dict[str, tuple], parts: Dict[str, Part], given, resolved
         fail(f"--eval-model {resolved.eval_model!r} is not a file (a run's {resolved.exp_name}.cleanrl_model, from --save-model)")
 
 
-def check_run_flags(total_timesteps: int, learning_starts: int, buffer_size: int, memory_reset: bool,
-                    collection_after_reset: int, periodic: Dict[str, int]) -> list:
+def check_run_flags(args, periodic: Sequence[str]) -> list:
     """The two scripts' shared check that a run can train at all: one line naming the flags for a run that would
-    never take a gradient step; returns warnings for periodic outputs (`periodic`: flag -> frequency) that the
-    run would never reach."""
+    never take a gradient step; returns warnings for the periodic outputs (`periodic`: the names of their
+    frequency flags) that the run would never reach."""
+    total_timesteps, learning_starts, buffer_size = args.total_timesteps, args.learning_starts, args.buffer_size
+    memory_reset, collection_after_reset = args.memory_reset, args.collection_after_reset
+    if args.batch_size > buffer_size:
+        fail(f"--batch-size ({args.batch_size}) must not exceed --buffer-size ({buffer_size})")
     if learning_starts >= total_timesteps:
         fail(f"--learning-starts ({learning_starts}) must be below --total-timesteps ({total_timesteps}): "
              "no gradient step would ever happen")
@@ -236,8 +239,8 @@ def check_run_flags(total_timesteps: int, learning_starts: int, buffer_size: int
     if memory_reset and collection_after_reset > buffer_size:
         fail(f"--collection-after-reset ({collection_after_reset}) must not exceed --buffer-size "
              f"({buffer_size}): after the first memory reset no gradient step would ever happen")
-    return [f"warning: {flag(name)} {freq} is beyond --total-timesteps {total_timesteps}: it never happens"
-            for name, freq in periodic.items() if freq > total_timesteps]
+    return [f"warning: {flag(name)} {getattr(args, name)} is beyond --total-timesteps {total_timesteps}: it never happens"
+            for name in periodic if getattr(args, name) > total_timesteps]
 
 
 def read_saved_model(path: str, args_type: type):
