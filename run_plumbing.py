@@ -12,8 +12,9 @@ of the invariants a copied script could break silently (pruned weights exactly 0
 
 A script gives what is its own as arguments, never as globals: a `Script` (its file, algorithm, checkpoint
 format, the folder of its buffer rows, its `Args`, `resolve_args`, the flags a resume may change and, if
-not the method and sparsity, its `run_label`), the payload of its checkpoints, and a buffer with `capacity`, `live_rows()`, `rows(first, last)`,
-`write_rows(rows)`, its sampling generator `rng` and the names of its `COUNTERS`. Nothing here imports a training script, and nothing here is the algorithm.
+not the method and sparsity, its `run_label`), the payload of its checkpoints, and a buffer with `capacity`,
+`live_rows()`, `rows(first, last)`, `write_rows(rows)`, its sampling generator `rng` and the names of its
+`COUNTERS`. Nothing here imports a training script, and nothing here is the algorithm.
 No file a run reads can run code: checkpoints are msgpack (flax), buffer rows are .npz read without pickle.
 """
 
@@ -32,11 +33,11 @@ import signal
 import socket
 import sys
 import time
+import typing
 import uuid
 import zipfile
 import zlib
 from dataclasses import asdict, dataclass
-import typing
 from typing import Callable, Dict, Optional, Sequence
 
 import gymnasium as gym
@@ -1002,6 +1003,7 @@ class EvalEnvs(gym.vector.SyncVectorEnv):
             self.reset(seed=seed)
 
     def record_next(self, name_prefix: str = "eval"):
+        """--capture-video: record the next episode of the first env, as {name_prefix}-episode-N.mp4."""
         self.video_due = True
         self.envs[0].name_prefix = name_prefix  # (RecordVideo's file name)
 
@@ -1043,6 +1045,7 @@ def evaluate_saved_policy(args, args_type: type, policy_of: Callable) -> str:
         probe = gym_make(run_args.env_id)
         policy = policy_of(run_args, model, probe.action_space)
         policy(np.zeros((1, *probe.observation_space.shape), np.float32))  # (the model fits the env)
+        probe.close()
     except Exception as e:  # (a file of another script, or damaged: flax and the env raise many kinds)
         fail(f"--eval-model {path!r}: not a saved model of this script beside its run's args.json ({type(e).__name__}: {e})")
     if args.capture_video:
