@@ -887,24 +887,7 @@ def adjust_dynamic_buffer(rb: ReplayBuffer, policy_mean_action, action_scale: np
     return distance
 
 
-# --- The flags: method defaults and checks (nothing is written before they pass) --------------------
-def gradient_steps_in_run(args) -> int:
-    """How many gradient steps a run takes (for the methods without topology updates): one per env
-    step after --learning-starts, but none while the buffer refills after a memory reset
-    (cp.memory_reset_due and buffer_ready, the loop's own rules)."""
-    steps = max(0, args.total_timesteps - args.learning_starts)
-    fresh = 0 if args.collection_counts_steps else args.collection_after_reset  # in the buffer at the reset's step
-    for reset in range(args.memory_reset_interval, args.total_timesteps + 1, args.memory_reset_interval):
-        if not cp.memory_reset_due(reset, args.memory_reset, args.memory_reset_interval, args.total_timesteps):
-            continue
-        paused = 0  # the steps from the reset's on until the buffer is ready again, the buffer growing one a step
-        while not buffer_ready(fresh + paused, 1, args) and reset + paused <= args.total_timesteps:
-            paused += 1
-        first, last = max(reset, args.learning_starts + 1), min(reset + paused - 1, args.total_timesteps)
-        steps -= max(0, last - first + 1)
-    return steps
-
-
+# --- The flags: their table, PlaD's two readings, the methods' defaults, the checks (before anything is written) --
 # Every flag of Args (the plumbing's from rp.PLUMBING_FLAGS): (its allowed values, a run_plumbing.RANGES key or
 # None; the part of the run it belongs to, a key of PARTS or None). run_plumbing.check_flags refuses a value out of
 # range, and a flag given to a part this run does not have (it would change nothing). A flag missing here fails
@@ -995,7 +978,7 @@ def resolve_args(args: Args) -> Args:
     method = args.prune_method
     if args.plad_reading == "reference" and method not in DENSE_TO_SPARSE + ("dense",):
         rp.fail(f"--plad-reading reference sets a pruning schedule and PlaD's components, for --prune-method "
-             f"{', '.join(DENSE_TO_SPARSE)} or dense, not {method}")
+                f"{', '.join(DENSE_TO_SPARSE)} or dense, not {method}")
     args.plad_reading = args.plad_reading or (DEFAULT_PLAD_READING if method == "plad" else "text")
     if args.total_timesteps > 0:  # (a bad value is refused by the table)
         defaults = {**plad_reading_defaults(args.plad_reading, args.total_timesteps), **method_defaults(args)}
@@ -1029,15 +1012,15 @@ def check_memory_reset(args: Args) -> list:
     if args.memory_reset and args.memory_reset_interval <= args.collection_after_reset:
         if args.collection_counts_steps:
             rp.fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
-                 f"({args.collection_after_reset})")
+                    f"({args.collection_after_reset})")
         warnings.append(f"warning: --collection-after-reset ({args.collection_after_reset}) is not below "
                         f"--memory-reset-interval ({args.memory_reset_interval}): every reset refills more transitions "
                         f"than the run takes between resets (the reference reading's interval is 20% of "
                         f"--total-timesteps; give a smaller --collection-after-reset or a longer run)")
     if args.memory_reset and args.collection_after_reset < max(args.batch_size, args.nstep):
         rp.fail(f"--collection-after-reset ({args.collection_after_reset}) must be at least --batch-size ({args.batch_size})"
-             f"{f' and --nstep ({args.nstep})' if args.nstep > 1 else ''}: updates resume after a memory reset once the "
-             "buffer holds that many transitions, and every batch would sample a handful of them again and again")
+                f"{f' and --nstep ({args.nstep})' if args.nstep > 1 else ''}: updates resume after a memory reset once the "
+                "buffer holds that many transitions, and every batch would sample a handful of them again and again")
     return warnings
 
 
@@ -1047,7 +1030,7 @@ def check_grad_clock(args: Args) -> list:
     last = cp.last_prune_step(args.prune_start, args.prune_end, args.prune_freq, most)
     if last is None:
         rp.fail(f"--schedule-clock grad: {most} gradient steps happen, before --prune-start ({args.prune_start}): "
-             f"the run would never prune; give a smaller --prune-start or a longer run")
+                f"the run would never prune; give a smaller --prune-start or a longer run")
     reached = cp.polynomial_sparsity(last, args.target_sparsity, args.prune_start, args.prune_end)
     if reached >= args.target_sparsity - 5e-4:  # (the reference reading at 1M: 0.9 to four decimals, no warning)
         return []
@@ -1056,6 +1039,23 @@ def check_grad_clock(args: Args) -> list:
             f"{' (updates pause after each memory reset while the buffer refills)' if paused else ''}, "
             f"before --prune-end ({args.prune_end}); the last mask update, at gradient step {last}, reaches "
             f"sparsity {reached:.4f} of the target {args.target_sparsity}"]
+
+
+def gradient_steps_in_run(args) -> int:
+    """How many gradient steps a run takes (for the methods without topology updates): one per env
+    step after --learning-starts, but none while the buffer refills after a memory reset
+    (cp.memory_reset_due and buffer_ready, the loop's own rules)."""
+    steps = max(0, args.total_timesteps - args.learning_starts)
+    fresh = 0 if args.collection_counts_steps else args.collection_after_reset  # in the buffer at the reset's step
+    for reset in range(args.memory_reset_interval, args.total_timesteps + 1, args.memory_reset_interval):
+        if not cp.memory_reset_due(reset, args.memory_reset, args.memory_reset_interval, args.total_timesteps):
+            continue
+        paused = 0  # the steps from the reset's on until the buffer is ready again, the buffer growing one a step
+        while not buffer_ready(fresh + paused, 1, args) and reset + paused <= args.total_timesteps:
+            paused += 1
+        first, last = max(reset, args.learning_starts + 1), min(reset + paused - 1, args.total_timesteps)
+        steps -= max(0, last - first + 1)
+    return steps
 
 
 # --- What the run plumbing needs of this script, and what a SAC checkpoint holds -------------------------
