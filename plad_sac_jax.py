@@ -14,7 +14,8 @@ Reading order: Args, make_env, the networks, PlaD's three parts, the SAC update,
 after it what the loop carries (LoopState), the sparse-to-sparse baselines (Static, SET, RigL, RLx2),
 evaluating a saved model, what the loop checks and counts, the diagnostics, RLx2's n-step target and
 dynamic buffer, the flags (their table, PlaD's two readings as data, the methods' defaults, the checks), and
-what the run plumbing (run_plumbing.py: run folder, checkpoints, resume; a copier need not open it) needs. Copying it and changing it: docs/copy-and-modify.md.
+what the run plumbing (run_plumbing.py: run folder, checkpoints, resume; a copier need not open it) needs.
+Copying it and changing it: docs/copy-and-modify.md.
 """
 
 import dataclasses
