@@ -124,11 +124,6 @@ def given_flags(args, names: Optional[Sequence[str]] = None, named: Optional[set
     return [n for n in names if getattr(args, n) != defaults[n]]
 
 
-def changed_flags(args, names: Sequence[str]) -> list:
-    """given_flags as a user spells them ("--prune-start")."""
-    return [flag(n) for n in given_flags(args, names)]
-
-
 @dataclass(frozen=True)
 class Part:
     """A part of a run that some flags belong to (PlaD's memory reset, RLx2's dynamic buffer, --capture-video):
