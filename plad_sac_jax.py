@@ -113,8 +113,10 @@ class Args:
     """periodic memory reset (Section 5): empty the replay buffer every --memory-reset-interval steps"""
     memory_reset_interval: Annotated[Optional[int], rp.resolved("text: 20000; reference: 20% of the run")] = None
     """env steps between memory resets"""
-    collection_after_reset: Annotated[Optional[int], rp.resolved("text: 5000; reference: 10000")] = None
-    """new transitions collected (with the current policy) after a reset before gradient steps resume"""
+    collection_after_reset: Annotated[Optional[int], rp.resolved("text: 5000; reference: 1% of the run, at least a batch")] = None
+    """new transitions collected (with the current policy) after a reset before gradient steps resume. The reference
+    reading's 1% is the reference code's 10000 of its 1M steps, so that a shorter run takes the same share of extra
+    env data; --collection-after-reset 10000 gives the reference code's fixed refill at any length"""
     collection_counts_steps: Annotated[tyro.conf.DisallowNone[Optional[bool]], rp.resolved("text: on; reference: off")] = None
     """on: the post-reset collection is part of the run's counted env steps, with gradient steps paused (Table 7);
     off: it is extra env steps taken at the reset, outside the step counter (charts/extra_env_steps), and training
@@ -950,18 +952,22 @@ PLAD_READINGS = {
     "text": dict(dwr_form="weights", memory_reset_interval=20_000, collection_after_reset=5000,
                  collection_counts_steps=True, schedule_clock="env", prune_start=0.2, prune_end=0.8, prune_freq=1000),
     # the public reference code: a LayerNorm on each hidden pre-activation; a reset every 20% of the
-    # run (its 200k of 1M) and 10k transitions collected outside the step counter; pruning on the
-    # optimizer-step clock from 1% to 100% of the run, every 1% (its 10k to 1M, every 10k)
-    "reference": dict(dwr_form="layernorm", memory_reset_interval=0.2, collection_after_reset=10_000,
+    # run (its 200k of 1M) and 1% of the run collected outside the step counter (its 10k of 1M, at
+    # least a batch); pruning on the optimizer-step clock from 1% to 100% of the run, every 1% (its
+    # 10k to 1M, every 10k). Every interval is the same share of the run at any length.
+    "reference": dict(dwr_form="layernorm", memory_reset_interval=0.2, collection_after_reset=0.01,
                       collection_counts_steps=False, schedule_clock="grad", prune_start=0.01, prune_end=1.0,
                       prune_freq=0.01),
 }
 DEFAULT_PLAD_READING: PladReading = "reference"  # decided by measurement: docs/readings.md
 
 
-def plad_reading_defaults(reading: PladReading, total_timesteps: int) -> dict:
-    """The flag values of PLAD_READINGS[reading] for a run of `total_timesteps` steps."""
-    return {k: max(1, int(v * total_timesteps)) if isinstance(v, float) else v for k, v in PLAD_READINGS[reading].items()}
+def plad_reading_defaults(reading: PladReading, total_timesteps: int, batch_size: int) -> dict:
+    """The flag values of PLAD_READINGS[reading] for a run of `total_timesteps` steps: a fraction of the run is at
+    least 1 step, and at least a batch for the refill after a memory reset (updates resume once it is in)."""
+    least = lambda k: batch_size if k == "collection_after_reset" else 1  # noqa: E731
+    return {k: max(least(k), int(v * total_timesteps)) if isinstance(v, float) else v
+            for k, v in PLAD_READINGS[reading].items()}
 
 
 def method_defaults(args: Args) -> dict:
@@ -982,7 +988,8 @@ def resolve_args(args: Args) -> Args:
                 f"{', '.join(DENSE_TO_SPARSE)} or dense, not {method}")
     args.plad_reading = args.plad_reading or (DEFAULT_PLAD_READING if method == "plad" else "text")
     if args.total_timesteps > 0:  # (a bad value is refused by the table)
-        defaults = {**plad_reading_defaults(args.plad_reading, args.total_timesteps), **method_defaults(args)}
+        defaults = {**plad_reading_defaults(args.plad_reading, args.total_timesteps, args.batch_size),
+                    **method_defaults(args)}
         for name, value in defaults.items():
             if getattr(args, name) is None:
                 setattr(args, name, value)

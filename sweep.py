@@ -62,6 +62,9 @@ METHODS: Dict[str, Method] = {
     "dense-layernorm": Method(SAC, ("--prune-method", "dense", "--dwr", "--dwr-form", "layernorm"), sparse=False),
     "plad": Method(SAC, ("--prune-method", "plad")),  # the reference code's reading, the default (README)
     "plad-text": Method(SAC, ("--prune-method", "plad", "--plad-reading", "text")),  # the paper's text
+    # the reference reading with the reference code's fixed refill of 10000 extra env steps at any length (plad's
+    # is 1% of the run: the same at 1M, 40% more env data than dense SAC at 100k instead of 4%; docs/readings.md)
+    "plad-refill-10k": Method(SAC, ("--prune-method", "plad", "--collection-after-reset", "10000")),
     "plad-no-dwr": Method(SAC, ("--prune-method", "plad", "--no-dwr")),  # Table 1
     "plad-no-reset": Method(SAC, ("--prune-method", "plad", "--no-memory-reset")),  # Table 1
     "plad-small-buffer": Method(SAC, ("--prune-method", "plad", "--no-memory-reset", "--buffer-size", "200000")),  # Fig. 6
@@ -114,7 +117,7 @@ GRIDS: Dict[str, Grid] = {
 
 # Steps per second of one training process, measured on one core of the 2-core Intel Xeon that
 # built this project (charts/SPS medians of the learning checks in docs/experiments/); --sps overrides.
-MEASURED_SPS = {"dense": 101, "plad": 61, "plad-text": 87, "plad-no-dwr": 95, "plad-no-reset": 87,
+MEASURED_SPS = {"dense": 101, "plad": 61, "plad-refill-10k": 61, "plad-text": 87, "plad-no-dwr": 95, "plad-no-reset": 87,
                 "dense-layernorm": 78,  # dense's 101 x the LayerNorm's update-rate cost, 0.771 in benchmarks/sac_sps.py
                 "plad-small-buffer": 87, "random": 95, "magnitude": 95, "static": 90, "set": 88, "rigl": 82,
                 "rlx2": 66, "rlx2-3m": 66, "dqn-dense": 42}
@@ -133,7 +136,7 @@ class Args:
     envs: Optional[Tuple[str, ...]] = None
     """envs of the grid (None: the grid's own)"""
     methods: Optional[Tuple[str, ...]] = None
-    """methods of the grid (None: the grid's own): dense, dense-layernorm, plad, plad-text, plad-no-dwr, plad-no-reset,
+    """methods of the grid (None: the grid's own): dense, dense-layernorm, plad, plad-refill-10k, plad-text, plad-no-dwr, plad-no-reset,
     plad-small-buffer, random, magnitude, static, set, rigl, rlx2, rlx2-3m, dqn-dense"""
     sparsities: Optional[Tuple[float, ...]] = None
     """target sparsities of the sparse methods (None: the grid's own)"""

@@ -119,33 +119,49 @@ READING_FLAGS = ("dwr_form", "memory_reset_interval", "collection_after_reset", 
 
 def test_plad_readings_fill_the_flags_left_unset():
     """--plad-reading: the text's values (Table 7: absolute; the schedule 20%-80%), the reference
-    code's as fractions of the run (at 1M its own 200k reset, pruning 10k..1M every 10k), and a
-    flag given explicitly is never overwritten by the reading."""
+    code's as fractions of the run (at 1M its own 200k reset, 10k refill, pruning 10k..1M every 10k),
+    and a flag given explicitly is never overwritten by the reading."""
     reading = lambda a: tuple(getattr(a, k) for k in READING_FLAGS)
     text = sac.resolve_args(args_for(plad_reading="text", total_timesteps=150_000))
     assert reading(text) == ("weights", 20_000, 5000, True, "env", 30_000, 120_000, 1000)
     ref = sac.resolve_args(args_for(plad_reading="reference", total_timesteps=150_000))
-    assert reading(ref) == ("layernorm", 30_000, 10_000, False, "grad", 1500, 150_000, 1500)
+    assert reading(ref) == ("layernorm", 30_000, 1500, False, "grad", 1500, 150_000, 1500)
     ref_1m = sac.resolve_args(args_for(plad_reading="reference", total_timesteps=1_000_000))
     assert reading(ref_1m) == ("layernorm", 200_000, 10_000, False, "grad", 10_000, 1_000_000, 10_000)
     mixed = sac.resolve_args(args_for(plad_reading="reference", total_timesteps=150_000, dwr_form="weights",
                                       memory_reset_interval=20_000, collection_counts_steps=True, prune_freq=700))
-    assert reading(mixed) == ("weights", 20_000, 10_000, True, "grad", 1500, 150_000, 700)
+    assert reading(mixed) == ("weights", 20_000, 1500, True, "grad", 1500, 150_000, 700)
     assert sac.resolve_args(args_for(prune_method="dense", dwr=True, memory_reset=True,
                                      plad_reading="reference", total_timesteps=100_000)).dwr_form == "layernorm"
 
 
-def test_a_short_run_in_the_reference_reading_is_warned_of_its_refills(capsys):
-    """At 20k steps the reference reading resets every 4000 steps and refills 10000 uncounted
-    transitions each time: a run of 20k env steps would take 60k. Said at the start; a run long
+def test_the_reference_refill_is_the_same_share_of_the_run_at_any_length():
+    """The reference reading is the reference code's protocol compressed: its refill after each memory reset is
+    1% of the run (its 10000 of 1M), at least a batch, so that a 100k run takes 4% more env data than it counts,
+    as a 1M run does, not 40% (the fixed 10000 did). The fixed refill stays reachable (--collection-after-reset
+    10000) and a run whose refill outnumbers its interval is warned of it."""
+    refill = lambda **kw: sac.resolve_args(args_for(**kw)).collection_after_reset  # noqa: E731
+    assert (refill(total_timesteps=1_000_000), refill(total_timesteps=100_000), refill(total_timesteps=20_000)) == (
+        10_000, 1000, 256)  # (1% of 20k is 200, below a batch)
+    assert refill(total_timesteps=20_000, batch_size=512) == 512
+    assert refill(total_timesteps=100_000, collection_after_reset=10_000) == 10_000
+    extra = lambda a: 4 * a.collection_after_reset / a.total_timesteps  # noqa: E731 - 4 resets before the run's end
+    assert extra(sac.resolve_args(args_for(total_timesteps=100_000))) == extra(
+        sac.resolve_args(args_for(total_timesteps=1_000_000))) == 0.04
+
+
+def test_a_short_run_with_the_fixed_refill_is_warned_of_its_refills(capsys):
+    """At 20k steps the reference reading resets every 4000 steps; a fixed refill of 10000 uncounted
+    transitions each time would make a run of 20k env steps take 60k. Said at the start; a run long
     enough (the interval above the refill) is not warned, nor a run refused for another flag
     (the warning was printed before the refusal)."""
-    sac.resolve_args(args_for(total_timesteps=20_000))
+    sac.resolve_args(args_for(total_timesteps=20_000, collection_after_reset=10_000))
     assert "--collection-after-reset (10000) is not below --memory-reset-interval (4000)" in capsys.readouterr().out
-    sac.resolve_args(args_for(total_timesteps=60_000))
+    sac.resolve_args(args_for(total_timesteps=20_000))
+    sac.resolve_args(args_for(total_timesteps=60_000, collection_after_reset=10_000))
     assert "--collection-after-reset" not in capsys.readouterr().out
     with pytest.raises(SystemExit, match="--batch-size"):  # refused: its error alone, no warning before it
-        sac.resolve_args(args_for(total_timesteps=20_000, buffer_size=100))
+        sac.resolve_args(args_for(total_timesteps=20_000, buffer_size=100, collection_after_reset=10_000))
     assert capsys.readouterr().out == ""
 
 
