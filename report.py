@@ -30,7 +30,9 @@ import numpy as np
 import tyro
 
 import plasticity as pl
-from sweep import METHODS, read_status, save_atomic
+from sweep import METHODS, PAPER_SEEDS, PAPER_STEPS, read_status, save_atomic
+
+PAPER_SEED_COUNT = len(PAPER_SEEDS)  # the paper's 5 independent seeds
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 PAPER_RESULTS = os.path.join(HERE, "paper_results.csv")
@@ -49,7 +51,7 @@ SIGNAL_NAMES = {"critic_loss": "critic loss (TD error², batch mean)", "q_value"
                 "policy_distance": "policy distance of the oldest 256 (App. B.2)"}
 DENSE = "dense"
 ORIGINAL_EXPERIMENTS = ("plad_sac_jax", "plad_dqn_jax")  # the scripts' default --exp-name; any other labels its runs
-PAPER_ROW = {"plad-text": "plad", "plad-reference": "plad"}  # every reading of PlaD sits beside the paper's one PlaD row
+PAPER_ROW = {"plad-text": "plad", "plad-refill-10k": "plad"}  # every reading of PlaD sits beside the paper's one PlaD row
 # Flags that never make two runs different experiments (seeds, bookkeeping, logging, output).
 # A run written before one of these flags existed lacks it in its args.json, and is still the same experiment.
 NOT_A_SETTING = {"seed", "exp_name", "run_name", "runs_dir", "resume", "eval_freq", "eval_episodes", "log_freq",
@@ -82,9 +84,9 @@ class Args:
     """seed of the bootstrap (the report is reproducible)"""
     plots: bool = True
     """write the learning-curve, score-vs-sparsity and plasticity PNGs"""
-    x: Literal["env-steps", "env-steps-taken"] = "env-steps"
-    """x axis of curves.png and plasticity.png: the counted env steps, or all env steps taken (with the reference
-    reading's refills after each memory reset, which the counter leaves out: equal data lines up)"""
+    x: Literal["env-steps-taken", "env-steps"] = "env-steps-taken"
+    """x axis of curves.png, plasticity.png and stability.png: all env steps taken (with the reference reading's refills
+    after each memory reset, which the counter leaves out: equal data lines up), or the counted env steps"""
 
 
 @dataclass
@@ -166,32 +168,87 @@ def train_flops(r: "RunRecord", step: int) -> float:
     return value_at(r.scalars[FLOPS_TAG], step) if FLOPS_TAG in r.scalars else float("nan")
 
 
-def method_label(args: dict) -> str:
-    """The sweep's method name of a run, read from its arguments (see sweep.METHODS)."""
-    method = args["prune_method"]
-    if method == "dense" and args.get("dwr"):  # a dense control with PlaD's DWR: never the 100% of an env
-        return "dense-layernorm" if args.get("dwr_form") == "layernorm" else "dense-dwr"
-    if method == "plad":
-        if not args["memory_reset"]:  # Table 1's and Fig. 6's ablations, in either reading (a variant tells them apart)
-            return "plad-small-buffer" if args["buffer_size"] <= 200_000 else "plad-no-reset"
-        if not args["dwr"]:
-            return "plad-no-dwr"
-        if "plad_reading" not in args and args.get("dwr_form") == "layernorm" and not args.get("collection_counts_steps", True):
-            return "plad-reference"  # an older sweep's name for the reference reading
-        if args.get("plad_reading", "text") == "text":  # (runs from before --plad-reading: the text's defaults)
-            return "plad-text"
-    return method
+# --- What a run ran: its label from its resolved arguments -------------------------------------------------
+# A run's label is what it ran, read from its args.json, never guessed: the sweep method (sweep.METHODS) whose
+# flags, resolved by the script for the run's env, length and sparsity, give exactly the run's settings; else its
+# method and reading plus the flags in which the run differs from them ("plad (--buffer-size 10000
+# --no-memory-reset)"). A sweep.json is not read for it: the same runs get the same labels without one.
+SCRIPT_MODULES = {"plad_sac_jax.py": "plad_sac_jax", "plad_dqn_jax.py": "plad_dqn_jax"}
+NOT_COMPARED = NOT_A_SETTING - {"prune_method"}  # (env, length and sparsity are the run's own in what it is compared to)
+
+
+def script_of(args: dict) -> str:
+    return "plad_dqn_jax.py" if "target_network_frequency" in args else "plad_sac_jax.py"  # (a DQN-only Args field)
 
 
 @functools.lru_cache(maxsize=None)
-def sweep_methods(folder: str) -> Dict[str, str]:
-    """run name -> method of a sweep.json in `folder` or its parents (rlx2-3m is only known there);
-    read once per folder, however many runs it holds."""
-    for parent in (folder, os.path.dirname(folder), os.path.dirname(os.path.dirname(folder))):
-        runs = read_status(parent)
-        if runs:
-            return {name: s["method"] for name, s in runs.items()}
-    return {}
+def resolved_settings(script: str, flags: Tuple[str, ...], run: Tuple[Tuple[str, str], ...]) -> Optional[dict]:
+    """The settings the original `script` resolves `flags` to, given the run's own env, length, sparsity and SAC
+    settings (`run`: (field, JSON value) pairs); None where it refuses them (e.g. an env this machine lacks)."""
+    import contextlib
+    import dataclasses
+    import importlib
+    import io
+
+    module = importlib.import_module(SCRIPT_MODULES[script])
+    fields = {f.name for f in dataclasses.fields(module.Args)}
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            given = tyro.cli(module.Args, args=list(flags))
+            given = dataclasses.replace(given, **{k: json.loads(v) for k, v in run if k in fields})
+            return dataclasses.asdict(module.resolve_args(given))
+    except (SystemExit, Exception):  # noqa: BLE001 - a run this version cannot resolve is labelled by its own flags
+        return None
+
+
+def differing_flags(args: dict, settings: dict) -> List[str]:
+    """The settings in which a run differs from `settings`, as the flags that give them (keys the run's args.json
+    lacks, from before a flag existed, and keys this version has no more are not compared)."""
+    out = []
+    for key in sorted(k for k in settings if k in args and k not in NOT_COMPARED):
+        value = args[key]
+        if json.dumps(value) == json.dumps(settings[key]):
+            continue
+        flag = "--" + key.replace("_", "-")
+        out.append((flag if value else "--no-" + flag[2:]) if isinstance(value, bool) else f"{flag} {value}")
+    return out
+
+
+def run_label(args: dict) -> str:
+    """What a run ran (see above): a sweep method's name, or its method and reading plus its other flags."""
+    script, method = script_of(args), args["prune_method"]
+    run = [("env_id", args["env_id"]), ("total_timesteps", args["total_timesteps"])]
+    run += [] if method == "dense" else [("target_sparsity", args["target_sparsity"])]
+    run += [(k, args[k]) for k in SHARED_WITH_DENSE if k in args]  # (told apart from dense SAC's by mark_variants)
+    run = tuple((k, json.dumps(v)) for k, v in run)
+    own = lambda flags: resolved_settings(script, tuple(flags), run)  # noqa: E731
+    candidates = [(name, spec.flags) for name, spec in METHODS.items() if spec.script == script
+                  and spec.flags[spec.flags.index("--prune-method") + 1] == method]
+    for name, flags in candidates:  # (in the tables' order: at 1M plad and plad-refill-10k are one run, plad)
+        settings = own(flags)
+        if settings is not None and not differing_flags(args, settings):
+            return name
+    base = ["--prune-method", method] + (["--plad-reading", args["plad_reading"]] if "plad_reading" in args else [])
+    settings = own(base)
+    if settings is None:
+        return method
+    name = next((n for n, flags in candidates if own(flags) == settings), None)
+    name = name or " ".join([method] + base[2:])
+    extra = differing_flags(args, settings)
+    return f"{name} ({' '.join(extra)})" if extra else name
+
+
+def rlx2_3m(records: List["RunRecord"]):
+    """RLx2 (3M) is RLx2 run three times as long as the other methods (the paper's 3M of 1M): an rlx2 run of 3M
+    steps, or of three times its env's dense SAC runs' steps, is labelled rlx2-3m."""
+    dense_steps = defaultdict(set)
+    for r in records:
+        if r.args["prune_method"] == "dense":
+            dense_steps[r.env].add(r.total_timesteps)
+    for r in records:
+        prefix, _, method = r.method.rpartition("/")
+        if method == "rlx2" and (r.total_timesteps == 3_000_000 or r.total_timesteps in {3 * t for t in dense_steps[r.env]}):
+            r.method = f"{prefix}/rlx2-3m" if prefix else "rlx2-3m"
 
 
 def find_run_dirs(folders: Tuple[str, ...]) -> List[str]:
@@ -249,16 +306,14 @@ def load_runs(folders: Tuple[str, ...], unreadable: Optional[list] = None) -> Li
                 fail(f"{run_dir}: its events cannot be read ({e.strerror or e})")
             unreadable.append((run_dir, f"its events cannot be read ({e.strerror or e})"))
             continue
-        real = os.path.realpath(run_dir)  # (a linked run: its own sweep's name for it)
-        method = sweep_methods(os.path.dirname(real)).get(os.path.basename(real)) or method_label(args)
-        if method == "plad" and "plad_reading" not in args:  # a sweep from before --plad-reading: "plad" was the text's
-            method = method_label(args)
-        sparsity = None if method.startswith(DENSE) or method == "dqn-dense" else float(args["target_sparsity"])
+        method = run_label(args)
+        sparsity = None if args["prune_method"] == DENSE else float(args["target_sparsity"])
         if args.get("exp_name", ORIGINAL_EXPERIMENTS[0]) not in ORIGINAL_EXPERIMENTS:  # a copied script, or --exp-name
             method = f"{args['exp_name']}/{method}"  # (its rows beside the original's, never pooled with them)
         steps, returns = scalars.get(EVAL_TAG, (np.zeros(0, dtype=np.int64), np.zeros(0)))
         records.append(RunRecord(run_dir, args["env_id"], method, sparsity, int(args["seed"]), int(args["total_timesteps"]),
                                  done.get("total_timesteps", -1) >= args["total_timesteps"], steps, returns, args, scalars))
+    rlx2_3m(records)
     return records
 
 
@@ -352,15 +407,32 @@ class Cell:
     reached: np.ndarray = None  # per seed, the sparsity the networks reached by `steps` (sparsity/*, NaN: none logged)
     equal_data: np.ndarray = None  # per seed, final performance at equal env data with dense SAC (equal_data_step)
     equal_data_steps: np.ndarray = None  # per seed, the counted step that score is taken at
+    more_data: bool = False  # its runs took more env steps than its env's dense SAC runs by the step scored
+
+    @property
+    def scores(self) -> np.ndarray:
+        """The cell's headline, per seed, in % of dense SAC: at equal env data where the cell took more env data
+        than dense SAC (equal_data), else at the counted step (normalized). Every table, aggregate and plot."""
+        return self.equal_data if self.more_data else self.normalized
 
     @property
     def mean(self) -> float:
-        return float(np.mean(self.normalized))
+        return float(np.mean(self.scores))
 
     @property
     def std(self) -> float:
         """Sample standard deviation over seeds (ddof=1; 0 for one seed)."""
-        return float(np.std(self.normalized, ddof=1)) if len(self.normalized) > 1 else 0.0
+        return spread(self.scores)
+
+    @property
+    def counted(self) -> Tuple[float, float]:
+        """(mean, std) in % of dense SAC at the counted step, whatever env data it took."""
+        return float(np.mean(self.normalized)), spread(self.normalized)
+
+
+def spread(values: np.ndarray) -> float:
+    """Sample standard deviation over seeds (ddof=1; 0 for one seed)."""
+    return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
 
 
 def last_evaluation_step(r: RunRecord) -> int:
@@ -426,6 +498,7 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
             if env in dense:
                 fail(f"env {env}: more than one dense SAC setting ({variant!r} and another): the normalization would be ambiguous")
             dense[env] = float(np.mean(values))
+    dense_taken = {env: float(np.mean(taken[key])) for key in finals for env in [key[0]] if key[1] == DENSE}
     cells = {}
     for key, (steps, seeds, values) in finals.items():
         env = key[0]
@@ -433,7 +506,8 @@ def make_cells(records: List[RunRecord], last_evals: int, at_step: Optional[int]
         normalized = values / reference * 100.0 if reference else np.full(len(values), np.nan)
         cells[key] = Cell(env, key[1], key[2], key[3], steps, seeds, values, normalized, taken[key], flops[key],
                           plasticity[key], signals[key], reached[key],
-                          equal[key] / reference * 100.0 if reference else np.full(len(values), np.nan), at_equal[key])
+                          equal[key] / reference * 100.0 if reference else np.full(len(values), np.nan), at_equal[key],
+                          more_data=env in dense_taken and float(np.mean(taken[key])) > dense_taken[env])
     return cells
 
 
@@ -472,13 +546,45 @@ def reached_sparsity(r: "RunRecord", step: int) -> float:
     return float(np.mean([value_at(r.scalars[t], step) for t in tags])) if tags else float("nan")
 
 
-def cell_text(cell: Optional[Cell], paper: Optional[tuple]) -> str:
-    ours = "-" if cell is None else (f"{mean_std(cell.mean, cell.std, len(cell.seeds))} (n={len(cell.seeds)})"
-                                     if np.isfinite(cell.mean) else f"no dense reference (n={len(cell.seeds)})")
+def cell_text(cell: Optional[Cell], paper: Optional[tuple], protocol: str = "") -> str:
+    """A cell's headline (at equal env data where it took more than dense SAC, its counted score beside it,
+    labelled), the sparsity reached where it missed the target, and the paper's value with its protocol where
+    this one differs (`protocol`)."""
+    n = 0 if cell is None else len(cell.seeds)
+    if cell is None:
+        ours = "-"
+    elif not np.all(np.isfinite(cell.normalized)):
+        ours = f"no dense reference (n={n})"
+    elif not np.all(np.isfinite(cell.scores)):
+        ours = f"no evaluation at equal data (n={n}; counted {mean_std(*cell.counted, n)})"
+    else:
+        ours = f"{mean_std(cell.mean, cell.std, n)} (n={n})" + (f" (counted {mean_std(*cell.counted, n)})"
+                                                                  if cell.more_data else "")
     if cell is not None and cell.sparsity is not None and cell.reached is not None and np.isfinite(cell.reached).all() \
             and abs(float(np.mean(cell.reached)) - cell.sparsity) > REACHED_TOLERANCE:  # (a target the network cannot reach)
         ours += f" (sparsity reached {float(np.mean(cell.reached)):.3f})"
-    return ours + (f" [paper {paper[1]:.1f} ± {paper[2]:.1f}]" if paper else "")
+    return ours + (f" [paper {paper[1]:.1f} ± {paper[2]:.1f}{protocol}]" if paper else "")
+
+
+def paper_protocol(cell: Optional[Cell]) -> str:
+    """Beside a paper value: the paper's horizon and seed count where the cell's are fewer ("" where they match)."""
+    if cell is None:
+        return ""
+    factor = METHODS[cell.method].steps_factor if cell.method in METHODS else 1
+    steps, n = PAPER_STEPS * factor, len(cell.seeds)
+    return "" if cell.steps >= steps and n >= PAPER_SEED_COUNT else f" at {steps // 1_000_000}M, {PAPER_SEED_COUNT} seeds"
+
+
+def protocol_note(cells: Dict[tuple, Cell]) -> str:
+    """The report's first lines where its runs are shorter than the paper's or have fewer seeds."""
+    steps = sorted({c.steps for c in cells.values()})
+    seeds = sorted({len(c.seeds) for c in cells.values()})
+    if not cells or (steps[0] >= PAPER_STEPS and seeds[0] >= PAPER_SEED_COUNT):
+        return ""
+    runs = f"{'/'.join(f'{s:,}' for s in steps)} steps per run and {'/'.join(map(str, seeds))} seeds per cell"
+    return (f"**Not the paper's protocol: {runs}; the paper's runs are {PAPER_STEPS:,} steps (RLx2 (3M): 3M) with "
+            f"{PAPER_SEED_COUNT} seeds.** Each paper value printed beside a cell says so; these scores say how fast each "
+            f"method learns at this horizon, not the paper's final performance.\n")
 
 
 # --- Tables -------------------------------------------------------------------------------------------
@@ -498,8 +604,11 @@ def markdown_tables(cells: Dict[tuple, Cell], paper: dict, paper_table1: dict) -
     sparse = [c for c in cells.values() if c.sparsity is not None]
     dense = {c.env: c for c in cells.values() if c.method == DENSE}
     steps = sorted({c.steps for c in cells.values()})
-    out.append(f"Final performance as % of dense SAC on the same env (mean ± std over seeds, n seeds); "
-               f"[paper] = the paper's value for that cell. Steps per run: {', '.join(map(str, steps))}.\n")
+    out.append(f"Final performance as % of dense SAC on the same env (mean ± std over seeds, n seeds), at equal "
+               f"environment data: where a cell's runs took more env steps than dense SAC's (the reference reading's "
+               f"refills after each memory reset), each is scored at its last evaluation by which it had taken no more, "
+               f"and its score at the counted step follows, labelled \"counted\". [paper] = the paper's value for that "
+               f"cell. Steps per run: {', '.join(map(str, steps))}.\n")
     rows = sorted({(c.method, c.variant) for c in sparse}, key=lambda mv: (method_rank(mv[0]), mv[1]))
     for env in envs:
         sparsities = sorted({c.sparsity for c in sparse if c.env == env})
@@ -509,7 +618,8 @@ def markdown_tables(cells: Dict[tuple, Cell], paper: dict, paper_table1: dict) -
         out.append("| method | " + " | ".join(f"{s:g}" for s in sparsities) + " |")
         out.append("|---|" + "---|" * len(sparsities))
         for method, variant in rows:
-            line = [cell_text(cells.get((env, method, s, variant)), paper.get((env, PAPER_ROW.get(method, method), s)) if not variant else None)
+            line = [cell_text(cells.get((env, method, s, variant)), paper.get((env, PAPER_ROW.get(method, method), s))
+                              if not variant else None, paper_protocol(cells.get((env, method, s, variant))))
                     for s in sparsities]
             if any(not t.startswith("-") for t in line):
                 out.append(f"| {method}{' [' + variant + ']' if variant else ''} | " + " | ".join(line) + " |")
@@ -521,7 +631,8 @@ def markdown_tables(cells: Dict[tuple, Cell], paper: dict, paper_table1: dict) -
         for method, variant in rows:
             for s in sorted({c.sparsity for c in sparse if c.method == method and c.variant == variant}):
                 line = [cell_text(cells.get((env, method, s, variant)),
-                                  paper_table1.get((env, PAPER_ROW.get(method, method), s)) if not variant else None)
+                                  paper_table1.get((env, PAPER_ROW.get(method, method), s)) if not variant else None,
+                                  paper_protocol(cells.get((env, method, s, variant))))
                         for env in envs]
                 out.append(f"| {method}{' [' + variant + ']' if variant else ''} | {s:g} | " + " | ".join(line) + " |")
         out.append("")
@@ -584,8 +695,8 @@ def env_data_table(cells: Dict[tuple, Cell]) -> str:
         taken, flops = float(np.mean(c.env_steps)), logged_mean(c.flops)
         counted = np.isfinite(c.flops).sum()  # (the count does not depend on the seed: the runs that logged it suffice)
         shown = "-" if not counted else f"{flops:.3g}" + (f" ({counted} of {len(c.flops)} runs)" if counted < len(c.flops) else "")
-        scores = "-" if not np.isfinite(c.mean) else mean_std(c.mean, c.std, len(c.seeds))
-        if ref is not None and taken > np.mean(ref.env_steps) and c.equal_data is not None and np.isfinite(c.equal_data).all():
+        scores = "-" if not np.isfinite(c.counted[0]) else mean_std(*c.counted, len(c.seeds))
+        if c.more_data and np.isfinite(c.equal_data).all():
             n = len(c.seeds)
             spread = float(np.std(c.equal_data, ddof=1)) if n > 1 else 0.0
             scores += (f" / {mean_std(float(np.mean(c.equal_data)), spread, n)} "
@@ -667,7 +778,9 @@ def write_csv(path: str, cells: Dict[tuple, Cell], paper: dict):
         p = paper.get((c.env, PAPER_ROW.get(c.method, c.method), c.sparsity)) if not c.variant else None
         rows.append({"env": c.env, "method": c.method, "sparsity": "" if c.sparsity is None else c.sparsity,
                      "variant": c.variant, "steps": c.steps, "seeds": " ".join(map(str, c.seeds)), "n": len(c.seeds),
-                     "final_mean": float(np.mean(c.finals)), "normalized_mean": c.mean, "normalized_std": c.std,
+                     "final_mean": float(np.mean(c.finals)), "score_mean": c.mean, "score_std": c.std,
+                     "score_at": "equal data" if c.more_data else "counted step",
+                     "normalized_mean": c.counted[0], "normalized_std": c.counted[1],
                      "env_steps_taken": float(np.mean(c.env_steps)),
                      "normalized_equal_data_mean": float(np.mean(c.equal_data)) if np.isfinite(c.equal_data).all() else "",
                      "normalized_equal_data_std": (float(np.std(c.equal_data, ddof=1)) if len(c.seeds) > 1 else 0.0)
@@ -697,8 +810,8 @@ def score_matrices(cells: Dict[tuple, Cell]) -> Dict[Tuple[str, float, str], Tup
     with fewest (the lowest seeds)."""
     by_method = defaultdict(dict)
     for c in cells.values():
-        if c.sparsity is not None and np.all(np.isfinite(c.normalized)):
-            by_method[(c.method, c.sparsity, c.variant)][c.env] = c.normalized / 100.0
+        if c.sparsity is not None and np.all(np.isfinite(c.scores)):  # (at equal data where a cell took more)
+            by_method[(c.method, c.sparsity, c.variant)][c.env] = c.scores / 100.0
     out = {}
     for key, per_env in by_method.items():
         n = min(len(v) for v in per_env.values())
@@ -725,6 +838,9 @@ def aggregates(cells: Dict[tuple, Cell], reps: int, seed: int) -> Tuple[str, Lis
                                              lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
                                              random_state=np.random.RandomState(seed))
     lines = ["### Aggregate over envs (rliable): IQM of normalized scores, 95% stratified-bootstrap CI\n",
+             "Each cell's headline scores: at equal env data where the cell took more env data than dense SAC. "
+             "aggregates.csv gives the IQM in the same unit (% of dense SAC), the probability of improvement as a "
+             "probability.\n",
              "| method @ sparsity | envs | runs per env | IQM (% of dense) | 95% CI |", "|---|---|---|---|---|"]
     rows = []
     for k in sorted(matrices, key=lambda k: (k[1], method_rank(k[0]), k[2])):
@@ -732,8 +848,8 @@ def aggregates(cells: Dict[tuple, Cell], reps: int, seed: int) -> Tuple[str, Lis
         ci = (f"[{100 * iqm_ci[n][0][0]:.1f}, {100 * iqm_ci[n][1][0]:.1f}]" if matrices[k].shape[0] > 1
               else "n/a, 1 run per env")  # a bootstrap over one run per env is no interval
         lines.append(f"| {n} | {len(envs_of[k])} | {matrices[k].shape[0]} | {100 * iqm[n][0]:.1f} | {ci} |")
-        rows.append({"kind": "iqm", "method": k[0], "sparsity": k[1], "variant": k[2], "value": iqm[n][0],
-                     "ci_low": iqm_ci[n][0][0], "ci_high": iqm_ci[n][1][0]})
+        rows.append({"kind": "iqm", "method": k[0], "sparsity": k[1], "variant": k[2], "unit": "% of dense SAC",
+                     "value": 100 * iqm[n][0], "ci_low": 100 * iqm_ci[n][0][0], "ci_high": 100 * iqm_ci[n][1][0]})
     pairs = {}
     for a in matrices:
         for b in matrices:
@@ -754,7 +870,7 @@ def aggregates(cells: Dict[tuple, Cell], reps: int, seed: int) -> Tuple[str, Lis
             ci = f"[{low:.2f}, {high:.2f}]" if pairs[p][0].shape[0] > 1 else "n/a, 1 run per env"
             lines.append(f"| {n} | {value:.2f} | {ci} |")
             rows.append({"kind": "probability_of_improvement", "method": f"{p[0][0]} > {p[1][0]}", "sparsity": p[0][1],
-                         "variant": p[0][2], "value": value, "ci_low": low, "ci_high": high})
+                         "variant": p[0][2], "unit": "probability", "value": value, "ci_low": low, "ci_high": high})
     return "\n".join(lines) + "\n", rows
 
 
@@ -802,7 +918,7 @@ def draw_methods(ax, groups: Dict[tuple, List[RunRecord]], series, at_step: Opti
         ax.fill_between(xs, mean - std, mean + std, color=line.get_color(), alpha=alpha)
 
 
-def plot_curves(records: List[RunRecord], path: str, at_step: Optional[int], x: str = "env-steps"):
+def plot_curves(records: List[RunRecord], path: str, at_step: Optional[int], x: str = "env-steps-taken"):
     """Fig. 6's layout: per env, eval return against steps (or env steps taken), mean ± std band over
     seeds, one line per method and sparsity, dense SAC dashed. Seeds are averaged at the evaluation
     steps they all have."""
@@ -900,7 +1016,7 @@ def plot_sparsity(cells: Dict[tuple, Cell], path: str):
         ax.axhline(100, color="k", linestyle="--", linewidth=0.8)
         ax.set_title(env)
         ax.set_xlabel("target sparsity")
-        ax.set_ylabel("% of dense SAC")
+        ax.set_ylabel("% of dense SAC (at equal env data)")
         ax.legend(fontsize=7)
     save_figure(fig, path)
 
@@ -941,7 +1057,6 @@ def main(argv: Optional[List[str]] = None) -> str:
         fail(f"--bootstrap-reps must be a positive integer, got {args.bootstrap_reps}")
     if not 0 <= args.bootstrap_seed < 2**32:
         fail(f"--bootstrap-seed must be in [0, {2**32 - 1}], got {args.bootstrap_seed}")
-    sweep_methods.cache_clear()  # a sweep.json may have changed since an earlier call in this process
     unreadable = []
     records = load_runs(args.folders, unreadable)
     if not records and not unreadable:
@@ -957,7 +1072,7 @@ def main(argv: Optional[List[str]] = None) -> str:
         fail(f"--out {out_dir!r} is not a writable folder ({e.strerror})")
     paper = paper_values()
     final = (f"mean of the last {args.last_evals} evaluations" + (f" at or before step {args.at_step}" if args.at_step else ""))
-    text = [f"# Report: {', '.join(args.folders)}\n", f"Final performance = {final} (eval/episodic_return, "
+    text = [f"# Report: {', '.join(args.folders)}\n", protocol_note(cells), f"Final performance = {final} (eval/episodic_return, "
             f"deterministic policy). {len(ok)} runs counted.\n", markdown_tables(cells, paper, paper_values(prefer_table1=True))]
     agg_text, agg_rows = aggregates(cells, args.bootstrap_reps, args.bootstrap_seed) if cells else ("", [])
     text.append(agg_text)

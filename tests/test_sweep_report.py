@@ -16,6 +16,7 @@ import time
 from dataclasses import asdict
 
 import pytest
+import tyro
 
 import plad_sac_jax as psac
 import run_plumbing as rp
@@ -95,12 +96,13 @@ def test_report_numbers_on_synthetic_runs(synthetic, tmp_path):
     text = open(os.path.join(out, "report.md")).read()
     assert f"{H}__rigl__s1: unfinished (last evaluation at step 1500 of 3000)" in text  # ... but listed
     assert f"{P}__rigl__s1: no run folder yet" in text and f"{P}__rigl__s2: failed (exit 3" in text
-    assert "| plad | 70.0 ± 42.4 (n=2) [paper 99.2 ± 4.0] |" in text
+    assert "| plad | 70.0 ± 42.4 (n=2) [paper 99.2 ± 4.0 at 1M, 5 seeds] |" in text  # (3000 steps, 2 seeds here)
+    assert text.splitlines()[2].startswith("**Not the paper's protocol: 3,000 steps per run and 2 seeds per cell")
     # rliable: IQM over the 4 scores of each method (2 envs x 2 seeds) = the mean of the middle two;
     # P(plad > magnitude) = the mean over envs of P(x > y) over all seed pairs: (2/4 + 3/4) / 2
     agg = {(r["kind"], r["method"]): float(r["value"]) for r in read_csv(os.path.join(out, "aggregates.csv"))}
-    assert agg[("iqm", "plad")] == pytest.approx((0.8 + 1.0) / 2)
-    assert agg[("iqm", "magnitude")] == pytest.approx((0.5 + 0.6) / 2)
+    assert agg[("iqm", "plad")] == pytest.approx((80 + 100) / 2)  # (in % of dense SAC, as report.md)
+    assert agg[("iqm", "magnitude")] == pytest.approx((50 + 60) / 2)
     assert agg[("probability_of_improvement", "plad > magnitude")] == pytest.approx(0.625)
 
 
@@ -121,8 +123,8 @@ def test_report_keeps_other_settings_apart_and_refuses_mixed_steps(tmp_path):
     write_run(runs, "other_eps", H, "plad", 3, [0, 0, 0, 0], dwr_eps=1e-3)  # another setting: its own row
     out = report.main([str(tmp_path), "--last-evals", "2", "--out", str(tmp_path / "a"), "--no-plots", "--bootstrap-reps", "50"])
     cells = {(r["method"], r["variant"]): r for r in read_csv(os.path.join(out, "report.csv"))}
-    assert float(cells[("plad", "dwr_eps=1e-05")]["normalized_mean"]) == pytest.approx(70.0)
-    assert cells[("plad", "dwr_eps=0.001")]["n"] == "1" and cells[("plad", "dwr_eps=1e-05")]["paper_mean"] == ""
+    assert float(cells[("plad", "")]["normalized_mean"]) == pytest.approx(70.0)
+    assert cells[("plad (--dwr-eps 0.001)", "")]["n"] == "1" and cells[("plad", "")]["paper_mean"] == "99.2"
     write_run(runs, "longer", H, "plad", 4, [0] * 8, total=6000, dwr_eps=1e-3)  # (evaluations to its end)
     with pytest.raises(SystemExit, match="mixes runs of 3000 and 6000 steps"):
         report.main([str(tmp_path), "--out", str(tmp_path / "b"), "--no-plots"])
@@ -149,14 +151,15 @@ def test_report_pools_runs_from_before_an_output_flag_with_newer_ones(tmp_path):
 
 
 def test_report_names_each_reading_of_plad(tmp_path):
-    """Plain runs (no sweep.json) get the sweep's method name from their arguments: the default
-    (reference) reading is plad, the text's is plad-text; a run from before --plad-reading (no such
-    key) ran the text's defaults, also where its old sweep.json calls it plad, unless it gave the
-    reference reading's flags (an older sweep's plad-reference)."""
+    """A run's label is what it ran, from its resolved arguments, with or without a sweep.json: the default
+    (reference) reading is plad, the text's is plad-text, an ablation in the text's reading is plad-text with
+    its flag; a run from before --plad-reading (no such key) is labelled by the values it ran (the text's
+    defaults: plad-text), also where its old sweep.json calls it plad. Before, the sweep.json's name won."""
     runs = tmp_path / "runs"
     write_run(runs, "default", H, "plad", 1, [0, 1])
     write_run(runs, "text", H, "plad", 1, [0, 1], plad_reading="text")
-    write_run(runs, "text_no_reset", H, "plad", 1, [0, 1], plad_reading="text", memory_reset=False)  # Table 1's ablation
+    write_run(runs, "text_no_reset", H, "plad", 1, [0, 1], plad_reading="text", memory_reset=False)
+    write_run(runs, "no_reset", H, "plad", 1, [0, 1], memory_reset=False)  # Table 1's ablation
     for name, reading in (("old", "text"), ("old_plain", "text"), ("old_reference", "reference")):
         old = write_run(runs, name, H, "plad", 1, [0, 1], plad_reading=reading)
         with open(os.path.join(old, "args.json")) as f:
@@ -164,11 +167,36 @@ def test_report_names_each_reading_of_plad(tmp_path):
         del args["plad_reading"]
         with open(os.path.join(old, "args.json"), "w") as f:
             json.dump(args, f)
-    with open(tmp_path / "sweep.json", "w") as f:  # the sweep's name wins, except "plad" of an old sweep
-        json.dump({"runs": {n: {"status": "done", "method": "plad"} for n in ("default", "old")}}, f)
-    labels = {os.path.basename(r.path): r.method for r in report.load_runs((str(tmp_path),))}
-    assert labels == {"default": "plad", "text": "plad-text", "text_no_reset": "plad-no-reset", "old": "plad-text", "old_plain": "plad-text",
-                      "old_reference": "plad-reference"}
+    expected = {"default": "plad", "text": "plad-text", "text_no_reset": "plad-text (--no-memory-reset)",
+                "no_reset": "plad-no-reset", "old": "plad-text", "old_plain": "plad-text", "old_reference": "plad"}
+    assert {os.path.basename(r.path): r.method for r in report.load_runs((str(tmp_path),))} == expected
+    with open(tmp_path / "sweep.json", "w") as f:  # a sweep's names change nothing
+        json.dump({"runs": {n: {"status": "done", "method": "plad"} for n in expected}}, f)
+    assert {os.path.basename(r.path): r.method for r in report.load_runs((str(tmp_path),))} == expected
+
+
+def test_a_run_is_labelled_by_what_it_ran_never_by_a_guess(tmp_path):
+    """Caught before: a copy's PlaD with --no-memory-reset --buffer-size 10000 was labelled plad-small-buffer (the
+    paper's Fig. 6 row, which is --buffer-size 200000); a plad run given --plad-reading text after -- in sweep.py
+    was reported as plad (the reference reading) under its sweep.json. Now: the sweep method whose flags give the
+    run's settings exactly, else the method plus the flags in which the run differs from its defaults; at 100k the
+    fixed refill is plad-refill-10k, at 1M it is plad itself (the two are one run there)."""
+    copy = write_run(tmp_path, "copy", H, "plad", 1, [0, 1], memory_reset=False, buffer_size=10_000, exp_name="my_variant")
+    small = write_run(tmp_path, "small", H, "plad", 1, [0, 1], memory_reset=False, buffer_size=200_000)
+    swept = sweep.expand(sweep.Args(grid="custom", envs=(H,), methods=("plad",), sparsities=(0.9,), seeds=(1,),
+                                    total_timesteps=3000), ["--plad-reading", "text", "--learning-starts", "500"])[0]
+    from_sweep = os.path.join(tmp_path, "swept")
+    os.makedirs(from_sweep)
+    with open(os.path.join(from_sweep, "args.json"), "w") as f:
+        json.dump(asdict(psac.resolve_args(tyro.cli(psac.Args, args=list(swept.flags)))), f)
+    (tmp_path / "sweep.json").write_text(json.dumps({"runs": {"swept": {"status": "done", "method": "plad"}}}))
+    label = lambda path: report.run_label(json.load(open(os.path.join(path, "args.json"))))  # noqa: E731
+    assert label(copy) == "plad (--buffer-size 10000 --no-memory-reset)"
+    assert label(small) == "plad-small-buffer" and label(from_sweep) == "plad-text"
+    assert {r.method for r in report.load_runs((str(tmp_path / "copy"),))} == {"my_variant/plad (--buffer-size 10000 --no-memory-reset)"}
+    fixed = lambda total: report.run_label(asdict(psac.resolve_args(psac.Args(  # noqa: E731
+        env_id=H, total_timesteps=total, collection_after_reset=10_000))))
+    assert (fixed(100_000), fixed(1_000_000)) == ("plad-refill-10k", "plad")
 
 
 def test_report_lists_runs_it_cannot_read_or_count_and_never_crashes(tmp_path):
@@ -211,9 +239,10 @@ def test_a_finished_run_whose_events_end_early_is_not_counted(tmp_path):
 def test_report_reads_a_folder_of_links_to_runs_each_run_once(tmp_path):
     """Runs of two sweeps gathered as links in one folder: before, os.walk did not follow them and the
     report said there were no runs. A run linked twice (or reached by a link and by its own path) counts
-    once, and a link back up to the folder does not loop; the sweep's own name of a linked run is kept."""
+    once, and a link back up to the folder does not loop; a linked run is labelled by what it ran."""
     write_run(tmp_path / "a" / "runs", "Hopper-v4__dense__s1", P, "dense", 1, [0, 100])
-    write_run(tmp_path / "b" / "runs", "Hopper-v4__dense-layernorm__s1", P, "dense", 1, [0, 50], dwr=True)
+    write_run(tmp_path / "b" / "runs", "Hopper-v4__dense-layernorm__s1", P, "dense", 1, [0, 50], dwr=True,
+              dwr_form="layernorm")
     (tmp_path / "b" / "sweep.json").write_text(json.dumps({"runs": {"Hopper-v4__dense-layernorm__s1": {
         "status": "done", "method": "dense-layernorm"}}}))
     links = tmp_path / "all"
@@ -669,7 +698,35 @@ def test_a_cell_that_took_more_env_data_is_scored_at_equal_data_too(tmp_path):
     line = next(x for x in text.splitlines() if x.startswith(f"| {H} | plad 0.9"))
     assert "| 133.3 / 16.7 (1500) |" in line, line
     rows = list(csv.DictReader(open(tmp_path / "r" / "report.csv")))
-    assert float(next(r for r in rows if r["method"] == "plad")["normalized_equal_data_mean"]) == pytest.approx(16.667, abs=0.01)
+    plad = next(r for r in rows if r["method"] == "plad")
+    assert float(plad["normalized_equal_data_mean"]) == pytest.approx(16.667, abs=0.01)
+
+
+def test_the_headline_of_a_cell_that_took_more_env_data_is_at_equal_data(tmp_path):
+    """Caught before: a 2-run Hopper sweep read 127.3% of dense SAC in every headline table, aggregate and plot,
+    and 33% at equal data only in the env-data table. Here two seeds of plad whose refills put them at 3000 env
+    steps by counted step 1500: at equal data 50/300 and 100/300 of dense SAC (16.7%, 33.3%: mean 25.0), counted
+    400/300 and 500/300 (133.3%, 166.7%: mean 150.0). Every headline is at equal data, the counted score beside it,
+    labelled; a cell that took no more env data than dense SAC is scored at its counted step."""
+    for seed in (1, 2):
+        write_run(tmp_path, f"dense{seed}", H, "dense", seed, [0, 100, 200, 400])
+        write_run(tmp_path, f"magnitude{seed}", H, "magnitude", seed, [0, 100, 300, 300])  # 100%, no refill
+    write_run(tmp_path, "plad1", H, "plad", 1, [0, 100, 300, 500], scalars={"charts/extra_env_steps": {1000: 1500}})
+    write_run(tmp_path, "plad2", H, "plad", 2, [100, 100, 400, 600], scalars={"charts/extra_env_steps": {1000: 1500}})
+    report.main([str(tmp_path), "--out", str(tmp_path / "r"), "--last-evals", "2", "--bootstrap-reps", "50"])
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "| plad | 25.0 ± 11.8 (n=2) (counted 150.0 ± 23.6) [paper 99.2 ± 4.0 at 1M, 5 seeds] |" in text  # Tables 2-5
+    assert "| plad | 0.9 | 25.0 ± 11.8 (n=2) (counted 150.0 ± 23.6)" in text  # Table 1's layout
+    assert "| magnitude | 100.0 ± 0.0 (n=2) [paper" in text
+    aggregate = next(x for x in text.splitlines() if x.startswith("| plad @ 0.9 |"))
+    assert "| 25.0 |" in aggregate, aggregate  # (IQM of 2 scores: their mean)
+    rows = {r["method"]: r for r in csv.DictReader(open(tmp_path / "r" / "report.csv"))}
+    assert (float(rows["plad"]["score_mean"]), rows["plad"]["score_at"]) == (pytest.approx(25.0), "equal data")
+    assert float(rows["plad"]["normalized_mean"]) == pytest.approx(150.0)
+    assert rows["magnitude"]["score_at"] == "counted step"
+    agg = {r["method"]: r for r in csv.DictReader(open(tmp_path / "r" / "aggregates.csv")) if r["kind"] == "iqm"}
+    assert float(agg["plad"]["value"]) == pytest.approx(25.0) and agg["plad"]["unit"] == "% of dense SAC"
+    assert report.Args(folders=()).x == "env-steps-taken"  # curves.png lines runs up at equal data by default
 
 
 def test_a_sweep_never_starts_a_second_writer_beside_a_live_one(tmp_path, capsys):
