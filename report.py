@@ -30,7 +30,8 @@ import numpy as np
 import tyro
 
 import plasticity as pl
-from sweep import METHODS, PAPER_SEEDS, PAPER_STEPS, read_status, save_atomic
+from safe_files import LinkRefused, refuse_link, save_atomic
+from sweep import METHODS, PAPER_SEEDS, PAPER_STEPS, read_status
 
 PAPER_SEED_COUNT = len(PAPER_SEEDS)  # the paper's 5 independent seeds
 
@@ -1066,8 +1067,15 @@ def main(argv: Optional[List[str]] = None) -> str:
     cells = make_cells(ok, args.last_evals, args.at_step)  # refuses a mixed cell before anything is written
     out_dir = args.out or os.path.join(args.folders[0], "report")
     try:
+        if args.out is None:  # (a given --out is the user's own path; the default is inside the folder read)
+            refuse_link(out_dir)
+        for name in ("report.md", "report.csv", "aggregates.csv", "plasticity.csv", "curves.png", "sparsity.png",
+                     "plasticity.png", "stability.png"):
+            refuse_link(os.path.join(out_dir, name))
         os.makedirs(out_dir, exist_ok=True)
         tempfile.TemporaryFile(dir=out_dir).close()  # can it be written at all (an earlier report stays as it is)
+    except LinkRefused as e:
+        fail(f"--out {out_dir!r}: {e.strerror}")
     except OSError as e:
         fail(f"--out {out_dir!r} is not a writable folder ({e.strerror})")
     paper = paper_values()

@@ -28,6 +28,7 @@ import json
 import math
 import os
 import random
+import re
 import shlex
 import signal
 import socket
@@ -52,6 +53,8 @@ from tensorboard.summary.writer.record_writer import RecordWriter
 from tensorboard.util import tensor_util
 
 import common_prune as cp  # (its mask-tree helpers, for the invariants' checks)
+import safe_files
+from safe_files import save_atomic  # noqa: F401 - the one atomic write, never through a link (rp.save_atomic)
 
 
 def method_label(args) -> str:
@@ -263,7 +266,8 @@ class SummaryWriter:
         self.path = os.path.join(log_dir, f"events.out.tfevents.{time.time():.6f}.{socket.gethostname()}.{os.getpid()}")
         try:
             os.makedirs(log_dir, exist_ok=True)
-            self._records = RecordWriter(open(self.path, "ab"))
+            self._records = RecordWriter(os.fdopen(os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_EXCL
+                                                           | safe_files.NOFOLLOW, 0o644), "ab"))
         except OSError as e:
             fail(f"the event file {self.path} cannot be written ({e.strerror})")
         self._add(event_pb2.Event(file_version="brain.Event:2"))
@@ -340,23 +344,6 @@ class Clock:
                 f"elapsed {format_duration(elapsed)}  ETA {format_duration(eta)}")
 
 
-def save_atomic(path: str, data):
-    """Write `data` (bytes, or a function that writes to a file object) to a temporary file in the
-    same folder, fsync, then rename: never a half-written file. On failure (disk full, unwritable
-    folder) the temporary file is removed and whatever `path` held before is left as it was."""
-    tmp = f"{path}.tmp"
-    try:
-        with open(tmp, "wb") as f:
-            data(f) if callable(data) else f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
 def rng_state(generator: np.random.Generator) -> str:
     return json.dumps(generator.bit_generator.state)
 
@@ -369,6 +356,9 @@ def set_rng_state(generator: np.random.Generator, state: str):
 # rows added since the previous checkpoint, checkpoints/{script.rows_dir}/rows_{first}_{last}.npz,
 # written first: a checkpoint's cost grows with the steps since the last one, not with the buffer.
 # A checkpoint is complete when its msgpack reads and every row file it lists exists.
+ROW_FILE = re.compile(r"rows_\d{12}_\d{12}\.npz")  # a buffer file's name, and nothing else, in a checkpoint
+
+
 def ring_pieces(first: int, last: int, capacity: int) -> list:
     """[first, last) split where it wraps around a ring of `capacity` slots: each piece is one
     contiguous slice of the arrays (written without a copy)."""
@@ -427,7 +417,14 @@ def load_checkpoint_file(path: str, script: Script) -> dict:
         fail(f"--resume: checkpoint {path} is format {ckpt.get('format_version')!r} of {ckpt.get('algorithm')!r}; "
              f"{script.file} resumes format {script.checkpoint_format} of {script.algorithm!r}" + (f" ({why})" if why else ""))
     ROWS_DIR = script.rows_dir
-    for f in ckpt["buffer"]["files"]:
+    files = ckpt["buffer"].get("files") if isinstance(ckpt.get("buffer"), dict) else None
+    if not isinstance(files, list):
+        fail(f"--resume: checkpoint {path} holds no list of buffer files; it was written by another script or version")
+    crafted = [f for f in files if not (isinstance(f, str) and ROW_FILE.fullmatch(f))]
+    if crafted:  # (a name that is a path would have the run read files outside its folder)
+        fail(f"--resume: checkpoint {path} lists a buffer file {str(crafted[0])[:80]!r}, not a name "
+             f"rows_{{first}}_{{last}}.npz of its {ROWS_DIR}/ folder; the checkpoints are kept as they are")
+    for f in files:
         rows = os.path.join(os.path.dirname(path), ROWS_DIR, f)
         try:
             with zipfile.ZipFile(rows) as z:
@@ -614,22 +611,43 @@ def hold_lock(run_dir: str) -> int:
     the holder."""
     path = os.path.join(run_dir, "writer.lock")
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | safe_files.NOFOLLOW, 0o644)  # (a link is refused, never followed)
     except OSError as e:
-        fail(f"the run folder {run_dir} cannot be written ({e.strerror})")
+        why = {errno.ELOOP: "is a symbolic link; nothing is written through a link: remove it",
+               errno.EISDIR: "is a folder, not the lock file: remove it"}.get(e.errno)
+        fail(f"{path} {why}" if why else f"the lock {path} cannot be made or opened ({e.strerror})")
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as e:
-        holder = os.read(fd, 200).decode(errors="replace").strip() or "another process"
+        stamp = os.read(fd, 200).decode(errors="replace").strip()
         os.close(fd)
         if e.errno not in (errno.EAGAIN, errno.EACCES):
             fail(f"the run folder {run_dir} cannot be locked ({e.strerror})")
+        holder = lock_holder(stamp)
         fail(f"{run_dir} is being written by {holder}; one process at a time writes a run folder: wait for it to "
              "end, or stop it (it checkpoints on SIGTERM) and resume")
     os.ftruncate(fd, 0)
     os.write(fd, f"pid {os.getpid()} on {socket.gethostname()}".encode())
     _HELD_LOCKS.append(fd)
     return fd
+
+
+def lock_holder(stamp: str) -> str:
+    """Who holds a run folder's lock, from the pid its last writer stamped ("pid N on host"): that pid where it is
+    alive on this host, else another process (a child that inherited the lock outlives its parent)."""
+    found = re.fullmatch(r"pid (\d+) on (\S+)", stamp)
+    if found is None:
+        return "another process"
+    pid, host = int(found.group(1)), found.group(2)
+    if host != socket.gethostname():
+        return stamp
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return f"another process (last writer pid {pid}, not running)"
+    except PermissionError:  # (alive, another user's)
+        pass
+    return stamp
 
 
 def release_lock(fd: int):
@@ -648,14 +666,17 @@ class Run:
             self.dir = make_run_dir(args, script.run_label)
         else:
             self.dir = os.path.dirname(os.path.dirname(os.path.abspath(resumed["path"])))
+        try:  # a link inside the folder (an archive's, a shared disk's) must never be written through
+            safe_files.refuse_links_inside(self.dir)
+        except OSError as e:
+            fail(f"the run folder {self.dir} cannot be used: {e.strerror}")
         self.lock = hold_lock(self.dir)  # before anything in the folder is touched
         # the run's id, written at its start: every checkpoint and buffer file carries it, and a resume refuses a
         # file of another run copied into the folder (run_id_of). A folder from before the ids takes its
         # checkpoint's (none: a new one, from then on)
         self.run_id = (resumed or {}).get("run_id") or folder_run_id(self.dir) or uuid.uuid4().hex
         self.ckpt_dir = os.path.join(self.dir, "checkpoints")
-        for tmp in glob.glob(os.path.join(self.ckpt_dir, "**", "*.tmp"), recursive=True):
-            os.remove(tmp)  # left by a run killed inside save_atomic (a second stop signal, SIGKILL)
+        safe_files.remove_leftover_tmp(self.ckpt_dir)  # left by a run killed inside save_atomic (SIGKILL)
         try:
             # resumed: TensorBoard drops every event of an earlier session from the step after the checkpoint's on
             self.writer = SummaryWriter(self.dir, purge_step=None if resumed is None else int(resumed["step"]) + 1)

@@ -21,7 +21,6 @@ Needs numpy only.
 """
 
 import json
-import os
 import zipfile
 from typing import Dict
 
@@ -54,9 +53,9 @@ def save(path: str, params: Dict[str, dict], activation: str, layer_norm: bool, 
         for name in ("ln1", "ln2"):
             arrays[f"{name}.scale"] = np.asarray(params[name]["scale"], np.float32)
             arrays[f"{name}.bias"] = np.asarray(params[name]["bias"], np.float32)
-    tmp = f"{path}.tmp.npz"
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
+    from safe_files import save_atomic  # (the loader below needs numpy alone; saving is the plumbing's)
+
+    save_atomic(path, lambda f: np.savez_compressed(f, **arrays))
 
 
 def dense_kernel(saved, name: str) -> np.ndarray:

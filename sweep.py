@@ -30,6 +30,8 @@ from typing import Dict, List, Literal, Optional, Tuple
 
 import tyro
 
+from safe_files import LinkRefused, open_append, refuse_link, save_atomic
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 SAC, DQN = "plad_sac_jax.py", "plad_dqn_jax.py"
 EXIT_STOPPED = 75  # the training scripts' exit status after a stop signal, with a checkpoint written
@@ -342,14 +344,13 @@ def writer_of(run_dir: str) -> Optional[str]:
     import fcntl
 
     path = os.path.join(run_dir, "writer.lock")
-    if not os.path.exists(path):
+    if not os.path.isfile(path) or os.path.islink(path):  # (a link or a folder: the run refuses it in one line)
         return None
-    with open(path, "a+") as f:
+    with open(path, "rb") as f:  # (read only: a lock is taken on any open file)
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
-            f.seek(0)
-            return f.read().strip() or "another process"
+            return f.read(200).decode(errors="replace").strip() or "another process"
         fcntl.flock(f, fcntl.LOCK_UN)
     return None
 
@@ -360,23 +361,6 @@ def move_aside(run_dir: str):
             if not os.path.exists(f"{run_dir}.incomplete-{i}"):
                 os.rename(run_dir, f"{run_dir}.incomplete-{i}")
                 return
-
-
-def save_atomic(path: str, data):
-    """Write `data` (text, or a function that writes to a binary file) to a temporary file beside
-    `path`, fsync, then rename: a reader never sees a half-written file. On failure (a full disk) the
-    temporary file is removed and whatever `path` held before is left as it was."""
-    tmp = f"{path}.tmp"
-    try:
-        with open(tmp, "wb") as f:
-            data(f) if callable(data) else f.write(data.encode())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 def last_step(log_path: str) -> int:
@@ -496,7 +480,7 @@ def run_once(run: Run, sweep_dir: str, args: Args, core: Optional[int], gpu: Opt
     if action == "start":
         move_aside(os.path.join(sweep_dir, "runs", run.name))
     log_path = os.path.join(sweep_dir, "logs", f"{run.name}.log")
-    with open(log_path, "a") as log:
+    with open_append(log_path) as log:
         log.write(f"# {datetime.datetime.now().isoformat(timespec='seconds')} {action}: {shlex.join(cmd)}\n")
         log.flush()
         pin = (lambda: os.sched_setaffinity(0, {core})) if core is not None else None
@@ -586,7 +570,7 @@ class TrainingJob:
             raise RuntimeError(f"{self.run.name}: its folder is being written by {holder}; stop that process first")
         if action == "start":
             move_aside(os.path.join(self.sweep_dir, "runs", self.run.name))
-        with open(os.path.join(self.sweep_dir, "logs", f"{self.run.name}.log"), "a") as log:
+        with open_append(os.path.join(self.sweep_dir, "logs", f"{self.run.name}.log")) as log:
             log.write(f"# {datetime.datetime.now().isoformat(timespec='seconds')} {action} (submitit job pid {os.getpid()}): "
                       f"{shlex.join(cmd)}\n")
             log.flush()
@@ -705,8 +689,15 @@ def main(argv: List[str]) -> int:
         fail("--launcher slurm: no sbatch on this machine's PATH; submit from a SLURM login node, "
              "or use --launcher local (or --slurm-executor local to try the SLURM path here)")
     try:
+        for name in ("logs", "runs", "sweep.json", "sweep.lock"):  # the sweep's own; a run folder under runs/ too
+            refuse_link(os.path.join(sweep_dir, name))
+        for run in runs:
+            refuse_link(os.path.join(sweep_dir, "runs", run.name))
+            refuse_link(os.path.join(sweep_dir, "logs", f"{run.name}.log"))
         os.makedirs(os.path.join(sweep_dir, "logs"), exist_ok=True)
         os.makedirs(os.path.join(sweep_dir, "runs"), exist_ok=True)
+    except LinkRefused as e:
+        fail(f"--sweep-dir {sweep_dir!r}: {e.strerror}")
     except OSError as e:
         fail(f"--sweep-dir {sweep_dir!r} is not a writable folder ({e.strerror})")
     lock = hold_lock(sweep_dir)  # noqa: F841 - held until this process ends
@@ -727,7 +718,7 @@ def hold_lock(sweep_dir: str):
     import fcntl
 
     path = os.path.join(sweep_dir, "sweep.lock")
-    f = open(path, "w")
+    f = open_append(path)  # (never through a link, never truncated)
     try:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:

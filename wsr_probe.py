@@ -36,6 +36,7 @@ import plad_dqn_jax as dqn
 import plad_sac_jax as sac
 import replay_buffers
 import run_plumbing as rp
+from safe_files import save_atomic
 
 SCRIPTS = {"sac": sac, "dqn": dqn}  # the checkpoint's "algorithm" -> the script that wrote it
 # Flags that never make two runs different configurations (seeds, bookkeeping, logging, output)
@@ -206,12 +207,13 @@ def run_curves(run_dir: str, k: int, batch_size: int = 256, seed: int = 0) -> Li
 
 
 def write_csv(path: str, rows: List[dict], columns: List[str]):
-    tmp = f"{path}.tmp"
-    with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=columns)
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
+    import io
+
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=columns)
+    writer.writeheader()
+    writer.writerows(rows)
+    save_atomic(path, text.getvalue())
 
 
 def plot_panels(path: str, runs_rows: List[List[dict]], panels: List[Tuple[str, str, str]], columns: int = 0):
@@ -247,9 +249,8 @@ def plot_panels(path: str, runs_rows: List[List[dict]], panels: List[Tuple[str, 
         ax.grid(alpha=0.3)
         ax.legend()
     fig.tight_layout()
-    fig.savefig(f"{path}.tmp.png", dpi=120)
+    save_atomic(path, lambda f: fig.savefig(f, format="png", dpi=120))
     plt.close(fig)
-    os.replace(f"{path}.tmp.png", path)
 
 
 def output_dir(runs: List[str], out: Optional[str]) -> str:
@@ -632,9 +633,8 @@ def feasible(run: Positional[str], ratios: Tuple[float, ...] = (0.0, 0.1, 0.2, 0
     ax.set_title(f"Feasible pruning ratio of the policy (keeps {keep:.0%} of its return)\n{run.rstrip('/').split('/')[-1]}")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(os.path.join(run, "feasible.tmp.png"), dpi=120)
+    save_atomic(os.path.join(run, "feasible.png"), lambda f: fig.savefig(f, format="png", dpi=120))
     plt.close(fig)
-    os.replace(os.path.join(run, "feasible.tmp.png"), os.path.join(run, "feasible.png"))
     for step, best, base in summary:
         print(f"step {step:>8d}: unpruned return {base:8.1f}  feasible pruning ratio "
               + (f"{best:.2f}" if np.isfinite(best) else "undefined (the unpruned policy's return is 0)"))

@@ -340,3 +340,78 @@ def test_buffer_rows_of_another_run_or_another_shape_are_refused(tmp_path, tiny_
         np.savez(rows, **saved)
         out = run("plad_sac_jax.py", "--resume", str(r))
         assert_one_line_error(out, "buffer file", "belongs to run" if case == "another run" else "cannot be used")
+
+
+# --- Faults, fourth round: nothing outside a run folder is written or deleted through a link ------------------
+
+
+def test_a_linked_writer_lock_never_overwrites_its_target(tmp_path, tiny_run):
+    """--resume of a folder whose writer.lock is a link truncated and overwrote the link's target (hold_lock
+    opened it with O_CREAT, following links): a run folder from an archive could overwrite any file. Now one
+    line naming the link; the target is untouched. A writer.lock that is a folder is named too (it was "the run
+    folder cannot be written")."""
+    marker = tmp_path / "marker"
+    marker.write_text("the user's file")
+    r = copy_of(tiny_run, tmp_path)
+    (r / "writer.lock").unlink()
+    os.symlink(marker, r / "writer.lock")
+    out = run("plad_sac_jax.py", "--resume", str(r))
+    assert_one_line_error(out, "writer.lock is a symbolic link")
+    assert marker.read_text() == "the user's file"
+    (r / "writer.lock").unlink()
+    (r / "writer.lock").mkdir()
+    assert_one_line_error(run("plad_sac_jax.py", "--resume", str(r)), "writer.lock is a folder")
+
+
+def test_a_linked_folder_inside_checkpoints_loses_no_file_outside(tmp_path, tiny_run):
+    """--resume removed every *.tmp under checkpoints/ with a recursive glob that followed links: a linked folder
+    there had the files outside the run removed. Now a link inside a run folder is refused in one line before
+    anything is touched, and the clean-up follows no link either."""
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "work.tmp").write_text("the user's file")
+    r = copy_of(tiny_run, tmp_path)
+    os.symlink(outside, r / "checkpoints" / "elsewhere")
+    assert_one_line_error(run("plad_sac_jax.py", "--resume", str(r)), "checkpoints/elsewhere is a symbolic link")
+    assert (outside / "work.tmp").read_text() == "the user's file"
+    import safe_files
+    safe_files.remove_leftover_tmp(str(r / "checkpoints"))  # (the clean-up itself, should a link get past the check)
+    assert (outside / "work.tmp").exists()
+
+
+def test_a_path_in_a_checkpoints_buffer_list_is_refused(tmp_path, tiny_run):
+    """A crafted checkpoint's buffer file names became paths joined to the run folder: "../../x.npz" was read
+    from outside it. Only rows_{first}_{last}.npz names are accepted; anything else is one line."""
+    import glob
+    r = copy_of(tiny_run, tmp_path)
+    newest = sorted(glob.glob(str(r / "checkpoints" / "step_*.msgpack")))[-1]
+    payload = rp.read_checkpoint(newest)
+    payload["buffer"]["files"] = ["../../../outside.npz"]
+    with open(newest, "wb") as f:
+        f.write(rp.checkpoint_bytes(payload))
+    assert_one_line_error(run("plad_sac_jax.py", "--resume", str(r)), "lists a buffer file '../../../outside.npz'")
+
+
+def test_sweep_and_report_never_write_through_a_link(tmp_path):
+    """A sweep folder's log or run folder that is a link, and a planted *.tmp link beside a report file: the log
+    was appended to through the link, and save_atomic opened its temporary file through a link left at its name.
+    Now the sweep refuses in one line before it starts, and save_atomic removes a planted link, never its target."""
+    import safe_files
+    import sweep
+    marker = tmp_path / "marker"
+    marker.write_text("the user's file")
+    sweep_dir = tmp_path / "s"
+    (sweep_dir / "logs").mkdir(parents=True)
+    argv = ["custom", "--envs", "Hopper-v4", "--methods", "dense", "--seeds", "1", "--total-timesteps", "1500",
+            "--sweep-dir", str(sweep_dir), "--", "--learning-starts", "200"]
+    os.symlink(marker, sweep_dir / "logs" / "Hopper-v4__dense__s1__x767e29.log")
+    with pytest.raises(SystemExit, match="Hopper-v4__dense__s1__x767e29.log is a symbolic link"):
+        sweep.main(argv)
+    assert marker.read_text() == "the user's file" and not (sweep_dir / "runs").exists()
+    os.symlink(marker, tmp_path / "report.md.tmp")
+    safe_files.save_atomic(str(tmp_path / "report.md"), "the report")
+    assert marker.read_text() == "the user's file" and (tmp_path / "report.md").read_text() == "the report"
+    os.symlink(marker, tmp_path / "linked.md")
+    with pytest.raises(safe_files.LinkRefused):
+        safe_files.save_atomic(str(tmp_path / "linked.md"), "x")
+    assert marker.read_text() == "the user's file"
