@@ -310,7 +310,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
                 resumed, agent, acting_weights, loop, rb, diagnostics_rng, env, run)
 
     flops = update_flops(args, agent, masks)  # (one update's, at the current masks)
-    clock = rp.Clock(loop.global_step, args.total_timesteps)  # charts/SPS and the progress line
+    clock = rp.Clock(loop.global_step, args.total_timesteps, args.learning_starts)  # charts/SPS, the progress line
     for global_step in range(loop.global_step + 1, args.total_timesteps + 1):
         loop.global_step = global_step
         epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_steps, global_step)
@@ -414,7 +414,8 @@ def train(args, resumed: Optional[dict], stop) -> str:
             print(f"{clock.progress(global_step)}  return {loop.last_return:7.1f}  epsilon {epsilon:.3f}  "
                   f"sparsity {sparsity:.3f}  memory {rb.size}  resets {loop.memory_resets}", flush=True)
 
-    run.finish(serialization.to_bytes(used_weights(state.q_params, masks, agent.heads, args)) if args.save_model else None)
+    run.finish(serialization.to_bytes(used_weights(state.q_params, masks, agent.heads, args)) if args.save_model else None,
+               f"last episode return {loop.last_return:.1f}")
     env.close()
     return run.dir
 

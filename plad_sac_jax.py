@@ -550,7 +550,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
         loop.extra_env_steps += 1
         env_step(*policy_step(collect_key, loop.extra_env_steps), global_step)
 
-    clock = rp.Clock(loop.global_step, args.total_timesteps)  # charts/SPS and the progress line
+    clock = rp.Clock(loop.global_step, args.total_timesteps, args.learning_starts)  # charts/SPS, the progress line
     for global_step in range(loop.global_step + 1, args.total_timesteps + 1):
         loop.global_step = global_step
         # Act: uniform random actions before learning starts, the stochastic policy after
@@ -659,7 +659,8 @@ def train(args, resumed: Optional[dict], stop) -> str:
     if args.save_model:  # and the actor as a small sparse file that numpy alone runs (sparse_actor.py)
         sparse_actor.save(os.path.join(run.dir, f"{args.exp_name}.sparse.npz"), jax.device_get(actor_used)["params"],
                           args.activation, agent.actor.layer_norm, args.dwr_eps, action_scale, action_bias)
-    run.finish(serialization.to_bytes({"actor": actor_used, "critic": critic_used}) if args.save_model else None)
+    run.finish(serialization.to_bytes({"actor": actor_used, "critic": critic_used}) if args.save_model else None,
+               f"last eval {loop.last_eval:.1f}")
     env.close()
     eval_envs.close()
     return run.dir

@@ -203,6 +203,9 @@ def check_flags(table: Dict[str, tuple], parts: Dict[str, Part], given, resolved
     unknown = sorted(set(fields) ^ set(table))
     if unknown:  # (tests/test_house.py catches this before any user does)
         raise AssertionError(f"the flag table and Args disagree on {', '.join(unknown)}")
+    ok, rule = RANGES[table["total_timesteps"][0]]  # first: the run-length defaults of every part depend on it
+    if not ok(resolved.total_timesteps):
+        fail(f"--total-timesteps {rule}, got {resolved.total_timesteps}")
     if not resolved.resume:
         for name, part in parts.items():
             names = [n for n, (_, owner) in table.items() if owner == name]
@@ -238,8 +241,12 @@ def check_run_flags(args, periodic: Sequence[str]) -> list:
     if memory_reset and collection_after_reset > buffer_size:
         fail(f"--collection-after-reset ({collection_after_reset}) must not exceed --buffer-size "
              f"({buffer_size}): after the first memory reset no gradient step would ever happen")
-    return [f"warning: {flag(name)} {getattr(args, name)} is beyond --total-timesteps {total_timesteps}: it never happens"
-            for name in periodic if getattr(args, name) > total_timesteps]
+    warnings = [f"warning: {flag(name)} {getattr(args, name)} is beyond --total-timesteps {total_timesteps}: it never happens"
+                for name in periodic if getattr(args, name) > total_timesteps]
+    if memory_reset and args.memory_reset_interval >= total_timesteps:  # (cp.memory_reset_due: none at the last step)
+        warnings.append(f"warning: --memory-reset-interval {args.memory_reset_interval} is not below --total-timesteps "
+                        f"{total_timesteps}: no memory reset ever happens in this run")
+    return warnings
 
 
 def read_saved_model(path: str, args_type: type):
@@ -313,12 +320,15 @@ def format_duration(seconds: float) -> str:
 
 class Clock:
     """The training loop's speed: charts/SPS over each --log-freq window with the evaluations left out, and the
-    progress line's SPS, elapsed time and ETA over this session (from the step it started or resumed at)."""
+    progress line's SPS, elapsed time and ETA over this session (from the step it started or resumed at). The ETA
+    is the learning phase's rate over the steps left: the random actions before --learning-starts run many times
+    faster, and a rate over them was off by 10x."""
 
-    def __init__(self, start_step: int, total_timesteps: int):
-        self.start_step, self.total_timesteps = start_step, total_timesteps
+    def __init__(self, start_step: int, total_timesteps: int, learning_starts: int):
+        self.start_step, self.total_timesteps, self.learning_starts = start_step, total_timesteps, learning_starts
         self.start_time = self.window_time = time.time()
         self.window_step = start_step
+        self.learning_from = (start_step, self.start_time)  # (step, time) the learning phase's rate is taken from
 
     def window_sps(self, step: int) -> float:
         """Env steps per second since the last call (or the start), time spent in `paused()` left out."""
@@ -338,10 +348,16 @@ class Clock:
 
     def progress(self, step: int) -> str:
         """The progress line's start: the step, the session's SPS, elapsed time and ETA."""
-        elapsed = time.time() - self.start_time
-        eta = elapsed / (step - self.start_step) * (self.total_timesteps - step)
+        now = time.time()
+        elapsed = now - self.start_time
+        if step <= self.learning_starts:  # (the last line before learning starts is where its rate is taken from)
+            self.learning_from = (step, now)
+            eta = "ETA after learning starts"
+        else:
+            rate = (step - self.learning_from[0]) / max(now - self.learning_from[1], 1e-9)
+            eta = f"ETA {format_duration((self.total_timesteps - step) / rate)}"
         return (f"step {step:>8d}/{self.total_timesteps}  SPS {(step - self.start_step) / elapsed:6.1f}  "
-                f"elapsed {format_duration(elapsed)}  ETA {format_duration(eta)}")
+                f"elapsed {format_duration(elapsed)}  {eta}")
 
 
 def rng_state(generator: np.random.Generator) -> str:
@@ -662,6 +678,7 @@ class Run:
 
     def __init__(self, script: Script, args, resumed: Optional[dict]):
         self.script, self.args, self.resumed = script, args, resumed
+        self.started = time.time()
         if resumed is None:
             self.dir = make_run_dir(args, script.run_label)
         else:
@@ -784,11 +801,12 @@ class Run:
                   f"Continue with: python {self.script.file} --resume {shlex.quote(self.dir)}", flush=True)
             raise SystemExit(EXIT_STOPPED)
 
-    def finish(self, model: Optional[bytes]):
+    def finish(self, model: Optional[bytes], last: str = ""):
         """The end of --total-timesteps: the saved model (--save-model), done.json (sweep.py skips the
-        run, report.py counts it as finished), the event file closed. A disk that refuses them is one line
-        saying what is kept: with checkpoints on, the loop has written one at the last step, and a --resume
-        of the folder writes the model and done.json again."""
+        run, report.py counts it as finished), the event file closed, and one line saying so (`last`: the
+        script's last score, e.g. "last eval 3120.4"). A disk that refuses them is one line saying what is
+        kept: with checkpoints on, the loop has written one at the last step, and a --resume of the folder
+        writes the model and done.json again."""
         try:
             if model is not None:
                 path = os.path.join(self.dir, f"{self.args.exp_name}.cleanrl_model")
@@ -807,6 +825,8 @@ class Run:
             release_lock(self.lock)
         if self.writer.wandb_run is not None:
             self.writer.wandb_run.finish()
+        print(f"finished: {self.dir}  {self.args.total_timesteps} steps" + (f"  {last}" if last else "")
+              + f"  wall time {format_duration(time.time() - self.started)} (this session)", flush=True)
 
 
 def check_wandb(args):

@@ -15,6 +15,7 @@ Flags after `--` are passed on to every run. `python report.py {sweep_dir}` make
 
 import datetime
 import hashlib
+import importlib.util
 import json
 import os
 import re
@@ -245,7 +246,11 @@ def expand(args: Args, extra: List[str]) -> List[Run]:
         fail(f"--sparsities: the sparse methods of grid {args.grid} need at least one")
     if steps <= 0:
         fail(f"--total-timesteps must be a positive integer, got {steps}")
-    flag_name = lambda a: a.split("=", 1)[0].replace("_", "-").replace("--no-", "--")  # noqa: E731 - --no-dwr sets --dwr
+    # --flag=value is --flag value, --flag_name is --flag-name (tyro reads each spelling): the sweep must see every
+    # flag given (a --keep-checkpoints=0 of the user's was followed by the sweep's own, which won)
+    spelled = lambda a: [a.partition("=")[0].replace("_", "-")] + ([a.partition("=")[2]] if "=" in a else [])  # noqa: E731
+    extra = [part for a in extra for part in (spelled(a) if a.startswith("--") and a != "--" else [a])]
+    flag_name = lambda a: a.replace("_", "-").replace("--no-", "--")  # noqa: E731 - --no-dwr sets --dwr
     given = {flag_name(a): a for a in extra if a.startswith("--")}
     for flag, where in SWEEP_OWNS.items():
         if flag in given:
@@ -285,6 +290,11 @@ def copied_algorithm(path: str) -> str:
     """Which original a copied script is a copy of (its run_plumbing.Script's algorithm), or one line."""
     if not (path.endswith(".py") and os.path.isfile(path)):
         fail(f"--script {path!r} is not a Python file (a copy of {SAC} or {DQN})")
+    name = os.path.basename(path)[:-len(".py")]
+    found = importlib.util.find_spec(name) if name.isidentifier() else None  # (this project's modules, jax, numpy...)
+    if name in sys.stdlib_module_names or (found is not None and os.path.realpath(found.origin or "") != os.path.realpath(path)):
+        fail(f"--script {path!r}: its name shadows the module {name} (Python puts a script's folder first on its "
+             "path, so the run would import the copy in its place); name it e.g. my_sac_variant.py")
     with open(path, errors="replace") as f:
         found = re.search(r'algorithm="(sac|dqn)"', f.read())
     if found is None:
@@ -772,18 +782,40 @@ def check_run_flags(runs: List[Run], sweep_dir: str, args: Args):
                        and (i == 0 or argv[i - 1] not in ("--seed", "--run-name"))]
             distinct.setdefault(run.script, {}).setdefault(shlex.join(setting), argv)
     for script, commands in distinct.items():
-        folder, module = os.path.split(os.path.join(HERE, script))
-        code = (f"import json, sys, tyro; sys.path[:0] = [{folder!r}, {HERE!r}]; import {module[:-3]} as s\n"
-                "for i, argv in enumerate(json.loads(sys.argv[1])):\n"
-                "    print(i, flush=True)  # (the last number printed names the command that failed)\n"
-                "    s.resolve_args(tyro.cli(s.Args, args=argv))")
-        out = subprocess.run([sys.executable, "-c", code, json.dumps(list(commands.values()))], capture_output=True, text=True)
+        out = subprocess.run([sys.executable, "-c", PREFLIGHT, os.path.join(HERE, script), HERE,
+                              json.dumps(list(commands.values()))], capture_output=True, text=True)
         if out.returncode != 0:
             lines = [line.strip("│╭╮╰╯─ ") for line in out.stderr.strip().splitlines()]  # (tyro draws a box)
             lines = [line for line in lines if line and not line.startswith("For full helptext")]
             why = next((line for line in lines if line.startswith("error:")), lines[1 if len(lines) > 1 else 0] if lines else "")
-            argv = list(commands.values())[int(out.stdout.split()[-1])] if out.stdout.split() else []
+            if not out.stdout.split():  # (the script itself could not be imported: no command was tried)
+                fail(f"--script {script}: {why.removeprefix('error: ')}")
+            argv = list(commands.values())[int(out.stdout.split()[-1])]
             fail(f"the runs of {script} would fail: {why.removeprefix('error: ')} (command: {shlex.join(argv)})")
+
+
+# The preflight of check_run_flags, in its own process: the script imported by its path (any file name; its folder
+# goes last on sys.path, so a name like copy.py shadows nothing here), then each command resolved as the script would.
+PREFLIGHT = """
+import importlib.util, json, sys, tyro
+path, here, commands = sys.argv[1], sys.argv[2], json.loads(sys.argv[3])
+sys.path[:0] = [here]
+sys.path.append(__import__("os").path.dirname(path))
+spec = importlib.util.spec_from_file_location("_swept_script", path)
+s = sys.modules["_swept_script"] = importlib.util.module_from_spec(spec)
+try:
+    spec.loader.exec_module(s)
+except SyntaxError as e:
+    sys.exit(f"error: a syntax error at line {e.lineno}: {e.msg}")
+except BaseException as e:
+    sys.exit(f"error: importing it fails ({type(e).__name__}: {e})")
+missing = [name for name in ("Args", "resolve_args") if not hasattr(s, name)]
+if missing:
+    sys.exit(f"error: it defines no {' and no '.join(missing)} (a copy keeps the original's)")
+for i, argv in enumerate(commands):
+    print(i, flush=True)  # (the last number printed names the command that failed)
+    s.resolve_args(tyro.cli(s.Args, args=argv))
+"""
 
 
 if __name__ == "__main__":

@@ -127,6 +127,8 @@ def tiny_run(tmp_path_factory):
     runs = tmp_path_factory.mktemp("tiny")
     out = run("plad_sac_jax.py", *TINY_SAC, "--runs-dir", str(runs), "--run-name", "r")
     assert out.returncode == 0, out.stderr[-2000:]
+    last = out.stdout.strip().splitlines()[-1]  # (a run ended without a word on its end)
+    assert last.startswith(f"finished: {runs / 'r'}  600 steps  last eval nan  wall time "), last
     return runs / "r"
 
 
@@ -415,3 +417,96 @@ def test_sweep_and_report_never_write_through_a_link(tmp_path):
     with pytest.raises(safe_files.LinkRefused):
         safe_files.save_atomic(str(tmp_path / "linked.md"), "x")
     assert marker.read_text() == "the user's file"
+
+
+def test_flags_after_the_double_dash_count_in_any_spelling():
+    """sweep.py ... -- --keep-checkpoints=0 printed a command with the sweep's own --keep-checkpoints 2 after the
+    user's, which won (tyro takes the last); the same for --checkpoint-freq=100. --flag=value and --flag_name are
+    read as --flag-name value wherever the sweep reads what follows --."""
+    import sweep
+    args = sweep.Args(grid="custom", envs=("Hopper-v4",), methods=("dense",), seeds=(1,), total_timesteps=1500)
+    for extra, kept in ((["--keep-checkpoints=0"], ["--keep-checkpoints", "0"]),
+                        (["--checkpoint_freq=100"], ["--checkpoint-freq", "100"])):
+        _, cmd = sweep.plan(sweep.expand(args, extra)[0], "/nonexistent", args)
+        flags = [a for a in cmd if a.startswith("--")]
+        assert " ".join(kept) in " ".join(cmd) and len(set(flags)) == len(flags), cmd  # (each flag once: the user's)
+    with pytest.raises(SystemExit, match="--seed after -- would override"):
+        sweep.expand(args, ["--seed=3"])
+
+
+@pytest.mark.parametrize("overrides", [dict(memory_reset_interval=100_000, total_timesteps=600, learning_starts=100),
+                                       dict(prune_method="dense", memory_reset=True, dwr=True, total_timesteps=3000,
+                                            learning_starts=500)])
+def test_a_memory_reset_that_never_happens_is_warned_of(capsys, overrides):
+    """A reset interval at or beyond the run's length (given, or the text reading's 20000 for dense with
+    --memory-reset) was accepted without a word, as an --eval-freq beyond the run is not."""
+    sac.resolve_args(sac.Args(env_id="Hopper-v4", **overrides))
+    assert "is not below --total-timesteps" in capsys.readouterr().out  # "...: no memory reset ever happens"
+    dqn.resolve_args(dqn.Args(memory_reset=True, memory_reset_interval=2000, total_timesteps=1500, learning_starts=200,
+                              buffer_size=2000, prune_method="plad", collection_after_reset=100))
+    assert "--memory-reset-interval 2000 is not below --total-timesteps 1500" in capsys.readouterr().out
+
+
+def test_the_eta_is_the_learning_phases_and_said_as_such_before_it(monkeypatch):
+    """The ETA extrapolated the session's rate, random-action phase included: 10x off (step 10000/20000 "ETA
+    0m25s", then 6 minutes). Here 10000 random steps in 10 s, then 5000 learning steps in 100 s: 85000 steps left
+    at 50 per second are 28m20s (the old rate, 15000 in 110 s, said 10m23s)."""
+    now = [0.0]
+    monkeypatch.setattr(rp.time, "time", lambda: now[0])
+    clock = rp.Clock(0, 100_000, learning_starts=10_000)
+    now[0] = 5.0
+    assert clock.progress(5000).endswith("ETA after learning starts")
+    now[0] = 10.0
+    assert clock.progress(10_000).endswith("ETA after learning starts")
+    now[0] = 110.0
+    assert clock.progress(15_000).endswith("ETA 28m20s")
+    resumed = rp.Clock(50_000, 100_000, learning_starts=10_000)  # (resumed past --learning-starts: its own rate)
+    now[0] = 210.0
+    assert resumed.progress(60_000).endswith("ETA 6m40s")  # (10000 steps in 100 s, 40000 left)
+
+
+def test_a_total_of_0_is_named_before_any_flag_of_a_part():
+    """--total-timesteps 0 --collection-after-reset 300 named the memory reset ("sets PlaD's memory reset, which
+    this run does not have"): every run-length default is left unset at 0. --total-timesteps is named."""
+    for module in (sac, dqn):
+        with pytest.raises(SystemExit, match="--total-timesteps must be a positive integer, got 0"):
+            module.resolve_args(module.Args(total_timesteps=0, collection_after_reset=300))
+
+
+def test_a_lock_held_by_a_child_names_its_dead_stamper_as_not_running(tmp_path, tiny_run):
+    """A lock held by a process that did not stamp it (a child that inherited the descriptor) was reported as held
+    by the pid of the earlier, finished writer that stamped it. That pid is checked: not running, it is said."""
+    r = copy_of(tiny_run, tmp_path)
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    import socket
+    (r / "writer.lock").write_text(f"pid {gone.stdout.strip()} on {socket.gethostname()}")
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, sys, time; f = open(sys.argv[1], 'rb'); "
+                               "fcntl.flock(f, fcntl.LOCK_EX); print('held', flush=True); time.sleep(120)",
+                               str(r / "writer.lock")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert_one_line_error(run("plad_sac_jax.py", "--resume", str(r)),
+                              f"another process (last writer pid {gone.stdout.strip()}, not running)")
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_copied_script_that_cannot_run_is_named_with_its_cause(tmp_path):
+    """sweep.py --script my-copy.py, "my copy.py", copy.py (shadows the standard library), a copy with a syntax
+    error and a file without the script's attributes each ended in 'would fail: File "<string>", line 1': the copy
+    was imported by its name. It is imported by its path: the first two run; the others are named with the cause."""
+    import shutil
+    import sweep
+    base = ["custom", "--envs", "Hopper-v4", "--methods", "dense", "--seeds", "1", "--total-timesteps", "1500",
+            "--launcher", "print", "--sweep-dir", str(tmp_path / "s")]
+    for name in ("my-copy.py", "my copy.py"):
+        shutil.copy(os.path.join(ROOT, "plad_sac_jax.py"), tmp_path / name)
+        assert sweep.main(base + ["--script", str(tmp_path / name), "--", "--learning-starts", "200"]) == 0
+    shutil.copy(os.path.join(ROOT, "plad_sac_jax.py"), tmp_path / "copy.py")
+    (tmp_path / "broken.py").write_text(open(os.path.join(ROOT, "plad_sac_jax.py")).read() + "\ndef broken(:\n")
+    (tmp_path / "bare.py").write_text('# a SCRIPT with algorithm="sac" was here\n')
+    for name, cause in (("copy.py", "shadows the module copy"), ("broken.py", "a syntax error at line"),
+                        ("bare.py", "defines no Args and no resolve_args")):
+        with pytest.raises(SystemExit, match=cause):
+            sweep.main(base + ["--script", str(tmp_path / name)])
