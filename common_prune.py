@@ -17,7 +17,7 @@ Contents, each the one definition the project uses:
 - dynamic sparse training (SET, RigL, RLx2; only the SAC script uses them): `cosine_drop_fraction`,
   `drop_and_grow`, `set_update`, `rigl_update`, `restart_multipliers`, and `restart_moments`,
   which zeroes an optax optimizer's per-weight moments;
-- `apply_masks`; `sparsity_report` (host floats, for logging); `forward_flops` (the FLOPs count);
+- `apply_masks`, `keep_pruned` (the updates' masking); `sparsity_report` (host floats, for logging); `forward_flops` (the FLOPs count);
 - dynamic weight rescaling, Eq. 4 of the PlaD paper: `dwr_kernel`, `dwr`, `used_weights`.
 """
 
@@ -310,6 +310,15 @@ def restart_moments(optimizer, opt_state, multipliers: PyTree):
 def apply_masks(params: PyTree, masks: PyTree) -> PyTree:
     """Eq. 3: a = h * gamma for every masked kernel; other leaves unchanged."""
     return jax.tree_util.tree_map(lambda m, w: w if m is None else w * m, masks, params, is_leaf=is_none)
+
+
+def keep_pruned(new: PyTree, old: PyTree, masks: PyTree) -> PyTree:
+    """Eq. 3 after an optimizer step or a target update: `new` where the mask keeps a weight, `old` where it
+    prunes it. With the invariant, old is 0 there and this is apply_masks. A pruned weight that a writer before
+    the update left nonzero (a copier's intervention without apply_masks) stays as it was, so that the loop's
+    check (run_plumbing.check_pruned_zero) sees it and stops the run, where a re-mask here would hide it."""
+    return jax.tree_util.tree_map(lambda m, n, o: n if m is None else jnp.where(m == 0, o, n), masks, new, old,
+                                  is_leaf=is_none)
 
 
 def sparsity_report(masks: PyTree) -> Dict[str, float]:

@@ -252,7 +252,7 @@ def update(dqn: DQN, state: DQNState, masks: dict, batch):
     (loss, q_mean), grads = jax.value_and_grad(
         lambda raw: td_loss(dqn, used_weights(raw, masks, dqn.heads, dqn.args), target_used, batch), has_aux=True)(state.q_params)
     updates, opt_state = dqn.tx.update(grads, state.opt_state)
-    q_params = cp.apply_masks(optax.apply_updates(state.q_params, updates), masks)
+    q_params = cp.keep_pruned(optax.apply_updates(state.q_params, updates), state.q_params, masks)  # (Eq. 3; see SAC's)
     return state._replace(q_params=q_params, opt_state=opt_state), used_weights(q_params, masks, dqn.heads, dqn.args), loss, q_mean
 
 
@@ -401,6 +401,8 @@ def train(args, resumed: Optional[dict], stop) -> str:
                     for tag, value in jax.device_get(agent.diagnostics(
                             state, masks, rb.sample(args.batch_size, rng=diagnostics_rng))).items():
                         writer.add_scalar(tag, value, global_step)
+            rp.check_acting_weights(global_step, acting_weights, used_weights(state.q_params, masks, agent.heads, args),
+                                    "acting_weights = used_weights(state.q_params, masks, agent.heads, args)")
             if sparse or args.dwr:
                 check_pruned_zero(state, masks, global_step)
                 writer.add_scalar("sparsity/q_network", cp.sparsity_report(masks)["total"], global_step)

@@ -407,8 +407,9 @@ def update(sac: SAC, state: SACState, masks: PerNetwork, batch):
         lambda raw: critic_loss(sac, used_weights(raw, masks.critic, sac.heads.critic, args), batch, td_target), has_aux=True
     )(state.critic_params)
     updates, critic_opt_state = sac.critic_tx.update(grads, state.critic_opt_state)
-    # Pruned weights stay exactly 0 after every optimizer step (Adam moments may not be 0)
-    critic_params = cp.apply_masks(optax.apply_updates(state.critic_params, updates), masks.critic)
+    # Pruned weights stay exactly 0 after every optimizer step (Adam moments may not be 0): they keep their value
+    # of the update's input, 0, and a writer before it that did not re-mask is seen by the loop's check
+    critic_params = cp.keep_pruned(optax.apply_updates(state.critic_params, updates), state.critic_params, masks.critic)
 
     # Actor, under the updated critics
     critic_used = used_weights(critic_params, masks.critic, sac.heads.critic, args)
@@ -417,7 +418,7 @@ def update(sac: SAC, state: SACState, masks: PerNetwork, batch):
         has_aux=True,
     )(state.actor_params)
     updates, actor_opt_state = sac.actor_tx.update(grads, state.actor_opt_state)
-    actor_params = cp.apply_masks(optax.apply_updates(state.actor_params, updates), masks.actor)
+    actor_params = cp.keep_pruned(optax.apply_updates(state.actor_params, updates), state.actor_params, masks.actor)
 
     # Temperature: keep the policy's entropy near the target, -scale * dim(A)
     log_alpha, alpha_opt_state, alpha_loss = state.log_alpha, state.alpha_opt_state, jnp.zeros(())
@@ -428,7 +429,8 @@ def update(sac: SAC, state: SACState, masks: PerNetwork, batch):
         log_alpha = optax.apply_updates(state.log_alpha, updates)
 
     # Polyak target update every step; the target critics share the critics' masks
-    target_params = cp.apply_masks(optax.incremental_update(critic_params, state.target_params, args.tau), masks.critic)
+    target_params = cp.keep_pruned(optax.incremental_update(critic_params, state.target_params, args.tau),
+                                   state.target_params, masks.critic)
 
     new_state = SACState(actor_params, critic_params, target_params, actor_opt_state, critic_opt_state,
                          log_alpha, alpha_opt_state, key)
@@ -622,6 +624,8 @@ def train(args, resumed: Optional[dict], stop) -> str:
                     info.update(agent.diagnostics(state, masks, rb.sample(args.batch_size, rng=diagnostics_rng)))
                 run.add_scalars(jax.device_get(info), global_step)  # (a NaN or inf stops the run)
                 info = None
+            rp.check_acting_weights(global_step, acting_weights, agent.used_weights_of(state, masks)[0],
+                                    "acting_weights = agent.used_weights_of(state, masks)[0]")
             if use_masks:
                 check_pruned_zero(state, masks, global_step)
                 writer.add_scalar("sparsity/actor", cp.sparsity_report(masks.actor)["total"], global_step)
@@ -782,11 +786,13 @@ def update_flops(args, flops: PerNetwork, weight_grads: PerNetwork, nstep: int) 
 # --- Diagnostics, logged every --log-freq steps on a batch of their own RNG ------------------------
 def preactivations(module, params, heads: tuple, layer_norm: bool, *inputs) -> dict:
     """Each hidden layer's input to its activation (after its LayerNorm, if any), by layer: every kernel's layer
-    but the output layers `heads` (network_heads)."""
+    but the output layers `heads` (network_heads). A layer written without hidden_layer (a plain nn.Dense, with
+    no LayerNorm named beside it) is measured at its own output."""
     _, inter = module.apply(params, *inputs, capture_intermediates=True, mutable=["intermediates"])
     inter = inter["intermediates"]
     hidden = [name.split("/")[0] for name in cp.named_kernels(params) if name not in heads]
-    return {name: inter[name.replace("fc", "ln", 1) if layer_norm else name]["__call__"][0] for name in hidden}
+    normed = lambda name: name.replace("fc", "ln", 1) if layer_norm and name.replace("fc", "ln", 1) in inter else name  # noqa: E731
+    return {name: inter[normed(name)]["__call__"][0] for name in hidden}
 
 
 def diagnostics(sac: SAC, state: SACState, masks: PerNetwork, batch) -> dict:

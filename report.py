@@ -582,7 +582,8 @@ def protocol_note(cells: Dict[tuple, Cell]) -> str:
     seeds = sorted({len(c.seeds) for c in cells.values()})
     if not cells or (steps[0] >= PAPER_STEPS and seeds[0] >= PAPER_SEED_COUNT):
         return ""
-    runs = f"{'/'.join(f'{s:,}' for s in steps)} steps per run and {'/'.join(map(str, seeds))} seeds per cell"
+    runs = (f"{'/'.join(f'{s:,}' for s in steps)} steps per run and {'/'.join(map(str, seeds))} "
+            f"seed{'s' if seeds != [1] else ''} per cell")
     return (f"**Not the paper's protocol: {runs}; the paper's runs are {PAPER_STEPS:,} steps (RLx2 (3M): 3M) with "
             f"{PAPER_SEED_COUNT} seeds.** Each paper value printed beside a cell says so; these scores say how fast each "
             f"method learns at this horizon, not the paper's final performance.\n")

@@ -905,6 +905,18 @@ def check_pruned_zero(step: int, trees: dict):
                  "a prune, a topology update or one of yours, must end with cp.apply_masks)")
 
 
+def check_acting_weights(step: int, acting, fresh, refresh: str):
+    """The loop's cached acting weights (the used weights of the parameters, made once per update) against those
+    of the current parameters (`fresh`), every --log-freq steps: a writer of the parameters or masks that did not
+    refresh the cache left the policy acting with old weights, silently. One line instead, naming the tensor and
+    `refresh`, the script's way to refresh it. (A tolerance: the two may be made by different XLA programs.)"""
+    acting, fresh = jax.device_get((acting, fresh))
+    for (path, a), f in zip(jax.tree_util.tree_flatten_with_path(acting)[0], jax.tree_util.tree_leaves(fresh)):
+        if np.shape(a) != np.shape(f) or not np.allclose(a, f, rtol=1e-5, atol=1e-6):
+            fail(f"step {step}: the policy acts with stale weights ({jax.tree_util.keystr(path)} is not what the current "
+                 f"parameters give): a writer of the parameters or masks did not refresh them; after it: {refresh}")
+
+
 _PRODUCTS = ("dot_general", "conv_general_dilated")  # how a layer's kernel meets its input
 
 

@@ -116,9 +116,9 @@ def test_the_guides_patch_runs_sweeps_and_reports_beside_the_original(tmp_path):
     import sys
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     shutil.copy(os.path.join(root, "plad_sac_jax.py"), tmp_path / "my_sac_variant.py")
-    out = subprocess.run(["git", "apply", os.path.join(root, "docs", "copy-and-modify", "three_layer_critic.patch")],
-                         cwd=tmp_path, capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr
+    with open(os.path.join(root, "docs", "copy-and-modify", "three_layer_critic.patch")) as patch:  # (as the guide says)
+        out = subprocess.run(["patch", "my_sac_variant.py"], stdin=patch, cwd=tmp_path, capture_output=True, text=True)
+    assert out.returncode == 0 and "offset" not in out.stdout and "fuzz" not in out.stdout, out.stdout + out.stderr
     tiny = ["--learning-starts", "500", "--batch-size", "32", "--hidden-dim", "16", "--eval-freq", "500",
             "--eval-episodes", "2", "--buffer-size", "5000", "--progress-freq", "1000"]
     grid = ["custom", "--envs", "Hopper-v4", "--sparsities", "0.9", "--seeds", "1", "--total-timesteps", "1500"]

@@ -237,6 +237,67 @@ def test_update_keeps_pruned_weights_exactly_zero(dwr, dwr_form):
     assert np.isfinite(np.asarray(jax.tree_util.tree_leaves(state.critic_params)[0])).all()
 
 
+def test_a_pruned_weight_written_before_an_update_is_not_masked_away_by_it():
+    """Caught: a copier's intervention before the update (the guide's shrink-and-perturb with its re-mask forgotten)
+    made all three networks dense; the update re-masked its outputs, so the loop's check after it never saw
+    anything and the run ended with exit 0. The update keeps a pruned weight as its input had it, so the check at
+    the next --log-freq step names the tensor; with the invariant (pruned weights 0) nothing changes."""
+    args = sac.resolve_args(args_for(prune_method="static", hidden_dim=32, batch_size=16, total_timesteps=100,
+                                     learning_starts=10))
+    agent = sac.make_sac(args, obs_dim=5, action_dim=2, action_scale=np.ones(2), action_bias=np.zeros(2))
+    state, masks, rng = agent.state, agent.masks, np.random.default_rng(0)
+    clean, _, _ = agent.update(state, masks, random_batch(rng))
+    assert not rp.unmasked_kernels(clean.actor_params, masks.actor) and not rp.unmasked_kernels(clean.critic_params, masks.critic)
+    noisy = lambda tree: jax.tree_util.tree_map(lambda w: w + 0.01, tree)  # noqa: E731 - noise, not re-masked
+    perturbed = state._replace(actor_params=noisy(state.actor_params), critic_params=noisy(state.critic_params),
+                               target_params=noisy(state.target_params))
+    leaked, _, _ = agent.update(perturbed, masks, random_batch(rng))
+    for params, net_masks in ((leaked.actor_params, masks.actor), (leaked.critic_params, masks.critic),
+                              (leaked.target_params, masks.critic)):
+        assert rp.unmasked_kernels(params, net_masks), "the update masked the leak away"
+    with pytest.raises(SystemExit, match="step 7: the actor's fc1/kernel holds nonzero weights where it is pruned"):
+        sac.check_pruned_zero(leaked, masks, 7)
+
+
+def test_a_plain_dense_hidden_layer_is_measured_not_a_keyerror():
+    """Caught: a 3-layer critic written with a plain nn.Dense(..., name="fc3") and ReLU (not through hidden_layer)
+    trained until the first --log-freq step under the reference reading, then ended in KeyError: 'ln3' from
+    preactivations, which took every hidden kernel fcN to have a LayerNorm lnN. It is measured at its output."""
+    import flax.linen as nn
+
+    class ThreeLayerQ(sac.QNetwork):
+        @nn.compact
+        def __call__(self, obs, action):
+            x = sac.hidden_layer(self, sac.hidden_layer(self, jnp.concatenate([obs, action], -1), "1"), "2")
+            x = nn.relu(nn.Dense(self.hidden_dim, name="fc3")(x))
+            return nn.Dense(1, name="q_head")(x).squeeze(-1)
+
+    q = ThreeLayerQ(16, "relu", layer_norm=True)
+    obs, act = jnp.ones((4, 5)), jnp.ones((4, 2))
+    params = q.init(jax.random.PRNGKey(0), obs, act)
+    z = sac.preactivations(q, params, ("q_head/kernel",), True, obs, act)
+    assert sorted(z) == ["fc1", "fc2", "fc3"]
+    dense3 = q.apply(params, obs, act, capture_intermediates=True, mutable=["intermediates"])[1]
+    np.testing.assert_array_equal(z["fc3"], dense3["intermediates"]["fc3"]["__call__"][0])
+    np.testing.assert_array_equal(z["fc1"], dense3["intermediates"]["ln1"]["__call__"][0])  # (after its LayerNorm)
+
+
+@pytest.mark.parametrize("dwr_form", ["weights", "layernorm"])
+def test_stale_acting_weights_are_caught(dwr_form):
+    """Caught: after a write of the parameters, the loop's acting weights (made once per update) had to be refreshed
+    by hand, or the policy acted with the old ones, silently. The loop compares them with the current parameters'
+    every --log-freq steps: the update's own are the same (Eq. 4's DWR made by another XLA program included); a
+    write after it without a refresh is one line naming the tensor and the refresh."""
+    args = sac.resolve_args(args_for(prune_method="plad", dwr_form=dwr_form, hidden_dim=32, batch_size=16,
+                                     total_timesteps=100, learning_starts=10, prune_start=0, prune_end=10))
+    agent = sac.make_sac(args, obs_dim=5, action_dim=2, action_scale=np.ones(2), action_bias=np.zeros(2))
+    state, acting, _ = agent.update(agent.state, agent.masks, random_batch(np.random.default_rng(0)))
+    rp.check_acting_weights(5, acting, agent.used_weights_of(state, agent.masks)[0], "refresh")
+    shrunk = state._replace(actor_params=jax.tree_util.tree_map(lambda w: 0.5 * w, state.actor_params))
+    with pytest.raises(SystemExit, match="step 5: the policy acts with stale weights .*; after it: refresh"):
+        rp.check_acting_weights(5, acting, agent.used_weights_of(shrunk, agent.masks)[0], "refresh")
+
+
 def alive_per_layer(masks: sac.PerNetwork) -> dict:
     return {(net, name): int(m.sum()) for net, tree in zip(("actor", "critic"), masks)
             for name, m in cp.named_kernels(tree).items()}
