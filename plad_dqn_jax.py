@@ -116,16 +116,19 @@ class Args:
     probe_batch_size: int = 256
     """transitions in the fixed probe batch whose TD-loss gradient gives the gradient shrinkage ratio"""
     checkpoint_freq: int = 0
-    """env steps between checkpoints in runs/{run_name}/checkpoints/ (0: off)"""
+    """env steps between checkpoints in runs/{run_name}/checkpoints/ (0: off), which --resume continues from"""
+    keep_checkpoints: int = 0
+    """how many of the newest checkpoints are kept (0: all, as wsr_probe.py needs). The replay memory is saved once,
+    as the rows the newest two checkpoints list: an older checkpoint keeps its parameters, for the probe, not the memory"""
     track: bool = False
     """log the run to Weights & Biases too (CleanRL's --track; needs `wandb login`, or WANDB_MODE=offline)"""
     wandb_project_name: str = "plad"
     """the W&B project (--track)"""
-    wandb_entity: Optional[str] = None
-    """the W&B entity (team or user) of the project (--track; None: your default)"""
+    wandb_entity: Annotated[Optional[str], rp.resolved("your W&B default entity")] = None
+    """the W&B entity (team or user) of the project (--track)"""
     save_model: bool = False
     """save the final Q-network, masked and rescaled, to runs/{run_name}/{exp_name}.cleanrl_model"""
-    eval_model: Optional[str] = None
+    eval_model: Annotated[Optional[str], rp.resolved("train a run")] = None
     """evaluate a saved model (runs/X/{exp_name}.cleanrl_model) for --eval-episodes games with epsilon --eval-epsilon,
     print the mean ± std return and the Q-network's sparsity, and exit; the run folder's args.json gives the rest"""
     eval_episodes: int = 10
@@ -135,14 +138,11 @@ class Args:
     capture_video: bool = False
     """--eval-model: record the first evaluation game to runs/X/videos/eval-model/ (this script runs no
     evaluations while training, so a training run refuses it)"""
-    keep_checkpoints: int = 0
-    """parameter checkpoints kept on disk, newest first (0: all, as wsr_probe.py needs); the memory is kept once"""
     runs_dir: str = "runs"
     """folder under which runs/{run_name} is created"""
-    run_name: Optional[str] = None
-    """the run's folder name; None = {env_id}__{exp_name}__{method}{sparsity}__{seed}__{unix time}. An existing
-    folder is refused unless --resume"""
-    resume: Optional[str] = None
+    run_name: Annotated[Optional[str], rp.resolved("{env_id}__{exp_name}__{method}{sparsity}__{seed}__{unix time}")] = None
+    """the run's folder name. An existing folder is refused unless --resume"""
+    resume: Annotated[Optional[str], rp.resolved("a new run")] = None
     """continue a run from its newest complete checkpoint (a run folder) or from one checkpoint file; its
     arguments come from the checkpoint: only --total-timesteps and logging/output flags may be given"""
 

@@ -167,7 +167,7 @@ class Args:
     runs/{run_name}/videos/; MuJoCo renders headless with MUJOCO_GL=egl (set when unset)"""
     video_freq: int = 20
     """--capture-video: evaluations between recorded ones (a 1M run evaluates 200 times)"""
-    eval_model: Optional[str] = None
+    eval_model: Annotated[Optional[str], rp.resolved("train a run")] = None
     """evaluate a saved model (runs/X/{exp_name}.cleanrl_model) for --eval-episodes episodes, print the mean ± std
     return and each network's sparsity, and exit (with --capture-video: videos in runs/X/videos/eval-model/); the
     model's run folder's args.json gives every other setting"""
@@ -178,23 +178,24 @@ class Args:
     track_wsr_freq: int = 5000
     """k of Eq. 2: env steps between Weight Shrinkage Ratio measurements (0: off)"""
     checkpoint_freq: int = 0
-    """env steps between checkpoints in runs/{run_name}/checkpoints/ (0: off)"""
+    """env steps between checkpoints in runs/{run_name}/checkpoints/ (0: off), which --resume continues from"""
+    keep_checkpoints: int = 0
+    """how many of the newest checkpoints are kept (0: all, as wsr_probe.py needs). The replay buffer is saved once,
+    as the rows the newest two checkpoints list: an older checkpoint keeps its parameters, for the probe, not the buffer"""
     track: bool = False
     """log the run to Weights & Biases too (CleanRL's --track; needs `wandb login`, or WANDB_MODE=offline)"""
     wandb_project_name: str = "plad"
     """the W&B project (--track)"""
-    wandb_entity: Optional[str] = None
-    """the W&B entity (team or user) of the project (--track; None: your default)"""
+    wandb_entity: Annotated[Optional[str], rp.resolved("your W&B default entity")] = None
+    """the W&B entity (team or user) of the project (--track)"""
     save_model: bool = False
-    """save the final actor and critics, masked and rescaled, to runs/{run_name}/{exp_name}.cleanrl_model"""
-    keep_checkpoints: int = 0
-    """parameter checkpoints kept on disk, newest first (0: all, as wsr_probe.py needs); the buffer is kept once"""
+    """save the final actor and critics, masked and rescaled, to runs/{run_name}/{exp_name}.cleanrl_model, and the
+    actor alone as a small file that numpy runs, {exp_name}.sparse.npz (sparse_actor.py)"""
     runs_dir: str = "runs"
     """folder under which runs/{run_name} is created"""
-    run_name: Optional[str] = None
-    """the run's folder name; None = {env_id}__{exp_name}__{method}{sparsity}__{seed}__{unix time}. An existing
-    folder is refused unless --resume"""
-    resume: Optional[str] = None
+    run_name: Annotated[Optional[str], rp.resolved("{env_id}__{exp_name}__{method}{sparsity}__{seed}__{unix time}")] = None
+    """the run's folder name. An existing folder is refused unless --resume"""
+    resume: Annotated[Optional[str], rp.resolved("a new run")] = None
     """continue a run from its newest complete checkpoint (a run folder) or from one checkpoint file; its
     arguments come from the checkpoint: only --total-timesteps and logging/output flags may be given"""
 

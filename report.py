@@ -24,12 +24,13 @@ import sys
 import tempfile
 from collections import defaultdict
 from dataclasses import dataclass
-from typing import Dict, List, Literal, Optional, Tuple
+from typing import Annotated, Dict, List, Literal, Optional, Tuple
 
 import numpy as np
 import tyro
 
 import plasticity as pl
+from cli_help import cli, resolved
 from safe_files import LinkRefused, refuse_link, save_atomic
 from sweep import METHODS, PAPER_SEEDS, PAPER_STEPS, read_status
 
@@ -69,16 +70,16 @@ FRACTIONS_OF_REFERENCE_RUN = ("memory_reset_interval", "prune_freq")  # ... and 
 
 @dataclass
 class Args:
-    folders: tyro.conf.Positional[Tuple[str, ...]]
+    folders: Annotated[tyro.conf.Positional[Tuple[str, ...]], tyro.conf.arg(help_behavior_hint="(one or more)")]
     """sweep folders, runs folders or run folders (searched for run folders: those with an args.json)"""
-    out: Optional[str] = None
-    """folder for report.md, report.csv and the plots (None: {first folder}/report)"""
+    out: Annotated[Optional[str], resolved("{first folder}/report")] = None
+    """folder for report.md, report.csv and the plots"""
     last_evals: int = 3
     """final performance = the mean of a run's last K evaluations (eval/episodic_return); the paper does not
     define it"""
-    at_step: Optional[int] = None
+    at_step: Annotated[Optional[int], resolved("finished runs, at their end")] = None
     """score every run as it was at this env step (its evaluations up to it); runs that reached it count
-    whether or not they finished (None: finished runs, at their end)"""
+    whether or not they finished"""
     bootstrap_reps: int = 2000
     """rliable's stratified-bootstrap resamples for the 95% CIs"""
     bootstrap_seed: int = 0
@@ -1048,7 +1049,7 @@ def missing_from_sweeps(folders: Tuple[str, ...], records: List[RunRecord]) -> L
 
 
 def main(argv: Optional[List[str]] = None) -> str:
-    args = tyro.cli(Args, args=argv, description=__doc__)
+    args = cli(Args, args=argv, description=__doc__)
     if not args.folders:
         fail("give at least one folder of runs (a sweep folder, a runs/ folder or run folders)")
     if args.last_evals <= 0:

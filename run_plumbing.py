@@ -52,6 +52,7 @@ from tensorboard.plugins.text import metadata as text_metadata
 from tensorboard.summary.writer.record_writer import RecordWriter
 from tensorboard.util import tensor_util
 
+import cli_help
 import common_prune as cp  # (its mask-tree helpers, for the invariants' checks)
 import safe_files
 from safe_files import save_atomic  # noqa: F401 - the one atomic write, never through a link (rp.save_atomic)
@@ -88,23 +89,11 @@ def fail(msg: str):
 
 # --- The command line ---------------------------------------------------------------------------------------
 def cli(args_type: type):
-    """tyro.cli(Args), with each flag's help as one paragraph: the docstrings' continuation lines are indented as
-    the code is, which tyro (1.0, pinned) prints as line breaks in the middle of a sentence."""
-    import re
-
-    import tyro
-    from tyro import _strings
-
-    _strings.remove_single_line_breaks = lambda text: re.sub(r"[ \t]*\n[ \t]*", " ", text.strip())
-    return tyro.cli(args_type)
+    """tyro.cli(Args) with the project's clean --help (cli_help.py)."""
+    return cli_help.cli(args_type)
 
 
-def resolved(text: str):
-    """For a flag whose default depends on the method or the reading (None in Args): what --help prints in
-    place of "(default: None)", e.g. resolved("plad: 0.9; dense: 0")."""
-    import tyro
-
-    return tyro.conf.arg(help_behavior_hint=f"(default: {text})")
+resolved = cli_help.resolved  # for a flag whose default depends on the method or the reading (None in Args)
 
 
 # --- The flags: one definition of "given", and the checker of a script's table ---------------------------

@@ -27,10 +27,11 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Dict, List, Literal, Optional, Tuple
+from typing import Annotated, Dict, List, Literal, Optional, Tuple
 
 import tyro
 
+from cli_help import cli, resolved
 from safe_files import LinkRefused, open_append, refuse_link, save_atomic
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -128,40 +129,41 @@ MEASURED_SPS = {"dense": 101, "plad": 61, "plad-refill-10k": 61, "plad-text": 87
 
 @dataclass
 class Args:
-    grid: tyro.conf.Positional[Literal["table1", "fig5", "fig6", "wsr-sac", "wsr-dmc", "wsr-dqn", "repro", "custom"]]
+    grid: Annotated[tyro.conf.Positional[Literal["table1", "fig5", "fig6", "wsr-sac", "wsr-dmc", "wsr-dqn", "repro",
+                                                 "custom"]], tyro.conf.arg(help_behavior_hint="(required)")]
     """the experiment: table1, fig5 (= Tables 2-5), fig6 (and App. B.4), wsr-sac, wsr-dqn (Section 4), wsr-dmc
-    (App. A, Fig. 23), repro
-    (a small reproduction, docs/reproducing.md), or custom (give --envs --methods --sparsities --seeds)"""
-    script: Optional[str] = None
+    (App. A, Fig. 23), repro (a small reproduction, docs/reproducing.md), or custom (give --envs --methods
+    --sparsities --seeds)"""
+    script: Annotated[Optional[str], resolved("the originals")] = None
     """a copy of plad_sac_jax.py or plad_dqn_jax.py to run in place of the original for the grid's methods of its
     algorithm (docs/copy-and-modify.md): its runs are named ...__{its file name}, and report.py puts them beside
-    the original's under its --exp-name (the file name). None: the originals"""
-    envs: Optional[Tuple[str, ...]] = None
-    """envs of the grid (None: the grid's own)"""
-    methods: Optional[Tuple[str, ...]] = None
-    """methods of the grid (None: the grid's own): dense, dense-layernorm, plad, plad-refill-10k, plad-text, plad-no-dwr, plad-no-reset,
+    the original's under its --exp-name (the file name)"""
+    envs: Annotated[Optional[Tuple[str, ...]], resolved("the grid's own")] = None
+    """envs of the grid"""
+    methods: Annotated[Optional[Tuple[str, ...]], resolved("the grid's own")] = None
+    """methods of the grid: dense, dense-layernorm, plad, plad-refill-10k, plad-text, plad-no-dwr, plad-no-reset,
     plad-small-buffer, random, magnitude, static, set, rigl, rlx2, rlx2-3m, dqn-dense"""
-    sparsities: Optional[Tuple[float, ...]] = None
-    """target sparsities of the sparse methods (None: the grid's own)"""
-    seeds: Optional[Tuple[int, ...]] = None
-    """seeds (None: the grid's own; the paper's grids use 1-5)"""
-    total_timesteps: Optional[int] = None
-    """env steps of each run (None: the grid's own, 1M for the paper's grids; RLx2 (3M) runs 3x as long)"""
-    sweep_dir: Optional[str] = None
-    """folder of the sweep: runs/, logs/, sweep.json (None: sweeps/{grid})"""
+    sparsities: Annotated[Optional[Tuple[float, ...]], resolved("the grid's own")] = None
+    """target sparsities of the sparse methods"""
+    seeds: Annotated[Optional[Tuple[int, ...]], resolved("the grid's own; the paper's grids use 1-5")] = None
+    """seeds"""
+    total_timesteps: Annotated[Optional[int], resolved("the grid's own, 1M for the paper's grids")] = None
+    """env steps of each run (RLx2 (3M) runs 3x as long)"""
+    sweep_dir: Annotated[Optional[str], resolved("sweeps/{grid}")] = None
+    """folder of the sweep: runs/, logs/, sweep.json"""
     launcher: Literal["local", "slurm", "print"] = "local"
     """local: a pool of worker processes on this machine; slurm: a submitit job array; print: the commands"""
     dry_run: bool = False
     """print the runs, what would happen to each (start, resume, skip) and the compute; run nothing"""
     retries: int = 1
     """times a failed run is tried again (resuming from its checkpoint) before it counts as failed"""
-    checkpoint_freq: Optional[int] = None
-    """env steps between the runs' checkpoints, which resume uses (None: 1/20 of a run, at least 5000)"""
-    sps: Optional[float] = None
-    """steps per second of one run, for the compute estimate (None: figures measured here per method)"""
+    checkpoint_freq: Annotated[Optional[int], resolved("1/20 of a run, at least 5000")] = None
+    """env steps between the runs' checkpoints, which resume uses"""
+    sps: Annotated[Optional[float], resolved("figures measured here per method")] = None
+    """steps per second of one run, for the compute estimate"""
     # local
-    workers: Optional[int] = None
-    """local: runs at a time (None: one per core this process may use)"""
+    workers: Annotated[Optional[int], resolved("one per core this process may use")] = None
+    """local: runs at a time"""
     pin: bool = True
     """local: pin each worker to its own core (XLA on a CPU otherwise splits kernels across cores, and two runs
     wait on each other's core; see docs/benchmarks.md)"""
@@ -172,7 +174,7 @@ class Args:
     status_freq: float = 300.0
     """local: seconds between progress tables on the console (a line is printed at every start and end too)"""
     # slurm
-    partition: Optional[str] = None
+    partition: Annotated[Optional[str], resolved("the cluster's default")] = None
     """slurm: the partition"""
     gpus_per_task: int = 0
     """slurm: GPUs per run"""
@@ -653,7 +655,7 @@ def wait_jobs(runs: List[Run], jobs: list, status: Status) -> int:
 
 def main(argv: List[str]) -> int:
     ours, extra = (argv[: argv.index("--")], argv[argv.index("--") + 1:]) if "--" in argv else (argv, [])
-    args = tyro.cli(Args, args=ours, description=__doc__)
+    args = cli(Args, args=ours, description=__doc__)
     if args.retries < 0:
         fail(f"--retries must be >= 0, got {args.retries}")
     if args.workers is not None and args.workers <= 0:

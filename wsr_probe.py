@@ -20,7 +20,7 @@ import sys
 import tempfile
 import time
 from dataclasses import dataclass, fields
-from typing import Dict, List, Optional, Tuple
+from typing import Annotated, Dict, List, Optional, Tuple
 
 import gymnasium as gym
 import jax
@@ -30,6 +30,7 @@ import tyro
 from flax import serialization
 from tyro.conf import Positional
 
+import cli_help
 import common_prune as cp
 import plasticity as pl
 import plad_dqn_jax as dqn
@@ -316,7 +317,11 @@ def note_gaps(run_dir: str, steps: List[int]):
                       f"others are {usual} apart (a checkpoint deleted?): the WSR at {after} spans {gap / usual:g} intervals")
 
 
-def curves(runs: Positional[List[str]], k: int = 1, out: Optional[str] = None, batch_size: int = 256, seed: int = 0):
+RUNS = Annotated[Positional[List[str]], tyro.conf.arg(help_behavior_hint="(one or more)")]  # the subcommands' run folders
+PLOTS_OUT = Annotated[Optional[str], cli_help.resolved("the run folder, or <common parent>/probe for several runs")]
+
+
+def curves(runs: RUNS, k: int = 1, out: PLOTS_OUT = None, batch_size: int = 256, seed: int = 0):
     """WSR (Eq. 2) per layer and per network between each checkpoint and the one k before, the model
     WSR (sum over layers, as the paper; and the mean), the overlap coefficient of each
     checkpoint's shrinking weights with the final checkpoint's, and the gradient shrinkage ratio
@@ -326,9 +331,8 @@ def curves(runs: Positional[List[str]], k: int = 1, out: Optional[str] = None, b
     Args:
         runs: one or more run folders (several: seeds of one configuration, plotted as mean ± std)
         k: WSR's k as a multiple of the checkpoint spacing
-        out: folder for the plots (default: the run folder, or <common parent>/probe for several runs)
-        batch_size: SAC: the gradient shrinkage's fixed batch, transitions drawn from the newest checkpoint's
-            buffer (DQN: the run's own probe batch)
+        out: folder for the plots
+        batch_size: SAC: the gradient shrinkage's fixed batch, from the newest checkpoint's buffer (DQN: its probe batch)
         seed: seed of that draw and of the sampled actions in the losses
     """
     if k < 1:
@@ -461,7 +465,7 @@ PLASTICITY_PANELS = [(pl.dormant_tag(0.025), "Dormant units, tau = 0.025 (ReDo)"
                      ("grown", "Unpruned weights grown since the last checkpoint", "fraction")]
 
 
-def plasticity(runs: Positional[List[str]], batch_size: int = 256, seed: int = 0, out: Optional[str] = None):
+def plasticity(runs: RUNS, batch_size: int = 256, seed: int = 0, out: PLOTS_OUT = None):
     """The field's plasticity metrics (dormant units at tau 0.025 and 0, srank, effective rank,
     feature, parameter and gradient norms, weights grown) of every checkpoint of each run, computed
     by the training script's own diagnostics on one fixed batch per run. Writes plasticity.csv and
@@ -471,7 +475,7 @@ def plasticity(runs: Positional[List[str]], batch_size: int = 256, seed: int = 0
         runs: one or more run folders (several: seeds of one configuration, plotted as mean ± std)
         batch_size: SAC: transitions drawn from the newest checkpoint's buffer (DQN: its probe batch)
         seed: seed of that draw
-        out: folder for the plot (default: the run folder, or <common parent>/probe for several runs)
+        out: folder for the plot
     """
     if batch_size < 2:
         fail(f"--batch-size must be at least 2, got {batch_size}")
@@ -570,8 +574,9 @@ def feasible_ratio(ratios: List[float], returns: np.ndarray, keep: float) -> flo
     return max(ok)
 
 
-def feasible(run: Positional[str], ratios: Tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99),
-             eval_episodes: int = 10, keep: float = 0.95, checkpoints: Optional[List[int]] = None,
+def feasible(run: Annotated[Positional[str], tyro.conf.arg(help_behavior_hint="(required)")], ratios: Tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99),
+             eval_episodes: int = 10, keep: float = 0.95,
+             checkpoints: Annotated[Optional[List[int]], cli_help.resolved("all")] = None,
              max_eval_steps: int = 27_000):
     """Feasible pruning ratio (Fig. 3): for each checkpoint, one-shot magnitude pruning of the policy at each
     ratio, evaluated on the run's env; the largest ratio that keeps --keep of the unpruned return.
@@ -582,9 +587,8 @@ def feasible(run: Positional[str], ratios: Tuple[float, ...] = (0.0, 0.1, 0.2, 0
         ratios: pruning ratios to try (0 is always added: it is the unpruned reference)
         eval_episodes: evaluation episodes per ratio and checkpoint
         keep: fraction of the unpruned checkpoint's return a pruned policy must keep
-        checkpoints: steps of the checkpoints to use (default: all)
-        max_eval_steps: env steps after which an unfinished evaluation episode is cut (27000 = Atari's 108k frames;
-            a cut Atari game counts its clipped reward so far)
+        checkpoints: steps of the checkpoints to use
+        max_eval_steps: env steps after which an evaluation episode is cut (27000: Atari's 108k frames; clipped reward)
     """
     if not 0.0 < keep <= 1.0:
         fail(f"--keep must be in (0, 1], got {keep}")
@@ -678,4 +682,5 @@ def gaussian_demo(sigmas: Tuple[float, ...] = (0.6, 0.8, 1.0), samples: int = 10
 
 
 if __name__ == "__main__":
+    cli_help.patch_tyro()
     tyro.extras.subcommand_cli_from_dict({"curves": curves, "plasticity": plasticity, "feasible": feasible, "gaussian-demo": gaussian_demo})

@@ -142,3 +142,28 @@ def test_help_prints_the_resolved_defaults():
     for block in blocks:
         if block.startswith(tuple(f.lstrip("-") for f in flags_with_a_method_default)):
             assert "(default: None)" not in " ".join(block.replace("│", " ").split()), block
+
+
+HELP_SCREENS = ["sweep.py", "report.py", "wsr_probe.py curves", "wsr_probe.py plasticity", "wsr_probe.py feasible",
+                "wsr_probe.py gaussian-demo", "plad_sac_jax.py", "plad_dqn_jax.py"]
+
+
+@pytest.mark.parametrize("command", HELP_SCREENS)
+def test_every_help_screen_gives_each_flag_one_paragraph_and_its_default_once(command):
+    """Caught on the helper scripts: doubled defaults ("(default: the run folder, ...) (default: None)"), positionals
+    with "(default: )", docstrings whose hard line breaks rendered ragged; on the training scripts metavars such as
+    {None}|FLOAT and {None,text,reference}. Rendered wide, each flag's help is one line (on its own line or the
+    next), with one default that says what it is."""
+    import re
+    out = subprocess.run([sys.executable, *command.split(), "--help"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=300, env={**os.environ, "COLUMNS": "1000"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = [line.strip("│ ").rstrip() for line in out.stdout.splitlines() if line.startswith("│")]
+    for line in lines:
+        assert "{None" not in line and "(default: )" not in line and "(default: None)" not in line, line
+        assert len(re.findall(r"\(default", line)) <= 1, line
+    inside = [line.rstrip(" │") for line in out.stdout.splitlines() if line.startswith("│")]
+    continued = lambda line: re.match(r"│ {3,}\S", line) is not None  # noqa: E731 - help below its flag
+    with_help = lambda line: re.match(r"│ \S.*?\S {2,}\S", line) is not None  # noqa: E731 - a flag and its help
+    for line, nxt in zip(inside, inside[1:]):  # a help on the next line follows a flag without one, and only once
+        assert not (continued(nxt) and (continued(line) or with_help(line))), f"a help broken across lines:\n{line}\n{nxt}"

@@ -1,0 +1,41 @@
+"""`--help` as clean as a CleanRL script's, for every script of the project (tyro 1.0, pinned).
+
+- `cli(Args)` is `tyro.cli` with each flag's help one paragraph (tyro prints a docstring's continuation lines,
+  indented as the code is, as line breaks in mid-sentence) and no `{None}` in a metavar (`INT`, not
+  `{None}|INT`; `{text,reference}`, not `{None,text,reference}`): None is the flag left out, which its help says.
+- `resolved(text)`: for a field whose None default means something ("the grid's own", "plad: 0.9; dense: 0"),
+  the help says that, once, in place of "(default: None)".
+Standard library and tyro only: `sweep.py` and `report.py` use it without JAX.
+"""
+
+import re
+
+import tyro
+from tyro import _strings
+
+_join_union_metavars = _strings.join_union_metavars
+
+
+def _without_none(metavars) -> str:
+    parts = [m for m in metavars if m != "{None}"]
+    return _join_union_metavars(parts or list(metavars))
+
+
+def one_paragraph(text: str) -> str:
+    return re.sub(r"[ \t]*\n[ \t]*", " ", text.strip())
+
+
+def patch_tyro():
+    """The two changes to tyro's help above (idempotent; nothing else of tyro changes)."""
+    _strings.remove_single_line_breaks = one_paragraph
+    _strings.join_union_metavars = _without_none
+
+
+def cli(args_type: type, **kwargs):
+    patch_tyro()
+    return tyro.cli(args_type, **kwargs)
+
+
+def resolved(text: str):
+    """What --help prints in place of "(default: None)" for a field whose None default is resolved at run time."""
+    return tyro.conf.arg(help_behavior_hint=f"(default: {text})")
