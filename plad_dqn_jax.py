@@ -545,7 +545,7 @@ PARTS = {  # a part of a run -> whether this run has it, and the line that refus
 def resolve_args(args: Args) -> Args:
     """Fill method-dependent defaults and reject bad input with one line naming the flag."""
     given, args = args, dataclasses.replace(args)
-    rp.check_choices(args)  # (from Python: tyro checks the command line)
+    rp.check_types(args)  # (from Python: tyro checks the command line)
     if len(rp.given_flags(given, ["exploration_steps", "exploration_fraction"])) == 2 and not args.resume:
         rp.fail("--exploration-steps and --exploration-fraction both set the epsilon decay's length; give one")
     if args.exploration_steps is None and args.total_timesteps > 0:

@@ -989,7 +989,7 @@ def method_defaults(args: Args) -> dict:
 def resolve_args(args: Args) -> Args:
     """Fill the reading's and the method's defaults, then refuse bad input with one line naming the flag."""
     given, args = args, dataclasses.replace(args)  # the caller's object is left as it was
-    rp.check_choices(args)  # (from Python: tyro checks the command line)
+    rp.check_types(args)  # (from Python: tyro checks the command line)
     method = args.prune_method
     if args.plad_reading == "reference" and method not in DENSE_TO_SPARSE + ("dense",):
         rp.fail(f"--plad-reading reference sets a pruning schedule and PlaD's components, for --prune-method "

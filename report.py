@@ -293,9 +293,12 @@ def load_runs(folders: Tuple[str, ...], unreadable: Optional[list] = None) -> Li
     for run_dir in find_run_dirs(folders):
         try:
             args, done = read_json(os.path.join(run_dir, "args.json")), read_json(os.path.join(run_dir, "done.json"), {})
-            for key in ("env_id", "prune_method", "seed", "total_timesteps", "target_sparsity"):
+            for key, kinds in (("env_id", str), ("prune_method", str), ("seed", int), ("total_timesteps", int),
+                               ("target_sparsity", (int, float))):
                 if key not in args:
                     raise ValueError(f"args.json has no {key!r}")
+                if not isinstance(args[key], kinds) or isinstance(args[key], bool):  # (an args.json edited by hand)
+                    raise ValueError(f"args.json's {key!r} is {args[key]!r}, not a value a run writes")
         except ValueError as e:
             if unreadable is None:
                 raise
@@ -453,6 +456,9 @@ def usable(records: List[RunRecord], at_step: Optional[int]) -> Tuple[List[RunRe
                                 "wsr_probe.py; docs/dqn-and-probe.md)"))
         elif not len(r.steps):
             left_out.append((r, "no evaluation (eval/episodic_return) in its events"))
+        elif not np.isfinite(r.returns[r.steps <= (at_step or r.steps.max())]).all():  # (else "no dense reference")
+            bad = r.steps[~np.isfinite(r.returns)]
+            left_out.append((r, f"eval/episodic_return is NaN or inf at step {int(bad[0])} (a damaged or edited events file)"))
         elif at_step is None and not r.finished:
             left_out.append((r, f"unfinished (last evaluation at step {reached} of {r.total_timesteps})"))
         elif at_step is None and reached < last_evaluation_step(r):  # finished, but its events stop early

@@ -172,14 +172,51 @@ def choices(annotation) -> Optional[tuple]:
     return None
 
 
-def check_choices(args):
-    """Every field of a Literal type holds one of its values: tyro checks the command line, this a call from
-    Python (`Args(prune_method="plad2")`), one line naming the flag before any default is looked up by it."""
+def fits(value, annotation) -> bool:
+    """Whether `value` is of a field's type (Annotated, Optional, Literal, bool, int, float, str, Tuple[X, ...])."""
+    origin, inner = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin is typing.Annotated:
+        return fits(value, inner[0])
+    if origin is typing.Union:
+        return any(fits(value, t) for t in inner)
+    if origin is typing.Literal:
+        return value in inner
+    if annotation is type(None):
+        return value is None
+    if origin in (tuple, list):
+        return isinstance(value, (tuple, list)) and all(fits(v, inner[0]) for v in value) if inner else True
+    if annotation is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if annotation is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if annotation in (bool, str):
+        return isinstance(value, annotation)
+    return True  # (a type the scripts' Args do not use: not checked here)
+
+
+def check_types(args):
+    """Every field holds a value of its type, and a Literal one of its values: tyro checks the command line, this
+    a call from Python (`Args(gamma="0.9")`, `Args(prune_method="plad2")`) and the arguments a checkpoint stored.
+    One line naming the flag, before any default is looked up by it."""
+    hints = typing.get_type_hints(type(args), include_extras=True)
     for field in dataclasses.fields(args):
-        allowed = choices(field.type)
-        value = getattr(args, field.name)
+        value, allowed = getattr(args, field.name), choices(hints[field.name])
         if allowed is not None and value not in allowed:
             fail(f"{flag(field.name)} must be one of {', '.join(str(a) for a in allowed if a is not None)}, got {value!r}")
+        if not fits(value, hints[field.name]):
+            fail(f"{flag(field.name)} must be {type_name(hints[field.name])}, got {value!r} ({type(value).__name__})")
+
+
+def type_name(annotation) -> str:
+    """A field's type in words, for check_types' line: "an integer or None"."""
+    origin, inner = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin is typing.Annotated:
+        return type_name(inner[0])
+    if origin is typing.Union:
+        return " or ".join("None" if t is type(None) else type_name(t) for t in inner)
+    if origin in (tuple, list):
+        return f"a list of {type_name(inner[0]).split(' ', 1)[-1]}s" if inner else "a list"
+    return {int: "an integer", float: "a number", bool: "true or false", str: "a string"}.get(annotation, str(annotation))
 
 
 def check_flags(table: Dict[str, tuple], parts: Dict[str, Part], given, resolved):
@@ -421,6 +458,9 @@ def load_checkpoint_file(path: str, script: Script) -> dict:
         why = (script.older_formats or {}).get(ckpt.get("format_version")) if ckpt.get("algorithm") == script.algorithm else None
         fail(f"--resume: checkpoint {path} is format {ckpt.get('format_version')!r} of {ckpt.get('algorithm')!r}; "
              f"{script.file} resumes format {script.checkpoint_format} of {script.algorithm!r}" + (f" ({why})" if why else ""))
+    if type(ckpt.get("step")) is not int or ckpt["step"] < 0 or not isinstance(ckpt.get("args"), str):
+        fail(f"--resume: checkpoint {path} holds no step count and arguments of a run (its 'step' is "
+             f"{ckpt.get('step')!r}); it was written by another script or version")
     ROWS_DIR = script.rows_dir
     files = ckpt["buffer"].get("files") if isinstance(ckpt.get("buffer"), dict) else None
     if not isinstance(files, list):
@@ -490,7 +530,12 @@ def resume_args(script: Script, given, stored: dict, named: Optional[set] = None
                  "only --total-timesteps and logging/output flags may change")
         merged[name] = value
     merged["resume"] = given.resume
-    return script.args_type(**merged)
+    args = script.args_type(**merged)
+    try:
+        check_types(args)
+    except SystemExit as e:  # (a checkpoint edited or crafted by hand: named as the checkpoint's)
+        fail(f"--resume: the arguments the checkpoint holds are not this script's: {str(e).removeprefix('error: ')}")
+    return args
 
 
 def check_run_name(args):
@@ -553,9 +598,20 @@ class StopRequest:
             signal.signal(sig, handler)
 
 
+def check_jax_backend():
+    """JAX_PLATFORMS naming a backend this machine lacks (gpu without a GPU) is one line, not a traceback."""
+    try:
+        jax.devices()
+    except RuntimeError as e:
+        why = str(e).strip().splitlines()[-1][:200]
+        fail(f"JAX has no usable backend with JAX_PLATFORMS={os.environ.get('JAX_PLATFORMS', '')!r} ({why}); unset "
+             "JAX_PLATFORMS to let JAX choose, or set it to cpu")
+
+
 def start_run(script: Script, args, named: Optional[set] = None):
     """(args, checkpoint or None): --resume's checkpoint and the run's own arguments, resolved and
     checked (`named`: the flags on the command line). Nothing is written."""
+    check_jax_backend()
     resumed = None
     check_run_name(args)
     if args.resume:

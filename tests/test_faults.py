@@ -510,3 +510,51 @@ def test_a_copied_script_that_cannot_run_is_named_with_its_cause(tmp_path):
                         ("bare.py", "defines no Args and no resolve_args")):
         with pytest.raises(SystemExit, match=cause):
             sweep.main(base + ["--script", str(tmp_path / name)])
+
+
+def test_hand_crafted_checkpoints_and_wrong_types_are_one_line(tmp_path, tiny_run):
+    """Found by this round's battery: a checkpoint whose step is a string, or whose stored arguments have a wrong
+    type (gamma "0.9"), ended --resume in a TypeError's traceback; so did Args(gamma="0.9") from Python."""
+    import glob
+    for name, craft, words in (("step", lambda c: c.update(step="600"), "holds no step count"),
+                               ("args", lambda c: c.update(args=json.dumps({**json.loads(c["args"]), "gamma": "0.9"})),
+                                "--gamma must be a number, got '0.9'")):
+        r = copy_of(tiny_run, tmp_path, name)
+        for path in glob.glob(str(r / "checkpoints" / "step_*.msgpack")):
+            payload = rp.read_checkpoint(path)
+            craft(payload)
+            with open(path, "wb") as f:
+                f.write(rp.checkpoint_bytes(payload))
+        assert_one_line_error(run("plad_sac_jax.py", "--resume", str(r)), words)
+    for module, kw, words in ((sac, dict(gamma="0.9"), "--gamma must be a number, got '0.9' (str)"),
+                              (sac, dict(total_timesteps=1.5), "--total-timesteps must be an integer"),
+                              (dqn, dict(save_model=1), "--save-model must be true or false")):
+        with pytest.raises(SystemExit, match=words.replace("(", r"\(").replace(")", r"\)")):
+            module.resolve_args(module.Args(**kw))
+
+
+def test_a_backend_this_machine_lacks_is_one_line(tmp_path):
+    """JAX_PLATFORMS=gpu on a machine without one ended in JAX's traceback before anything was checked."""
+    out = subprocess.run([sys.executable, "plad_sac_jax.py", *SCRIPTS["sac"][2], "--runs-dir", str(tmp_path / "runs")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300, env={**os.environ, "JAX_PLATFORMS": "nonesuch"})
+    assert_one_line_error(out, "JAX has no usable backend with JAX_PLATFORMS='nonesuch'")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_report_names_an_edited_args_json_and_non_finite_returns(tmp_path):
+    """An args.json edited by hand (seed "one") ended report.py in a ValueError's traceback; a run whose evaluations
+    held NaN or inf was scored NaN and reported as "no dense reference" for its env. Each is listed with its cause."""
+    import report
+    from test_sweep_report import H, write_run
+    write_run(tmp_path, "dense", H, "dense", 1, [0, 100, 200, 400])
+    write_run(tmp_path, "nan", H, "plad", 1, [0, 100, float("nan"), float("inf")])
+    edited = write_run(tmp_path, "edited", H, "plad", 2, [0, 100, 200, 400])
+    edited_path = os.path.join(edited, "args.json")
+    with open(edited_path) as f:
+        args = json.load(f)
+    with open(edited_path, "w") as f:
+        json.dump({**args, "seed": "one"}, f)
+    report.main([str(tmp_path), "--no-plots", "--out", str(tmp_path / "r"), "--bootstrap-reps", "20"])
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "nan: eval/episodic_return is NaN or inf at step 2250" in text
+    assert "edited: args.json's 'seed' is 'one'" in text and "no finished dense SAC run" not in text
