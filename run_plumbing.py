@@ -304,7 +304,7 @@ class SummaryWriter:
         except OSError as e:
             fail(f"the event file {self.path} cannot be written ({e.strerror})")
         self._add(event_pb2.Event(file_version="brain.Event:2"))
-        if purge_step is not None:  # resumed: TensorBoard drops the earlier sessions' events from this step on
+        if purge_step is not None:  # resumed: TensorBoard drops the earlier processes' events from this step on
             self._add(event_pb2.Event(step=purge_step, session_log=event_pb2.SessionLog(status=event_pb2.SessionLog.START)))
 
     def _add(self, event):
@@ -346,7 +346,7 @@ def format_duration(seconds: float) -> str:
 
 class Clock:
     """The training loop's speed: charts/SPS over each --log-freq window with the evaluations left out, and the
-    progress line's SPS, elapsed time and ETA over this session (from the step it started or resumed at). The ETA
+    progress line's SPS, elapsed time and ETA since the process started (from the step it started or resumed at). The ETA
     is the learning phase's rate over the steps left: the random actions before --learning-starts run many times
     faster, and a rate over them was off by 10x."""
 
@@ -373,7 +373,7 @@ class Clock:
             self.window_time += time.time() - start
 
     def progress(self, step: int) -> str:
-        """The progress line's start: the step, the session's SPS, elapsed time and ETA."""
+        """The progress line's start: the step, the SPS since the process started, elapsed time and ETA."""
         now = time.time()
         elapsed = now - self.start_time
         if step <= self.learning_starts:  # (the last line before learning starts is where its rate is taken from)
@@ -740,7 +740,7 @@ class Run:
         self.ckpt_dir = os.path.join(self.dir, "checkpoints")
         safe_files.remove_leftover_tmp(self.ckpt_dir)  # left by a run killed inside save_atomic (SIGKILL)
         try:
-            # resumed: TensorBoard drops every event of an earlier session from the step after the checkpoint's on
+            # resumed: TensorBoard drops every event of an earlier process from the step after the checkpoint's on
             self.writer = SummaryWriter(self.dir, purge_step=None if resumed is None else int(resumed["step"]) + 1)
             if resumed is None:
                 self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(
@@ -871,7 +871,7 @@ class Run:
         if self.writer.wandb_run is not None:
             self.writer.wandb_run.finish()
         print(f"finished: {self.dir}  {self.args.total_timesteps} steps" + (f"  {last}" if last else "")
-              + f"  wall time {format_duration(time.time() - self.started)} (this session)", flush=True)
+              + f"  wall time {format_duration(time.time() - self.started)} (since it started or resumed)", flush=True)
 
 
 def check_wandb(args):

@@ -24,7 +24,7 @@
 set -u
 OUT=${OUT:-/tmp/gpu_check}
 METHODS=${METHODS:-dense plad}  # sac_sps.py's --methods (dense-layernorm, the control, is a third)
-ROUNDS=${ROUNDS:-3}  # interleaved rounds of sac_sps.py (the issue asks for at least 3)
+ROUNDS=${ROUNDS:-3}  # interleaved rounds of sac_sps.py (at least 3 for a median and range)
 STEPS=${STEPS:-2000}  # --learning-steps of each loop measurement
 ITERS=${ITERS:-300}  # --update-iters of sac_sps.py; critic_ensemble.py gets ITERS / 2 calls per block
 mkdir -p "$OUT"

@@ -128,7 +128,7 @@ def tiny_run(tmp_path_factory):
     out = run("plad_sac_jax.py", *TINY_SAC, "--runs-dir", str(runs), "--run-name", "r")
     assert out.returncode == 0, out.stderr[-2000:]
     last = out.stdout.strip().splitlines()[-1]  # (a run ended without a word on its end)
-    assert last.startswith(f"finished: {runs / 'r'}  600 steps  last eval nan  wall time "), last
+    assert last.startswith(f"finished: {runs / 'r'}  600 steps  last eval nan  wall time "), last  # (... since it started or resumed)
     return runs / "r"
 
 

@@ -3,6 +3,7 @@ or folder it names exists. Bugs caught: a flag renamed or removed while the READ
 command that no longer parses), a doc or figure moved or deleted under its link."""
 
 import dataclasses
+import glob
 import os
 import re
 
@@ -41,3 +42,26 @@ def test_every_file_the_readme_names_exists():
     assert len(checked) > 10
     missing = [n for n in checked if not os.path.exists(os.path.join(ROOT, n.split("#")[0]))]
     assert not missing, missing
+
+
+HISTORY_WORDS = r"earlier sessions?|this session|previous session|session \d+|the issue\b|issue asks|issue #?\d|" \
+                r"before, it was|two ways before|no session since|was filed"
+
+
+def test_docs_speak_of_the_project_not_of_its_history():
+    """The docs, the README and the code's comments said "No session since the issue was filed has been lent a
+    device machine", "in an earlier session", "this session's report", "the collapse of the issue", "(the issue asks
+    for at least 3)", "lost with session 33's machine", "since 2026-12-21 (two ways before)": words for the team,
+    not for a reader. A reader's page says what is, and dates a measurement where it needs one."""
+    import re
+    pattern = re.compile(HISTORY_WORDS, re.IGNORECASE)
+    files = glob.glob(os.path.join(ROOT, "*.md")) + glob.glob(os.path.join(ROOT, "docs", "**", "*.md"), recursive=True)
+    files += [p for ext in ("py", "sh") for p in glob.glob(os.path.join(ROOT, "**", f"*.{ext}"), recursive=True)
+              if os.sep + "tests" + os.sep not in p and ".venv" not in p and ".ci-venv" not in p]
+    found = []
+    for path in files:
+        with open(path, errors="replace") as f:
+            for number, line in enumerate(f, 1):
+                if pattern.search(line):
+                    found.append(f"{os.path.relpath(path, ROOT)}:{number}: {line.strip()[:120]}")
+    assert not found, "\n".join(found)
