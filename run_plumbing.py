@@ -458,9 +458,10 @@ def load_checkpoint_file(path: str, script: Script) -> dict:
         why = (script.older_formats or {}).get(ckpt.get("format_version")) if ckpt.get("algorithm") == script.algorithm else None
         fail(f"--resume: checkpoint {path} is format {ckpt.get('format_version')!r} of {ckpt.get('algorithm')!r}; "
              f"{script.file} resumes format {script.checkpoint_format} of {script.algorithm!r}" + (f" ({why})" if why else ""))
-    if type(ckpt.get("step")) is not int or ckpt["step"] < 0 or not isinstance(ckpt.get("args"), str):
-        fail(f"--resume: checkpoint {path} holds no step count and arguments of a run (its 'step' is "
-             f"{ckpt.get('step')!r}); it was written by another script or version")
+    step = ckpt.get("step")
+    if not isinstance(step, (int, np.integer)) or isinstance(step, bool) or step < 0:
+        fail(f"--resume: checkpoint {path} holds no step count of a run (its 'step' is {step!r}); it was written by "
+             "another script or version")
     ROWS_DIR = script.rows_dir
     files = ckpt["buffer"].get("files") if isinstance(ckpt.get("buffer"), dict) else None
     if not isinstance(files, list):
@@ -621,7 +622,14 @@ def start_run(script: Script, args, named: Optional[set] = None):
         if owner is not None and own is not None and owner != own:
             fail(f"--resume: {path} is a checkpoint of another run ({owner}) than {folder}'s ({own}); "
                  "a run resumes only from its own checkpoints")
-        args = resume_args(script, args, json.loads(resumed["args"]), named)
+        try:
+            stored = json.loads(resumed["args"])
+            if not isinstance(stored, dict):
+                raise ValueError("not a table of arguments")
+        except (KeyError, TypeError, ValueError) as e:
+            fail(f"--resume: checkpoint {path} holds no arguments of a run ({type(e).__name__}); it was written by "
+                 "another script or version")
+        args = resume_args(script, args, stored, named)
         resumed["path"] = path
         if args.total_timesteps < resumed["step"]:
             fail(f"--total-timesteps {args.total_timesteps} is below the step of the checkpoint resumed, "

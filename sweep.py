@@ -251,9 +251,9 @@ def expand(args: Args, extra: List[str]) -> List[Run]:
     # --flag=value is --flag value, --flag_name is --flag-name (tyro reads each spelling): the sweep must see every
     # flag given (a --keep-checkpoints=0 of the user's was followed by the sweep's own, which won)
     spelled = lambda a: [a.partition("=")[0].replace("_", "-")] + ([a.partition("=")[2]] if "=" in a else [])  # noqa: E731
+    flag_name = lambda a: spelled(a)[0].replace("--no-", "--")  # noqa: E731 - --no-dwr sets --dwr
+    given = {flag_name(a): a for a in extra if a.startswith("--") and a != "--"}  # (named as the user spelled them)
     extra = [part for a in extra for part in (spelled(a) if a.startswith("--") and a != "--" else [a])]
-    flag_name = lambda a: a.replace("_", "-").replace("--no-", "--")  # noqa: E731 - --no-dwr sets --dwr
-    given = {flag_name(a): a for a in extra if a.startswith("--")}
     for flag, where in SWEEP_OWNS.items():
         if flag in given:
             fail(f"{given[flag]} after -- would override what the sweep gives each run ({where}); drop it")

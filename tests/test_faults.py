@@ -430,7 +430,7 @@ def test_flags_after_the_double_dash_count_in_any_spelling():
         _, cmd = sweep.plan(sweep.expand(args, extra)[0], "/nonexistent", args)
         flags = [a for a in cmd if a.startswith("--")]
         assert " ".join(kept) in " ".join(cmd) and len(set(flags)) == len(flags), cmd  # (each flag once: the user's)
-    with pytest.raises(SystemExit, match="--seed after -- would override"):
+    with pytest.raises(SystemExit, match="--seed=3 after -- would override"):  # (as the user spelled it)
         sweep.expand(args, ["--seed=3"])
 
 
@@ -517,6 +517,7 @@ def test_hand_crafted_checkpoints_and_wrong_types_are_one_line(tmp_path, tiny_ru
     type (gamma "0.9"), ended --resume in a TypeError's traceback; so did Args(gamma="0.9") from Python."""
     import glob
     for name, craft, words in (("step", lambda c: c.update(step="600"), "holds no step count"),
+                               ("no_args", lambda c: c.update(args="[1, 2]"), "holds no arguments of a run"),
                                ("args", lambda c: c.update(args=json.dumps({**json.loads(c["args"]), "gamma": "0.9"})),
                                 "--gamma must be a number, got '0.9'")):
         r = copy_of(tiny_run, tmp_path, name)

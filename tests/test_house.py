@@ -136,3 +136,42 @@ def test_the_guides_patch_runs_sweeps_and_reports_beside_the_original(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     report = (tmp_path / "report" / "report.md").read_text()
     assert "my_sac_variant/plad-text" in report and "| plad-text" in report
+
+
+@pytest.mark.slow
+def test_the_guides_shrink_and_perturb_trains_and_a_forgotten_re_mask_stops_it(tmp_path):
+    """docs/copy-and-modify.md's shrink-and-perturb, kept as a patch: applied to a copy, it trains, logs its scalar
+    (charts/shrink_perturbs) and keeps the pruned weights at 0 (the run checks them every --log-freq steps). The
+    same copy with the guide's re-mask forgotten stops at the first log step after the perturbation, naming the
+    tensor: before, the update re-masked what the intervention had un-pruned and the run ended with exit 0."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    import numpy as np
+    from tensorboard.backend.event_processing import event_accumulator
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    shutil.copy(os.path.join(root, "plad_sac_jax.py"), tmp_path / "my_variant.py")
+    with open(os.path.join(root, "docs", "copy-and-modify", "shrink_and_perturb.patch")) as patch:
+        out = subprocess.run(["patch", "my_variant.py"], stdin=patch, cwd=tmp_path, capture_output=True, text=True)
+    assert out.returncode == 0 and "offset" not in out.stdout and "fuzz" not in out.stdout, out.stdout + out.stderr
+    text = (tmp_path / "my_variant.py").read_text()
+    assert text.count("        return cp.apply_masks(new, net_masks)") == 1
+    (tmp_path / "forgot.py").write_text(text.replace("        return cp.apply_masks(new, net_masks)", "        return new"))
+    argv = ["--env-id", "Hopper-v4", "--prune-method", "static", "--total-timesteps", "1500", "--learning-starts", "300",
+            "--batch-size", "32", "--hidden-dim", "16", "--eval-freq", "0", "--log-freq", "100", "--progress-freq", "500",
+            "--shrink-perturb-interval", "500", "--runs-dir", str(tmp_path / "runs")]
+    env = {**os.environ, "PYTHONPATH": root}
+    out = subprocess.run([sys.executable, "my_variant.py", *argv, "--run-name", "ok"], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-2000:]
+    acc = event_accumulator.EventAccumulator(str(tmp_path / "runs" / "ok"))
+    acc.Reload()
+    done = {e.step: e.value for e in acc.Scalars("charts/shrink_perturbs")}
+    assert (done[400], done[500], done[1500]) == (0, 1, 3)
+    assert np.isclose(acc.Scalars("sparsity/actor")[-1].value, 0.9, atol=0.01)  # (the masks held)
+    out = subprocess.run([sys.executable, "forgot.py", *argv, "--run-name", "forgot"], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=900)
+    assert out.returncode != 0 and out.stderr.strip().splitlines()[-1].startswith(
+        "error: step 500: the actor's fc1/kernel holds nonzero weights where it is pruned"), out.stderr[-2000:]

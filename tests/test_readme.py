@@ -13,7 +13,7 @@ import report
 import sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-OTHERS = {"--logdir", "--help", "--vs-sbx"}  # tensorboard's, every script's, benchmarks/sac_sps.py's
+OTHERS = {"--logdir", "--help", "--vs-sbx", "--sbx-python"}  # tensorboard's, every script's, benchmarks/sac_sps.py's
 NOT_FILES = ("runs/", "sweeps/", ".sbx/", ".venv", "my_copy.py", "my_sac_variant.py", "{exp_name}", "louieworth/")
 
 
