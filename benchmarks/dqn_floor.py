@@ -1,5 +1,5 @@
-"""The DQN update against its FLOP floor, and where a training step's time goes (issue of DQN's speed: the floor
-and the shares; the side-by-side with CleanRL's dqn_atari_jax.py is not here yet).
+"""The DQN update against its FLOP floor, and where a training step's time goes (the side-by-side with CleanRL's
+dqn_atari_jax.py is not here yet).
 
     taskset -c 1 python benchmarks/dqn_floor.py [--rounds 5]
 
