@@ -68,7 +68,6 @@ for method in ("dense", "plad"):
     agent = dqn.make_dqn(args, env.action_space.n, obs)
     masks = agent.masks
     if method == "plad":  # at 0.9 now (the schedule's end)
-        import common_prune as cp
         counts = jax.tree_util.tree_map(lambda d, m: None if m is None else jnp.int32(max(1, round(m.size * d))),
                                         agent.target_density, masks, is_leaf=lambda x: x is None)
         state, masks = agent.prune(agent.state, masks, counts, jax.random.PRNGKey(0))
