@@ -175,3 +175,31 @@ def test_the_guides_shrink_and_perturb_trains_and_a_forgotten_re_mask_stops_it(t
                          capture_output=True, text=True, timeout=900)
     assert out.returncode != 0 and out.stderr.strip().splitlines()[-1].startswith(
         "error: step 500: the actor's fc1/kernel holds nonzero weights where it is pruned"), out.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_the_guides_linear_schedule_prunes_linearly(tmp_path):
+    """docs/copy-and-modify.md's first change, kept as a patch: the copy's Magnitude run follows the linear schedule,
+    half the target halfway (0.45 at step 800 of a 300-1300 schedule to 0.9; the original's cubic is at 0.79)."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+
+    from tensorboard.backend.event_processing import event_accumulator
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    shutil.copy(os.path.join(root, "plad_sac_jax.py"), tmp_path / "my_variant.py")
+    with open(os.path.join(root, "docs", "copy-and-modify", "linear_schedule.patch")) as patch:
+        out = subprocess.run(["patch", "my_variant.py"], stdin=patch, cwd=tmp_path, capture_output=True, text=True)
+    assert out.returncode == 0 and "offset" not in out.stdout and "fuzz" not in out.stdout, out.stdout + out.stderr
+    argv = ["--env-id", "Hopper-v4", "--prune-method", "magnitude", "--total-timesteps", "1400", "--learning-starts", "200",
+            "--batch-size", "32", "--hidden-dim", "16", "--eval-freq", "0", "--log-freq", "100", "--progress-freq", "700",
+            "--prune-start", "300", "--prune-end", "1300", "--prune-freq", "100", "--runs-dir", str(tmp_path / "runs"),
+            "--run-name", "linear"]
+    out = subprocess.run([sys.executable, "my_variant.py", *argv], cwd=tmp_path, env={**os.environ, "PYTHONPATH": root},
+                         capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-2000:]
+    acc = event_accumulator.EventAccumulator(str(tmp_path / "runs" / "linear"))
+    acc.Reload()
+    sparsity = {e.step: e.value for e in acc.Scalars("sparsity/actor")}
+    assert abs(sparsity[800] - 0.45) < 0.02 and abs(sparsity[1300] - 0.9) < 0.01, sparsity
