@@ -451,7 +451,7 @@ def usable(records: List[RunRecord], at_step: Optional[int]) -> Tuple[List[RunRe
     ok, left_out = [], []
     for r in records:
         reached = int(r.steps.max()) if len(r.steps) else 0
-        if not len(r.steps) and "target_network_frequency" in r.args:  # (an Args field of plad_dqn_jax.py only)
+        if not len(r.steps) and script_of(r.args) == "plad_dqn_jax.py":
             left_out.append((r, "a DQN run: no evaluations while training, nothing to score (its analysis: "
                                 "wsr_probe.py; docs/dqn-and-probe.md)"))
         elif not len(r.steps):
