@@ -1,7 +1,7 @@
 """The DQN update against its FLOP floor, and where a training step's time goes (the side-by-side with CleanRL's
-dqn_atari_jax.py is not here yet).
+dqn_atari_jax.py is benchmarks/dqn_sps.py --vs-cleanrl).
 
-    taskset -c 1 python benchmarks/dqn_floor.py [--rounds 5]
+    taskset -c 1 python benchmarks/dqn_floor.py [--rounds 5] [--no-env]
 
 - The update's FLOPs from XLA's cost analysis (Nature CNN, batch 32, Breakout's 4 actions), dense and PlaD at 0.9
   (ERK masks; the masked forward computes as dense: the FLOPs are a dense network's).
@@ -9,6 +9,8 @@ dqn_atari_jax.py is not here yet).
   32) and the 3136x512 matmul, each jitted alone; the floor is the update's FLOPs at the faster of the two rates.
 - A training step's shares, in the loop's order on the real env: acting (batch-1 greedy forward), the env step,
   the replay memory's add, its sample of 32 (every 4th step) and the update (every 4th step).
+- --no-env: random frames instead of Breakout's, and no shares (for a machine without OpenCV, which gymnasium's
+  Atari preprocessing needs; the update's cost does not depend on the frames' content).
 """
 import argparse
 import os
@@ -28,6 +30,7 @@ parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--rounds", type=int, default=5, help="rounds (medians are reported)")
 parser.add_argument("--updates", type=int, default=50, help="updates timed per round")
 parser.add_argument("--steps", type=int, default=400, help="env steps timed per round for the shares")
+parser.add_argument("--no-env", action="store_true", help="random frames, no env and no shares (no OpenCV needed)")
 flags = parser.parse_args()
 model = next((line.split(":", 1)[1].strip() for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines()
               if line.startswith("Model name")), "unknown CPU")
@@ -48,12 +51,17 @@ def timed(fn, *inputs, repeats: int) -> float:
     return (time.perf_counter() - start) / repeats
 
 
-env = dqn.make_env("BreakoutNoFrameskip-v4", seed=1)
-obs, _ = env.reset(seed=1)
+frames = np.random.default_rng(0)
+env = None if flags.no_env else dqn.make_env("BreakoutNoFrameskip-v4", seed=1)
+obs = frames.integers(0, 256, (4, 84, 84), dtype=np.uint8) if env is None else env.reset(seed=1)[0]
+n_actions = 4 if env is None else env.action_space.n  # (Breakout's)
 memory = FrameReplayMemory(20_000, seed=1)
 memory.start_episode(obs)
 for _ in range(2000):  # (enough transitions to sample from)
-    obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+    if env is None:
+        obs, reward, terminated, truncated = np.concatenate([obs[1:], frames.integers(0, 256, (1, 84, 84), dtype=np.uint8)]), 0.0, False, False
+    else:
+        obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
     memory.add(0, float(reward), obs, terminated)
     if terminated or truncated:
         obs, _ = env.reset()
@@ -65,7 +73,7 @@ for method in ("dense", "plad"):
     reset = dict(memory_reset_interval=200_000, collection_after_reset=5000) if method == "plad" else {}  # (no reset)
     args = dqn.resolve_args(dqn.Args(prune_method=method, total_timesteps=100_000, learning_starts=1000,
                                      buffer_size=20_000, **reset))
-    agent = dqn.make_dqn(args, env.action_space.n, obs)
+    agent = dqn.make_dqn(args, n_actions, obs)
     masks = agent.masks
     if method == "plad":  # at 0.9 now (the schedule's end)
         counts = jax.tree_util.tree_map(lambda d, m: None if m is None else jnp.int32(max(1, round(m.size * d))),
@@ -100,6 +108,9 @@ for method, (_, _, _, f) in agents.items():
     print(f"{method} update: {ms:.2f} ms (range {1e3 * min(results[method]):.2f}-{1e3 * max(results[method]):.2f}); "
           f"floor {floor:.2f} ms at {best / 1e9:.1f} GFLOP/s: {ms / floor:.2f}x the floor")
 
+if env is None:
+    print("--no-env: no training step's shares")
+    sys.exit(0)
 agent, state, masks, _ = agents["dense"]
 acting = dqn.used_weights(state.q_params, masks, agent.heads, agent.args)
 shares = {"act": 0.0, "env": 0.0, "memory add": 0.0, "sample": 0.0, "update": 0.0}
