@@ -147,3 +147,26 @@ def test_end_to_end_trains_prunes_and_logs_plasticity(tmp_path):
     kept = {name: int(np.sum(m["kernel"])) for name, m in ckpt["masks"]["q_network"]["params"].items()}
     forward = 2 * (400 * kept["conv1"] + 81 * kept["conv2"] + 49 * kept["conv3"] + kept["fc1"] + kept["q_head"])
     assert flops[700] - flops[600] == pytest.approx(25 * 8 * 4 * forward, rel=1e-6)
+
+
+def test_dqn_speed_benchmark_runs_what_it_says():
+    """benchmarks/dqn_sps.py builds its runs' command lines by hand. A flag the script renamed would show only
+    as a failed benchmark; a memory reset (updates paused) or pruning inside the measured phase would inflate or
+    deflate PlaD's SPS. Each command must parse, and PlaD's must be at 0.9 and without a reset in the run."""
+    import importlib.util
+    import cli_help
+    spec = importlib.util.spec_from_file_location("dqn_sps", os.path.join(os.path.dirname(dqn.__file__), "benchmarks", "dqn_sps.py"))
+    bench_module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench_module)
+    bench = bench_module.Bench()
+    total = bench.learning_starts + 1000 + bench.learning_steps  # the long run
+    for method in ("dense", "plad"):
+        _, argv = bench_module.command(method, bench, total, "unused-runs-dir")
+        assert argv[0].endswith("plad_dqn_jax.py")
+        args = dqn.resolve_args(cli_help.cli(dqn.Args, args=argv[1:]))
+        assert (args.total_timesteps, args.learning_starts, args.buffer_size) == (total, bench.learning_starts, bench.buffer_size)
+        assert args.prune_method == method
+        if method == "plad":
+            assert args.target_sparsity == 0.9 and args.dwr
+            assert args.prune_end <= args.learning_starts  # at 0.9 before the first timed update
+            assert args.memory_reset_interval > total  # no reset inside the run
