@@ -7,7 +7,7 @@ dqn_atari_jax.py is benchmarks/dqn_sps.py --vs-cleanrl).
   (ERK masks; the masked forward computes as dense: the FLOPs are a dense network's).
 - The rate of the network's own heaviest ops, timed here: the first convolution (8x8 stride 4 on 4x84x84, batch
   32) and the 3136x512 matmul, each jitted alone; the floor is the update's FLOPs at the faster of the two rates.
-- A training step's shares, in the loop's order on the real env: acting (batch-1 greedy forward), the env step,
+- A training step's shares, dense and PlaD, in the loop's order on the real env: acting (batch-1 greedy forward), the env step,
   the replay memory's add, its sample of 32 (every 4th step) and the update (every 4th step).
 - --no-env: random frames instead of Breakout's, and no shares (for a machine without OpenCV, which gymnasium's
   Atari preprocessing needs; the update's cost does not depend on the frames' content).
@@ -69,13 +69,17 @@ for _ in range(2000):  # (enough transitions to sample from)
 batch = memory.sample(32)
 
 agents = {}
-for method in ("dense", "plad"):
-    reset = dict(memory_reset_interval=200_000, collection_after_reset=5000) if method == "plad" else {}  # (no reset)
-    args = dqn.resolve_args(dqn.Args(prune_method=method, total_timesteps=100_000, learning_starts=1000,
-                                     buffer_size=20_000, **reset))
+# PlaD's parts apart: dense DQN with DWR (no masks) and PlaD without DWR (masks only); their update times only
+SETTINGS = {"dense": dict(prune_method="dense"), "plad": dict(prune_method="plad"),
+            "dense --dwr": dict(prune_method="dense", dwr=True), "plad --no-dwr": dict(prune_method="plad", dwr=False)}
+for method, setting in SETTINGS.items():
+    pruned = setting["prune_method"] == "plad"
+    reset = dict(memory_reset_interval=200_000, collection_after_reset=5000) if pruned else {}  # (no reset)
+    args = dqn.resolve_args(dqn.Args(total_timesteps=100_000, learning_starts=1000, buffer_size=20_000, track_wsr_freq=0,
+                                     **setting, **reset))
     agent = dqn.make_dqn(args, n_actions, obs)
     masks = agent.masks
-    if method == "plad":  # at 0.9 now (the schedule's end)
+    if pruned:  # at 0.9 now (the schedule's end)
         counts = jax.tree_util.tree_map(lambda d, m: None if m is None else jnp.int32(max(1, round(m.size * d))),
                                         agent.target_density, masks, is_leaf=lambda x: x is None)
         state, masks = agent.prune(agent.state, masks, counts, jax.random.PRNGKey(0))
@@ -111,30 +115,37 @@ for method, (_, _, _, f) in agents.items():
 if env is None:
     print("--no-env: no training step's shares")
     sys.exit(0)
-agent, state, masks, _ = agents["dense"]
-acting = dqn.used_weights(state.q_params, masks, agent.heads, agent.args)
-shares = {"act": 0.0, "env": 0.0, "memory add": 0.0, "sample": 0.0, "update": 0.0}
-for step in range(flags.rounds * flags.steps):
-    t0 = time.perf_counter()
-    action = int(agent.greedy(acting, obs[None])[0])
-    t1 = time.perf_counter()
-    obs, reward, terminated, truncated, _ = env.step(action)
-    t2 = time.perf_counter()
-    memory.add(action, float(reward), obs, terminated)
-    if terminated or truncated:
-        obs, _ = env.reset()
-        memory.start_episode(obs)
-    t3 = time.perf_counter()
-    shares["act"], shares["env"], shares["memory add"] = shares["act"] + t1 - t0, shares["env"] + t2 - t1, shares["memory add"] + t3 - t2
-    if step % 4 == 0:
-        t4 = time.perf_counter()
-        b = memory.sample(32)
-        t5 = time.perf_counter()
-        state, acting, loss, _ = agent.update(state, masks, b)
-        jax.block_until_ready(loss)
-        shares["sample"] += t5 - t4
-        shares["update"] += time.perf_counter() - t5
-total = sum(shares.values())
+def step_shares(method: str, obs):
+    """Seconds per part of flags.rounds * flags.steps training steps of `method`, in the loop's order."""
+    agent, state, masks, _ = agents[method]
+    acting = dqn.used_weights(state.q_params, masks, agent.heads, agent.args)
+    shares = {"act": 0.0, "env": 0.0, "memory add": 0.0, "sample": 0.0, "update": 0.0}
+    for step in range(flags.rounds * flags.steps):
+        t0 = time.perf_counter()
+        action = int(agent.greedy(acting, obs[None])[0])
+        t1 = time.perf_counter()
+        obs, reward, terminated, truncated, _ = env.step(action)
+        t2 = time.perf_counter()
+        memory.add(action, float(reward), obs, terminated)
+        if terminated or truncated:
+            obs, _ = env.reset()
+            memory.start_episode(obs)
+        t3 = time.perf_counter()
+        shares["act"], shares["env"], shares["memory add"] = shares["act"] + t1 - t0, shares["env"] + t2 - t1, shares["memory add"] + t3 - t2
+        if step % 4 == 0:
+            t4 = time.perf_counter()
+            b = memory.sample(32)
+            t5 = time.perf_counter()
+            state, acting, loss, _ = agent.update(state, masks, b)
+            jax.block_until_ready(loss)
+            shares["sample"] += t5 - t4
+            shares["update"] += time.perf_counter() - t5
+    return shares, obs
+
+
 n = flags.rounds * flags.steps
-print(f"a training step (dense, update every 4 steps): {1e3 * total / n:.2f} ms, {n / total:.1f} steps/s: "
-      + ", ".join(f"{k} {100 * v / total:.0f}% ({1e3 * v / n:.2f} ms)" for k, v in shares.items()))
+for method in ("dense", "plad"):
+    shares, obs = step_shares(method, obs)
+    total = sum(shares.values())
+    print(f"a training step ({method}, update every 4 steps): {1e3 * total / n:.2f} ms, {n / total:.1f} steps/s: "
+          + ", ".join(f"{k} {100 * v / total:.0f}% ({1e3 * v / n:.2f} ms)" for k, v in shares.items()))
