@@ -104,6 +104,9 @@ for _ in range(flags.rounds):
         results[method].append(timed(lambda s: agent.update(s, masks, batch)[1], state, repeats=flags.updates))
     for name, (fn, inp) in rates.items():
         results[name].append(rate_of[name] / timed(fn, *inp, repeats=200))
+agent, state, masks, _ = agents["plad"]
+plad_weights = jax.jit(lambda p: dqn.used_weights(p, masks, agent.heads, agent.args))  # (what a cached target would save)
+used_ms = np.median([timed(plad_weights, state.target_params, repeats=flags.updates) for _ in range(flags.rounds)])
 best = max(np.median(results[name]) for name in rates)
 for name in rates:
     print(f"{name}: {np.median(results[name]) / 1e9:.1f} GFLOP/s (median of {flags.rounds})")
@@ -112,9 +115,13 @@ for method, (_, _, _, f) in agents.items():
     print(f"{method} update: {ms:.2f} ms (range {1e3 * min(results[method]):.2f}-{1e3 * max(results[method]):.2f}); "
           f"floor {floor:.2f} ms at {best / 1e9:.1f} GFLOP/s: {ms / floor:.2f}x the floor")
 
+print(f"PlaD's used weights (masks, DWR) of one network, forward alone: {1e3 * used_ms:.2f} ms; the update computes them "
+      "for the target, the online network (and its gradient) and the acting weights")
 if env is None:
     print("--no-env: no training step's shares")
     sys.exit(0)
+
+
 def step_shares(method: str, obs):
     """Seconds per part of flags.rounds * flags.steps training steps of `method`, in the loop's order."""
     agent, state, masks, _ = agents[method]

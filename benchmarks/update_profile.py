@@ -29,7 +29,6 @@ from jax.profiler import ProfileData
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sac_sps  # noqa: E402  (benchmarks/ is on sys.path when this file runs)
-import plad_sac_jax as sac  # noqa: E402
 
 
 @dataclasses.dataclass
