@@ -57,16 +57,16 @@ step() {  # step NAME SECONDS COMMAND...: run COMMAND for at most SECONDS, its o
 }
 
 # shellcheck disable=SC2086  # (METHODS is a list of words)
-step sac_sps_hopper 200 python3 benchmarks/sac_sps.py --env-id Hopper-v4 --methods $METHODS \
+step sac_sps_hopper 190 python3 benchmarks/sac_sps.py --env-id Hopper-v4 --methods $METHODS \
     --rounds "$ROUNDS" --learning-steps "$STEPS" --update-iters "$ITERS"
 # shellcheck disable=SC2086
-step sac_sps_ant 160 python3 benchmarks/sac_sps.py --env-id Ant-v4 --methods $METHODS \
+step sac_sps_ant 150 python3 benchmarks/sac_sps.py --env-id Ant-v4 --methods $METHODS \
     --rounds "$ROUNDS" --learning-steps "$STEPS" --update-iters "$ITERS"
 step critic_ensemble 50 python3 benchmarks/critic_ensemble.py --rounds 5 --iters $((ITERS / 2))
 if python3 -c 'import cv2' 2>/dev/null; then
-    step dqn_floor 60 python3 benchmarks/dqn_floor.py --rounds "$ROUNDS" --steps 200
+    step dqn_floor 80 python3 benchmarks/dqn_floor.py --rounds "$ROUNDS" --steps 200
     step dqn_sps 100 python3 benchmarks/dqn_sps.py --rounds 1 --learning-steps 1000
 else
     echo "== no OpenCV on this machine: dqn_floor.py on random frames (no step shares), no dqn_sps.py"
-    step dqn_floor 60 python3 benchmarks/dqn_floor.py --rounds "$ROUNDS" --no-env
+    step dqn_floor 80 python3 benchmarks/dqn_floor.py --rounds "$ROUNDS" --no-env
 fi
