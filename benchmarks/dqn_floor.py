@@ -4,7 +4,8 @@ dqn_atari_jax.py is benchmarks/dqn_sps.py --vs-cleanrl).
     taskset -c 1 python benchmarks/dqn_floor.py [--rounds 5] [--no-env]
 
 - The update's FLOPs from XLA's cost analysis (Nature CNN, batch 32, Breakout's 4 actions), dense and PlaD at 0.9
-  (ERK masks; the masked forward computes as dense: the FLOPs are a dense network's).
+  (ERK masks; the masked forward computes as dense: the FLOPs are a dense network's); and, to tell PlaD's parts
+  apart, dense DQN with DWR and PlaD without it.
 - The rate of the network's own heaviest ops, timed here: the first convolution (8x8 stride 4 on 4x84x84, batch
   32) and the 3136x512 matmul, each jitted alone; the floor is the update's FLOPs at the faster of the two rates.
 - A training step's shares, dense and PlaD, in the loop's order on the real env: acting (batch-1 greedy forward), the env step,
@@ -51,15 +52,15 @@ def timed(fn, *inputs, repeats: int) -> float:
     return (time.perf_counter() - start) / repeats
 
 
-frames = np.random.default_rng(0)
+noise = np.random.default_rng(0)  # (--no-env's frames)
 env = None if flags.no_env else dqn.make_env("BreakoutNoFrameskip-v4", seed=1)
-obs = frames.integers(0, 256, (4, 84, 84), dtype=np.uint8) if env is None else env.reset(seed=1)[0]
+obs = noise.integers(0, 256, (4, 84, 84), dtype=np.uint8) if env is None else env.reset(seed=1)[0]
 n_actions = 4 if env is None else env.action_space.n  # (Breakout's)
 memory = FrameReplayMemory(20_000, seed=1)
 memory.start_episode(obs)
 for _ in range(2000):  # (enough transitions to sample from)
     if env is None:
-        obs, reward, terminated, truncated = np.concatenate([obs[1:], frames.integers(0, 256, (1, 84, 84), dtype=np.uint8)]), 0.0, False, False
+        obs, reward, terminated, truncated = np.concatenate([obs[1:], noise.integers(0, 256, (1, 84, 84), dtype=np.uint8)]), 0.0, False, False
     else:
         obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
     memory.add(0, float(reward), obs, terminated)

@@ -102,7 +102,7 @@ def timed(method: str, bench: Bench, total: int) -> typing.Optional[float]:
     """Wall seconds of one run, or None (with the reason printed) if it failed."""
     with tempfile.TemporaryDirectory() as tmp:
         python, argv = command(method, bench, total, os.path.join(tmp, "runs"))
-        env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+        env = dict(os.environ)  # (JAX picks its platform as the user's environment says: a GPU where there is one)
         if method == "cleanrl":
             env["PYTHONPATH"] = os.path.abspath(bench.cleanrl_dir)  # its cleanrl_utils
         done = subprocess.run([python, "-c", TIMED_RUN, *argv], capture_output=True, text=True, env=env, cwd=tmp)
@@ -149,12 +149,17 @@ def main(bench: Bench):
           f"rounds of {bench.learning_steps} learning steps (medians [range]):")
     for m, v in results.items():
         print(f"  {m:>7}: {med[m]:6.1f} SPS [{min(v):.1f}-{max(v):.1f}]")
+    def ratios(a: str, b: str, unit: str) -> str:  # of the medians, then round by round (the rounds are interleaved)
+        per_round = [x / y for x, y in zip(results[a], results[b])]
+        show = (lambda r: f"{r:.1%}") if unit == "%" else (lambda r: f"{r:.2f}x")
+        return f"{show(med[a] / med[b])} of the medians; per round {', '.join(map(show, per_round))} " \
+               f"(median {show(statistics.median(per_round))})"
     if "dense" in med and "plad" in med:
-        print(f"  PlaD (0.9, DWR) / dense: {med['plad'] / med['dense']:.1%}")
+        print(f"  PlaD (0.9, DWR) / dense: {ratios('plad', 'dense', '%')}")
     if "cleanrl" in med:
         for m in ("dense", "plad"):
             if m in med:
-                print(f"  {m} / CleanRL's dqn_atari_jax.py: {med[m] / med['cleanrl']:.2f}x")
+                print(f"  {m} / CleanRL's dqn_atari_jax.py: {ratios(m, 'cleanrl', 'x')}")
         print(DIFFERENCES)
 
 
