@@ -32,6 +32,7 @@ import re
 import shlex
 import signal
 import socket
+import subprocess
 import sys
 import time
 import typing
@@ -80,6 +81,20 @@ class Script:
 
 EXIT_STOPPED = 75  # stopped by a signal after writing a checkpoint: resume it (EX_TEMPFAIL)
 EXIT_NONFINITE = 3  # a loss or a parameter became NaN or infinite: the last good checkpoint is kept
+
+
+def cpu_model() -> str:
+    """The CPU's model name as lscpu prints it (/proc/cpuinfo's where lscpu is missing): every benchmark figure says
+    which machine gave it."""
+    try:
+        lines = subprocess.run(["lscpu"], capture_output=True, text=True, check=False).stdout.splitlines()
+        return next(line.split(":", 1)[1].strip() for line in lines if line.startswith("Model name"))
+    except (OSError, StopIteration):
+        try:
+            with open("/proc/cpuinfo") as f:
+                return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+        except (OSError, StopIteration):
+            return "unknown CPU"
 
 
 def fail(msg: str):

@@ -52,7 +52,7 @@ def time_write(path: str, data: bytes) -> float:
 
 
 def main(b: Bench):
-    print(f"machine: {cpu_model()}")
+    print(f"machine: {rp.cpu_model()}")
     for env_id in b.env_ids:
         env = gym.make(env_id)
         obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -103,14 +103,6 @@ def dqn_memory(b: Bench):
                     os.remove(path)
                 print(f"DQN frame memory of {capacity:,d} ({rb.nbytes / 1e9:.2f} GB, peak RSS {rss:.2f} GB): "
                       f"{n:>9,d} slots: {size / 1e9:.3f} GB written in {time.perf_counter() - t0:.1f} s")
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        return "unknown"
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import plad_sac_jax as sac  # noqa: E402
+import run_plumbing as rp  # noqa: E402
 
 
 @jax.custom_vjp
@@ -80,7 +81,7 @@ def main():
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--iters", type=int, default=200, help="calls per timed block")
     flags = parser.parse_args()
-    model = open("/proc/cpuinfo").read().split("model name")[1].split(":")[1].split("\n")[0].strip()
+    model = rp.cpu_model()
     print(f"machine: {model}; cores this process may use: {len(os.sched_getaffinity(0))}; {jax.devices()}")
     obs = jax.random.normal(jax.random.PRNGKey(1), (256, 17))
     act = jax.random.normal(jax.random.PRNGKey(2), (256, 6))

@@ -17,7 +17,8 @@ Each variant's Q-values are checked against today's before timing.
     taskset -c 1 python benchmarks/dqn_levers.py [--rounds 5]
 """
 import argparse
-import subprocess
+import os
+import sys
 import time
 
 import jax
@@ -25,12 +26,14 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import run_plumbing as rp  # noqa: E402
+
 parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (medians and ranges are reported)")
 parser.add_argument("--calls", type=int, default=30, help="gradient calls timed per variant and round")
 flags = parser.parse_args()
-model = next((line.split(":", 1)[1].strip() for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines()
-              if line.startswith("Model name")), "unknown CPU")
+model = rp.cpu_model()
 print(f"machine: {model}; {jax.devices()}")
 
 BATCH = 32

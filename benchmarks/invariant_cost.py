@@ -8,7 +8,6 @@ timed too, against the updates of one --log-freq window. Pin it: taskset -c 1.
 """
 import argparse
 import os
-import subprocess
 import sys
 import time
 
@@ -25,8 +24,7 @@ parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (the median is reported)")
 parser.add_argument("--updates", type=int, default=200, help="updates timed per round")
 flags = parser.parse_args()
-model = next((line.split(":", 1)[1].strip() for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines()
-              if line.startswith("Model name")), "unknown CPU")
+model = rp.cpu_model()
 print(f"machine: {model}; {jax.devices()}")
 
 obs_dim, act_dim = 11, 3

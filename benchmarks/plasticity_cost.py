@@ -8,7 +8,6 @@ PlaD (reference reading). Medians of interleaved rounds, one process (pin it: ta
 """
 import argparse
 import os
-import subprocess
 import sys
 import time
 
@@ -19,13 +18,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import plasticity as pl  # noqa: E402
 import replay_buffers  # noqa: E402
 import plad_sac_jax as sac  # noqa: E402
+import run_plumbing as rp  # noqa: E402
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (the median is reported)")
 parser.add_argument("--updates", type=int, default=200, help="updates timed per round")
 flags = parser.parse_args()
-model = next((line.split(":", 1)[1].strip() for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines()
-              if line.startswith("Model name")), "unknown CPU")
+model = rp.cpu_model()
 print(f"machine: {model}; {jax.devices()}")
 
 SHAPES = {"Hopper-v4": (11, 3), "Ant-v4": (27, 8)}

@@ -13,7 +13,6 @@ import argparse
 import dataclasses
 import io
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -25,13 +24,13 @@ from flax import serialization
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import common_prune as cp  # noqa: E402
 import plad_sac_jax as sac  # noqa: E402
+import run_plumbing as rp  # noqa: E402
 import sparse_actor  # noqa: E402
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (the median is reported)")
 flags = parser.parse_args()
-model = next((line.split(":", 1)[1].strip() for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines()
-              if line.startswith("Model name")), "unknown CPU")
+model = rp.cpu_model()
 print(f"machine: {model}; {jax.devices()}")
 
 

@@ -15,10 +15,8 @@ import collections
 import dataclasses
 import glob
 import os
-import platform
 import re
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -29,6 +27,7 @@ from jax.profiler import ProfileData
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sac_sps  # noqa: E402  (benchmarks/ is on sys.path when this file runs)
+import run_plumbing as rp  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -105,16 +104,8 @@ def profile_once(run, iters: int) -> tuple:
     return wall, kernels
 
 
-def machine() -> str:
-    try:
-        lines = subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines()
-        return next(line.split(":", 1)[1].strip() for line in lines if line.startswith("Model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or "unknown CPU"
-
-
 def main(p: Profile):
-    print(f"machine: {machine()}; jax {jax.__version__}; {p.env_id}; {p.iters} updates x {p.rounds} rounds per method")
+    print(f"machine: {rp.cpu_model()}; jax {jax.__version__}; {p.env_id}; {p.iters} updates x {p.rounds} rounds per method")
     built = {m: build(m, p.env_id) for m in p.methods}
     walls, kernels = collections.defaultdict(list), collections.defaultdict(list)
     for _ in range(p.rounds):
