@@ -81,7 +81,8 @@ class Args:
     """score every run as it was at this env step (its evaluations up to it); runs that reached it count
     whether or not they finished"""
     bootstrap_reps: int = 2000
-    """rliable's stratified-bootstrap resamples for the 95% CIs"""
+    """bootstrap resamples for the 95% CIs (rliable's stratified bootstrap for the aggregates; each cell's against
+    dense SAC)"""
     bootstrap_seed: int = 0
     """seed of the bootstrap (the report is reproducible)"""
     plots: bool = True
@@ -680,6 +681,66 @@ def logged_mean(values: np.ndarray) -> float:
     return float(finite.mean()) if len(finite) else float("nan")
 
 
+CI_MIN_SEEDS = 3  # a cell's CI against dense SAC needs this many seeds of each
+
+
+def score_ci(cell: Cell, dense: Cell, reps: int, seed: int) -> Tuple[float, float]:
+    """95% percentile-bootstrap CI of a cell's headline in % of dense SAC: mean(cell) / mean(dense) x 100, the
+    cell's runs and dense SAC's resampled each on their own (the seeds are not paired: a seed gives unrelated runs
+    in two methods), so the CI holds dense SAC's own spread too. The percentile bootstrap, as rliable's; with 5 seeds
+    it is narrower than a t-interval. (NaN, NaN) where either has fewer than CI_MIN_SEEDS runs: a bootstrap over
+    two runs has three distinct means, no interval."""
+    scores, reference = np.asarray(cell.scores, float), np.asarray(dense.normalized, float)
+    if min(len(scores), len(reference)) < CI_MIN_SEEDS or not (np.isfinite(scores).all() and np.isfinite(reference).all()):
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)  # (one seed per cell: a cell's CI does not depend on the others)
+    ours = scores[rng.integers(0, len(scores), size=(reps, len(scores)))].mean(axis=1)
+    theirs = reference[rng.integers(0, len(reference), size=(reps, len(reference)))].mean(axis=1)
+    low, high = np.percentile(100.0 * ours / theirs, [2.5, 97.5])
+    return float(low), float(high)
+
+
+# Against dense SAC, from where the CI lies: a table of the three outcomes (an interval that is NaN has none)
+ANSWERS = {"below": "below dense SAC (the CI is under 100%)", "above": "above dense SAC (the CI is over 100%)",
+           "within": "not told apart from dense SAC (the CI holds 100%)"}
+
+
+def answer(ci: Tuple[float, float]) -> str:
+    low, high = ci
+    if not (np.isfinite(low) and np.isfinite(high)):
+        return f"no interval (fewer than {CI_MIN_SEEDS} seeds of it or of dense SAC)"
+    return ANSWERS["below" if high < 100.0 else "above" if low > 100.0 else "within"]
+
+
+def answer_table(cells: Dict[tuple, Cell], cis: Dict[tuple, Tuple[float, float]]) -> str:
+    """The report's first table: per env, each method against dense SAC at equal env data (where it took more),
+    with its horizon, seed count and 95% CI, and what the CI says."""
+    dense = {c.env for c in cells.values() if c.method == DENSE}
+    rows = [c for c in sorted_cells(cells) if c.method != DENSE and c.env in dense and np.isfinite(c.scores).all()]
+    if not rows:
+        return ""
+    out = ["### Against dense SAC, per env\n",
+           "Each method's final performance in % of dense SAC on the same env: at equal env data where its runs took "
+           "more env steps than dense SAC's, else at the counted step. Mean ± std over seeds; the 95% CI is a "
+           "bootstrap over both methods' seeds (the report's --bootstrap-reps and --bootstrap-seed).\n",
+           "| env | method | steps | seeds | scored at | % of dense SAC | 95% CI | against dense SAC |",
+           "|---|---|---|---|---|---|---|---|"]
+    for c in rows:
+        low, high = cis[(c.env, c.method, c.sparsity, c.variant)]
+        ci = f"[{low:.1f}, {high:.1f}]" if np.isfinite(low) else "-"
+        out.append(f"| {c.env} | {cell_label(c)} | {c.steps} | {len(c.seeds)} | "
+                   f"{'equal data' if c.more_data else 'counted step'} | {mean_std(c.mean, c.std, len(c.seeds))} | {ci} | "
+                   f"{answer((low, high))} |")
+    return "\n".join(out) + "\n"
+
+
+def score_cis(cells: Dict[tuple, Cell], reps: int, seed: int) -> Dict[tuple, Tuple[float, float]]:
+    """score_ci for every cell with a dense SAC reference on its env ((NaN, NaN) for the others and dense SAC)."""
+    dense = {c.env: c for c in cells.values() if c.method == DENSE}
+    return {key: score_ci(c, dense[c.env], reps, seed) if c.method != DENSE and c.env in dense
+            else (float("nan"), float("nan")) for key, c in cells.items()}
+
+
 def env_data_table(cells: Dict[tuple, Cell]) -> str:
     """Per cell, the env steps its runs took: a "% of dense SAC" compares equal data only where they match
     (the reference reading's refills after each memory reset are taken outside the step counter); and the
@@ -781,14 +842,16 @@ def plasticity_csv_rows(cells: Dict[tuple, Cell]) -> List[dict]:
     return rows
 
 
-def write_csv(path: str, cells: Dict[tuple, Cell], paper: dict):
+def write_csv(path: str, cells: Dict[tuple, Cell], paper: dict, cis: Dict[tuple, Tuple[float, float]]):
     rows = []
     for key, c in sorted(cells.items(), key=lambda kv: format_key(kv[0])):
+        low, high = cis[key]
         p = paper.get((c.env, PAPER_ROW.get(c.method, c.method), c.sparsity)) if not c.variant else None
         rows.append({"env": c.env, "method": c.method, "sparsity": "" if c.sparsity is None else c.sparsity,
                      "variant": c.variant, "steps": c.steps, "seeds": " ".join(map(str, c.seeds)), "n": len(c.seeds),
                      "final_mean": float(np.mean(c.finals)), "score_mean": c.mean, "score_std": c.std,
                      "score_at": "equal data" if c.more_data else "counted step",
+                     "score_ci_low": low if np.isfinite(low) else "", "score_ci_high": high if np.isfinite(high) else "",
                      "normalized_mean": c.counted[0], "normalized_std": c.counted[1],
                      "env_steps_taken": float(np.mean(c.env_steps)),
                      "normalized_equal_data_mean": float(np.mean(c.equal_data)) if np.isfinite(c.equal_data).all() else "",
@@ -1087,9 +1150,11 @@ def main(argv: Optional[List[str]] = None) -> str:
     except OSError as e:
         fail(f"--out {out_dir!r} is not a writable folder ({e.strerror})")
     paper = paper_values()
+    cis = score_cis(cells, args.bootstrap_reps, args.bootstrap_seed)
     final = (f"mean of the last {args.last_evals} evaluations" + (f" at or before step {args.at_step}" if args.at_step else ""))
     text = [f"# Report: {', '.join(args.folders)}\n", protocol_note(cells), f"Final performance = {final} (eval/episodic_return, "
-            f"deterministic policy). {len(ok)} runs counted.\n", markdown_tables(cells, paper, paper_values(prefer_table1=True))]
+            f"deterministic policy). {len(ok)} runs counted.\n", answer_table(cells, cis),
+            markdown_tables(cells, paper, paper_values(prefer_table1=True))]
     agg_text, agg_rows = aggregates(cells, args.bootstrap_reps, args.bootstrap_seed) if cells else ("", [])
     text.append(agg_text)
     not_counted = [f"{os.path.relpath(path)}: {why}" for path, why in unreadable]
@@ -1104,7 +1169,7 @@ def main(argv: Optional[List[str]] = None) -> str:
     written = []
     try:  # each file whole or not at all (save_atomic); a full disk is one line, not a traceback
         save_atomic(os.path.join(out_dir, "report.md"), report)
-        write_csv(os.path.join(out_dir, "report.csv"), cells, paper)
+        write_csv(os.path.join(out_dir, "report.csv"), cells, paper, cis)
         save_atomic(os.path.join(out_dir, "aggregates.csv"), to_csv(agg_rows))
         save_atomic(os.path.join(out_dir, "plasticity.csv"), to_csv(plasticity_csv_rows(cells)))
         if args.plots and ok:  # (no run to plot: no empty figure)

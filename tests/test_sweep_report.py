@@ -695,7 +695,7 @@ def test_a_cell_that_took_more_env_data_is_scored_at_equal_data_too(tmp_path):
     write_run(tmp_path, "plad", H, "plad", 1, [0, 100, 300, 500], scalars={"charts/extra_env_steps": {1000: 1500}})
     report.main([str(tmp_path), "--no-plots", "--out", str(tmp_path / "r"), "--last-evals", "2"])
     text = (tmp_path / "r" / "report.md").read_text()
-    line = next(x for x in text.splitlines() if x.startswith(f"| {H} | plad 0.9"))
+    line = next(x for x in text.split("### Environment data")[1].splitlines() if x.startswith(f"| {H} | plad 0.9"))
     assert "| 133.3 / 16.7 (1500) |" in line, line
     rows = list(csv.DictReader(open(tmp_path / "r" / "report.csv")))
     plad = next(r for r in rows if r["method"] == "plad")
@@ -749,3 +749,35 @@ def test_a_sweep_never_starts_a_second_writer_beside_a_live_one(tmp_path, capsys
     finally:
         holder.kill()
         holder.wait()
+
+
+def test_each_cell_is_answered_against_dense_sac_by_a_ci_at_equal_data(tmp_path):
+    """The report's first table answers "does it match dense SAC?" per env from a 95% CI. Bugs caught: the CI
+    taken around the counted score of a cell that took more env data (here 300% counted, 20% at equal data); a CI
+    that leaves out dense SAC's own spread (a cell whose three runs score alike still has dense SAC's 200-400 in
+    its interval); an interval claimed from two seeds. --last-evals 2: a run's final is its last two evaluations'
+    mean. Dense SAC 300, 200, 400 (the 100% is 300)."""
+    for seed, final in zip((1, 2, 3), (300, 200, 400)):
+        write_run(tmp_path, f"dense{seed}", H, "dense", seed, [0, 100, final, final])
+        write_run(tmp_path, f"static{seed}", H, "static", seed, [0, 100, 300, 300])  # 100% each
+        write_run(tmp_path, f"magnitude{seed}", H, "magnitude", seed, [0, 100, 100 * seed + 50, 100 * seed + 50])
+        # by counted step 1500 the refills have taken 3000 env steps: at equal data 30, 60, 90 (10-30%)
+        write_run(tmp_path, f"plad{seed}", H, "plad", seed, [30 * seed, 30 * seed, 900, 900],
+                  scalars={"charts/extra_env_steps": {1000: 1500}})
+    for seed in (1, 2):
+        write_run(tmp_path, f"rigl{seed}", H, "rigl", seed, [0, 100, 300, 300])
+    report.main([str(tmp_path), "--no-plots", "--out", str(tmp_path / "r"), "--last-evals", "2", "--bootstrap-reps", "500"])
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert text.index("### Against dense SAC, per env") < text.index("(Tables 2-5 layout)")  # the first table
+    first = text.split("### Against dense SAC, per env")[1].split("###")[0]
+    rows = {line.split(" | ")[1]: line for line in first.splitlines() if line.startswith(f"| {H} | ")}
+    assert "| equal data | 20.0 ± 10.0 |" in rows["plad 0.9"] and "below dense SAC" in rows["plad 0.9"], rows["plad 0.9"]
+    assert "not told apart from dense SAC" in rows["magnitude 0.9"], rows["magnitude 0.9"]
+    assert "| 100.0 ± 0.0 |" in rows["static 0.9"] and "not told apart" in rows["static 0.9"], rows["static 0.9"]
+    assert "| 2 | counted step | 100.0 ± 0.0 | - | no interval" in rows["rigl 0.9"], rows["rigl 0.9"]
+    csv_rows = {r["method"]: r for r in csv.DictReader(open(tmp_path / "r" / "report.csv"))}
+    low, high = float(csv_rows["plad"]["score_ci_low"]), float(csv_rows["plad"]["score_ci_high"])
+    assert 10.0 <= low < 20.0 < high <= 45.0, (low, high)  # (the extremes: 10/1.33 and 30/0.67 of the 100%)
+    low, high = float(csv_rows["static"]["score_ci_low"]), float(csv_rows["static"]["score_ci_high"])
+    assert low < 85.0 and high > 115.0, (low, high)  # dense SAC's 67-133% resampled
+    assert csv_rows["rigl"]["score_ci_low"] == "" and csv_rows["dense"]["score_ci_low"] == ""
