@@ -701,8 +701,8 @@ def score_ci(cell: Cell, dense: Cell, reps: int, seed: int) -> Tuple[float, floa
 
 
 # Against dense SAC, from where the CI lies: a table of the three outcomes (an interval that is NaN has none)
-ANSWERS = {"below": "below dense SAC (the CI is under 100%)", "above": "above dense SAC (the CI is over 100%)",
-           "within": "not told apart from dense SAC (the CI holds 100%)"}
+ANSWERS = {"below": "below (the CI is under 100%)", "above": "above (the CI is over 100%)",
+           "within": "not told apart (the CI holds 100%)"}
 
 
 def answer(ci: Tuple[float, float]) -> str:

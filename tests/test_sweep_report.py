@@ -771,8 +771,9 @@ def test_each_cell_is_answered_against_dense_sac_by_a_ci_at_equal_data(tmp_path)
     assert text.index("### Against dense SAC, per env") < text.index("(Tables 2-5 layout)")  # the first table
     first = text.split("### Against dense SAC, per env")[1].split("###")[0]
     rows = {line.split(" | ")[1]: line for line in first.splitlines() if line.startswith(f"| {H} | ")}
-    assert "| equal data | 20.0 ± 10.0 |" in rows["plad 0.9"] and "below dense SAC" in rows["plad 0.9"], rows["plad 0.9"]
-    assert "not told apart from dense SAC" in rows["magnitude 0.9"], rows["magnitude 0.9"]
+    assert "| equal data | 20.0 ± 10.0 |" in rows["plad 0.9"], rows["plad 0.9"]
+    assert "| below (the CI is under 100%) |" in rows["plad 0.9"], rows["plad 0.9"]
+    assert "| not told apart (the CI holds 100%) |" in rows["magnitude 0.9"], rows["magnitude 0.9"]
     assert "| 100.0 ± 0.0 |" in rows["static 0.9"] and "not told apart" in rows["static 0.9"], rows["static 0.9"]
     assert "| 2 | counted step | 100.0 ± 0.0 | - | no interval" in rows["rigl 0.9"], rows["rigl 0.9"]
     csv_rows = {r["method"]: r for r in csv.DictReader(open(tmp_path / "r" / "report.csv"))}
