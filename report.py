@@ -708,14 +708,14 @@ ANSWERS = {"below": "below (the CI is under 100%)", "above": "above (the CI is o
 def answer(ci: Tuple[float, float]) -> str:
     low, high = ci
     if not (np.isfinite(low) and np.isfinite(high)):
-        return f"no interval (fewer than {CI_MIN_SEEDS} seeds of it or of dense SAC)"
+        return f"no interval (under {CI_MIN_SEEDS} seeds)"
     return ANSWERS["below" if high < 100.0 else "above" if low > 100.0 else "within"]
 
 
 def answer_table(cells: Dict[tuple, Cell], cis: Dict[tuple, Tuple[float, float]]) -> str:
     """The report's first table: per env, each method against dense SAC at equal env data (where it took more),
     with its horizon, seed count and 95% CI, and what the CI says."""
-    dense = {c.env for c in cells.values() if c.method == DENSE}
+    dense = {c.env: c for c in cells.values() if c.method == DENSE}
     rows = [c for c in sorted_cells(cells) if c.method != DENSE and c.env in dense and np.isfinite(c.scores).all()]
     if not rows:
         return ""
@@ -723,15 +723,21 @@ def answer_table(cells: Dict[tuple, Cell], cis: Dict[tuple, Tuple[float, float]]
            "Each method's final performance in % of dense SAC on the same env: at equal env data where its runs took "
            "more env steps than dense SAC's, else at the counted step. Mean ± std over seeds; the 95% CI is a "
            "bootstrap over both methods' seeds (the report's --bootstrap-reps and --bootstrap-seed).\n",
-           "| env | method | steps | seeds | scored at | % of dense SAC | 95% CI | against dense SAC |",
-           "|---|---|---|---|---|---|---|---|"]
+           "| env | method | steps | seeds | scored at | % of dense SAC | 95% CI | against dense SAC | dense SAC's return "
+           "(the 100%) |",
+           "|---|---|---|---|---|---|---|---|---|"]
     for c in rows:
         low, high = cis[(c.env, c.method, c.sparsity, c.variant)]
         ci = f"[{low:.1f}, {high:.1f}]" if np.isfinite(low) else "-"
         out.append(f"| {c.env} | {cell_label(c)} | {c.steps} | {len(c.seeds)} | "
                    f"{'equal data' if c.more_data else 'counted step'} | {mean_std(c.mean, c.std, len(c.seeds))} | {ci} | "
-                   f"{answer((low, high))} |")
+                   f"{answer((low, high))} | {dense_return(dense[c.env])} |")
     return "\n".join(out) + "\n"
+
+
+def dense_return(c: Cell) -> str:
+    """Dense SAC's raw final return on an env, mean ± std (n seeds): the 100% of its "% of dense SAC"."""
+    return f"{mean_std(float(np.mean(c.finals)), spread(c.finals), len(c.finals))} ({len(c.finals)} seeds)"
 
 
 def score_cis(cells: Dict[tuple, Cell], reps: int, seed: int) -> Dict[tuple, Tuple[float, float]]:

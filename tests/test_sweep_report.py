@@ -776,6 +776,7 @@ def test_each_cell_is_answered_against_dense_sac_by_a_ci_at_equal_data(tmp_path)
     assert "| not told apart (the CI holds 100%) |" in rows["magnitude 0.9"], rows["magnitude 0.9"]
     assert "| 100.0 ± 0.0 |" in rows["static 0.9"] and "not told apart" in rows["static 0.9"], rows["static 0.9"]
     assert "| 2 | counted step | 100.0 ± 0.0 | - | no interval" in rows["rigl 0.9"], rows["rigl 0.9"]
+    assert rows["rigl 0.9"].endswith("| 300.0 ± 100.0 (3 seeds) |"), rows["rigl 0.9"]  # dense SAC's 100%
     csv_rows = {r["method"]: r for r in csv.DictReader(open(tmp_path / "r" / "report.csv"))}
     low, high = float(csv_rows["plad"]["score_ci_low"]), float(csv_rows["plad"]["score_ci_high"])
     assert 10.0 <= low < 20.0 < high <= 45.0, (low, high)  # (the extremes: 10/1.33 and 30/0.67 of the 100%)

@@ -1,0 +1,77 @@
+"""Put the first table that report.py prints for a committed study into every page that quotes it.
+
+A page quotes it as the markdown table right after a line that names the command
+`python report.py docs/experiments/runs/STUDY` (README.md's Results, the study's log). This rewrites each such table
+with what report.py prints now from the run folders in the repository, so that the numbers are the report's and
+never typed by hand; tests/test_readme.py checks the README's.
+
+    python tools/refresh_results.py                 # README.md and docs/experiments/study-100k.md
+    python tools/refresh_results.py --check         # exit 1 where a page's table differs, rewriting nothing
+"""
+
+import argparse
+import contextlib
+import io
+import os
+import re
+import sys
+import tempfile
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+PAGES = ("README.md", "docs/experiments/study-100k.md")
+COMMAND = re.compile(r"`python report.py (docs/experiments/runs/[\w.-]+)`")
+FIRST_TABLE = "### Against dense SAC, per env"
+
+
+def report_table(folder: str) -> str:
+    """The rows of the first table of report.md for a folder of runs (plots left out), header included."""
+    import report
+
+    with tempfile.TemporaryDirectory() as out, contextlib.redirect_stdout(io.StringIO()):
+        report.main([os.path.join(ROOT, folder), "--no-plots", "--out", out])
+        text = open(os.path.join(out, "report.md")).read()
+    section = text.split(FIRST_TABLE, 1)[1].split("\n###", 1)[0]
+    return "\n".join(line for line in section.splitlines() if line.startswith("|"))
+
+
+def quoted_tables(page: str):
+    """(folder, start, end) of each table quoted after a line naming the command, as character offsets."""
+    for match in COMMAND.finditer(page):
+        rest = page.index("\n", match.end()) + 1
+        while rest < len(page) and page[rest] == "\n":
+            rest += 1
+        end = rest
+        while end < len(page) and page.startswith("|", end):
+            end = page.index("\n", end) + 1
+        if end > rest:
+            yield match.group(1), rest, end
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--check", action="store_true", help="report the pages whose table differs; write nothing")
+    args = parser.parse_args(argv)
+    tables, stale = {}, []
+    for name in PAGES:
+        path = os.path.join(ROOT, name)
+        page = open(path).read()
+        new = page
+        for folder, start, end in reversed(list(quoted_tables(page))):
+            if folder not in tables:
+                tables[folder] = report_table(folder)
+            new = new[:start] + tables[folder] + "\n" + new[end:]
+        if new != page:
+            stale.append(name)
+            if not args.check:
+                with open(path + ".tmp", "w") as f:
+                    f.write(new)
+                os.replace(path + ".tmp", path)
+    verb = "differs from the report" if args.check else "rewritten"
+    print("\n".join(f"{name}: {verb}" for name in stale) or "every quoted table is the report's")
+    return 1 if args.check and stale else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
