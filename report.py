@@ -19,6 +19,7 @@ runs are listed, never dropped silently; a cell whose runs have different step c
 import csv
 import functools
 import json
+import logging
 import os
 import sys
 import tempfile
@@ -123,7 +124,13 @@ def read_scalars(run_dir: str) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
     from tensorboard.backend.event_processing import event_accumulator
 
     acc = event_accumulator.EventAccumulator(run_dir, size_guidance={event_accumulator.SCALARS: 0})
-    acc.Reload()
+    tb_log = logging.getLogger("tensorboard")
+    level = tb_log.level
+    tb_log.setLevel(logging.ERROR)  # (its reader warns of "a TensorFlow restart" at each resumed run's purge: the run
+    try:  # wrote that purge on resuming, it is no fault; a newcomer read the warning as one)
+        acc.Reload()
+    finally:
+        tb_log.setLevel(level)
     out = {}
     signal_tags = {tag for sets in TRAINING_SIGNALS.values() for tags in sets for tag in tags}
     for tag in acc.Tags()["scalars"]:

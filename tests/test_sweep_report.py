@@ -783,3 +783,22 @@ def test_each_cell_is_answered_against_dense_sac_by_a_ci_at_equal_data(tmp_path)
     low, high = float(csv_rows["static"]["score_ci_low"]), float(csv_rows["static"]["score_ci_high"])
     assert low < 85.0 and high > 115.0, (low, high)  # dense SAC's 67-133% resampled
     assert csv_rows["rigl"]["score_ci_low"] == "" and csv_rows["dense"]["score_ci_low"] == ""
+
+
+def test_a_resumed_run_is_read_as_it_resumed_without_a_warning(tmp_path, caplog):
+    """A resumed run's events: the killed process logged to step 3000 after its checkpoint at 1500; the resumed
+    process purges from step 1501 and logs 2250 and 3000 again. Bugs caught: the killed process's evaluations
+    scored (a reader that ignores the purge); TensorBoard's reader printing "Detected out of order event.step likely
+    caused by a TensorFlow restart" for every resumed run, which a newcomer took for a damaged run. With
+    --last-evals 3: 100, 450, 450 (111.1% of 300); read without the purge, 400, 450, 450 (144.4%)."""
+    write_run(tmp_path, "dense", H, "dense", 1, [0, 300, 300, 300])  # the 100% is 300
+    run = write_run(tmp_path, "plad", H, "plad", 1, [0, 100, 200, 400])  # (the killed process's 2250 and 3000)
+    time.sleep(0.01)  # (a later events file, as a resumed run's)
+    writer = rp.SummaryWriter(run, purge_step=1501)
+    for step in (2250, 3000):
+        writer.add_scalar("eval/episodic_return", 450, step)
+    writer.close()
+    report.main([str(tmp_path), "--no-plots", "--out", str(tmp_path / "r"), "--last-evals", "3"])
+    rows = {r["method"]: r for r in csv.DictReader(open(tmp_path / "r" / "report.csv"))}
+    assert float(rows["plad"]["score_mean"]) == pytest.approx(111.11, abs=0.01)
+    assert not [r for r in caplog.records if "TensorFlow restart" in r.getMessage()]
