@@ -904,12 +904,35 @@ def score_matrices(cells: Dict[tuple, Cell]) -> Dict[Tuple[str, float, str], Tup
     return out
 
 
+def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> float:
+    """rliable's metrics.probability_of_improvement without its scipy call per env and resample (95% of a report's
+    time): per env (column) the Mann-Whitney U of X over Y divided by the pairs, P(X > Y) + P(X = Y) / 2 over every
+    run of X against every run of Y, then the mean over envs. x: runs x envs, y: runs x envs (tests check it
+    equals rliable's)."""
+    x, y = np.asarray(x)[:, None, :], np.asarray(y)[None, :, :]
+    return float(np.mean(np.mean(x > y, axis=(0, 1)) + 0.5 * np.mean(x == y, axis=(0, 1))))
+
+
+def seeded_interval_estimates(scores: dict, func, reps: int, seed: int):
+    """rliable's get_interval_estimates, reproducible: its StratifiedBootstrap draws each resample with numpy's
+    global np.random.choice, whatever random_state it is given (rliable 1.2.0), so the same report gave a CI of
+    [0.17, 0.92] once and [0.17, 1.00] the next time. The global generator is seeded from --bootstrap-seed for the
+    call and put back as it was after it."""
+    from rliable import library as rly
+
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        return rly.get_interval_estimates(scores, func, reps=reps, random_state=np.random.RandomState(seed))
+    finally:
+        np.random.set_state(state)
+
+
 def aggregates(cells: Dict[tuple, Cell], reps: int, seed: int) -> Tuple[str, List[dict]]:
     """IQM with 95% stratified-bootstrap CIs per method and sparsity, and the probability of
     improvement of every PlaD variant over every other method at the same sparsity."""
     import warnings
 
-    from rliable import library as rly
     from rliable import metrics
 
     warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)  # arch, via rliable
@@ -919,9 +942,8 @@ def aggregates(cells: Dict[tuple, Cell], reps: int, seed: int) -> Tuple[str, Lis
     envs_of = {k: envs for k, (envs, _) in with_envs.items()}
     matrices = {k: m for k, (_, m) in with_envs.items()}
     names = {k: f"{k[0]}{' [' + k[2] + ']' if k[2] else ''} @ {k[1]:g}" for k in matrices}
-    iqm, iqm_ci = rly.get_interval_estimates({names[k]: v for k, v in matrices.items()},
-                                             lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
-                                             random_state=np.random.RandomState(seed))
+    iqm, iqm_ci = seeded_interval_estimates({names[k]: v for k, v in matrices.items()},
+                                            lambda x: np.array([metrics.aggregate_iqm(x)]), reps, seed)
     lines = ["### Aggregate over envs (rliable): IQM of normalized scores, 95% stratified-bootstrap CI\n",
              "Each cell's headline scores: at equal env data where the cell took more env data than dense SAC. "
              "aggregates.csv gives the IQM in the same unit (% of dense SAC), the probability of improvement as a "
@@ -944,9 +966,8 @@ def aggregates(cells: Dict[tuple, Cell], reps: int, seed: int) -> Tuple[str, Lis
                 pairs[(a, b)] = (matrices[a], matrices[b])
     if pairs:
         labels = {p: f"{names[p[0]]} > {names[p[1]]}" for p in pairs}
-        prob, prob_ci = rly.get_interval_estimates({labels[p]: v for p, v in pairs.items()},
-                                                   lambda x, y: metrics.probability_of_improvement(x, y), reps=reps,
-                                                   random_state=np.random.RandomState(seed))
+        prob, prob_ci = seeded_interval_estimates({labels[p]: v for p, v in pairs.items()},
+                                                  probability_of_improvement, reps, seed)
         lines += ["", "### Probability of improvement, P(X > Y), 95% stratified-bootstrap CI\n",
                   "| X > Y | P | 95% CI |", "|---|---|---|"]
         for p in sorted(pairs, key=lambda p: labels[p]):

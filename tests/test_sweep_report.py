@@ -15,6 +15,7 @@ import threading
 import time
 from dataclasses import asdict
 
+import numpy as np
 import pytest
 import tyro
 
@@ -802,3 +803,37 @@ def test_a_resumed_run_is_read_as_it_resumed_without_a_warning(tmp_path, caplog)
     rows = {r["method"]: r for r in csv.DictReader(open(tmp_path / "r" / "report.csv"))}
     assert float(rows["plad"]["score_mean"]) == pytest.approx(111.11, abs=0.01)
     assert not [r for r in caplog.records if "TensorFlow restart" in r.getMessage()]
+
+
+def test_probability_of_improvement_is_rliables():
+    """report.probability_of_improvement is rliable's metric without a scipy call per env and resample. Bugs
+    caught: ties counted as wins or not at all (rliable: a half), the mean over runs and envs mixed up, X and Y
+    swapped."""
+    from rliable import metrics
+    rng = np.random.default_rng(0)
+    for runs_x, runs_y, envs in ((5, 5, 3), (3, 4, 2), (2, 2, 1)):
+        x, y = rng.integers(0, 4, size=(runs_x, envs)).astype(float), rng.integers(0, 4, size=(runs_y, envs)).astype(float)
+        assert report.probability_of_improvement(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
+        assert report.probability_of_improvement(x, x) == pytest.approx(0.5)
+    x, y = np.array([[1.0, 5.0], [2.0, 6.0]]), np.array([[1.0, 0.0], [3.0, 0.0]])
+    assert report.probability_of_improvement(x, y) == pytest.approx((0.375 + 1.0) / 2)  # (env 1: 1 tie, 1 win of 4)
+
+
+def test_the_aggregates_are_the_same_whatever_numpys_global_generator_holds(tmp_path):
+    """rliable's stratified bootstrap draws from numpy's global generator, whatever random_state it is given: the
+    same report gave a CI of [0.17, 0.92] once and [0.17, 1.00] the next time. Bug caught: a CI that changes with
+    what ran before it in the process (here the global generator seeded 1, then 2)."""
+    rng = np.random.default_rng(3)
+    for env in (H, P):
+        for seed in (1, 2, 3):
+            for method in ("dense", "plad", "magnitude"):
+                final = float(rng.uniform(100, 400))
+                write_run(tmp_path / "runs", f"{env}__{method}__s{seed}", env, method, seed, [0, 50, final, final])
+    texts = []
+    for global_seed in (1, 2):
+        np.random.seed(global_seed)
+        report.main([str(tmp_path / "runs"), "--no-plots", "--out", str(tmp_path / f"r{global_seed}"),
+                     "--bootstrap-reps", "300"])
+        texts.append((tmp_path / f"r{global_seed}" / "aggregates.csv").read_text())
+    assert texts[0] == texts[1]
+    assert "probability_of_improvement,plad > magnitude" in texts[0]

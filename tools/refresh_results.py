@@ -1,9 +1,10 @@
-"""Put the first table that report.py prints for a committed study into every page that quotes it.
+"""Put the tables that report.py prints for a committed study into every page that quotes them.
 
-A page quotes it as the markdown table right after a line that names the command
-`python report.py docs/experiments/runs/STUDY` (README.md's Results, the study's log). This rewrites each such table
-with what report.py prints now from the run folders in the repository, so that the numbers are the report's and
-never typed by hand; tests/test_readme.py checks the README's.
+A page quotes one as the markdown table right after a line that names the command
+`python report.py docs/experiments/runs/STUDY` (README.md's Results, the study's log): the report's first table,
+or the one under the heading the same line names as: its table "Probability of improvement". This rewrites each
+such table with what report.py prints now from the run folders in the repository, so that the numbers are the
+report's and never typed by hand; tests/test_readme.py checks them.
 
     python tools/refresh_results.py                 # README.md and docs/experiments/study-100k.md
     python tools/refresh_results.py --check         # exit 1 where a page's table differs, rewriting nothing
@@ -11,6 +12,7 @@ never typed by hand; tests/test_readme.py checks the README's.
 
 import argparse
 import contextlib
+import functools
 import io
 import os
 import re
@@ -21,24 +23,32 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 PAGES = ("README.md", "docs/experiments/study-100k.md")
-COMMAND = re.compile(r"`python report.py (docs/experiments/runs/[\w.-]+)`")
-FIRST_TABLE = "### Against dense SAC, per env"
+COMMAND = re.compile(r"`python report.py (docs/experiments/runs/[\w.-]+)`([^\n]*)")
+SECTION = re.compile(r'its table "([^"]+)"')
+FIRST_TABLE = "Against dense SAC, per env"
 
 
-def report_table(folder: str) -> str:
-    """The rows of the first table of report.md for a folder of runs (plots left out), header included."""
+@functools.lru_cache(maxsize=None)
+def report_text(folder: str) -> str:
+    """report.md as report.py writes it now for a folder of runs (plots left out)."""
     import report
 
     with tempfile.TemporaryDirectory() as out, contextlib.redirect_stdout(io.StringIO()):
         report.main([os.path.join(ROOT, folder), "--no-plots", "--out", out])
-        text = open(os.path.join(out, "report.md")).read()
-    section = text.split(FIRST_TABLE, 1)[1].split("\n###", 1)[0]
-    return "\n".join(line for line in section.splitlines() if line.startswith("|"))
+        return open(os.path.join(out, "report.md")).read()
+
+
+def report_table(folder: str, section: str = FIRST_TABLE) -> str:
+    """The rows of the table under the report's heading "### {section}...", header included ("" if none)."""
+    parts = report_text(folder).split("\n### " + section, 1)
+    rows = parts[1].split("\n###", 1)[0].splitlines() if len(parts) > 1 else []
+    return "\n".join(line for line in rows if line.startswith("|"))
 
 
 def quoted_tables(page: str):
-    """(folder, start, end) of each table quoted after a line naming the command, as character offsets."""
+    """(folder, section, start, end) of each table quoted after a line naming the command, as character offsets."""
     for match in COMMAND.finditer(page):
+        named = SECTION.search(match.group(2))
         rest = page.index("\n", match.end()) + 1
         while rest < len(page) and page[rest] == "\n":
             rest += 1
@@ -46,22 +56,24 @@ def quoted_tables(page: str):
         while end < len(page) and page.startswith("|", end):
             end = page.index("\n", end) + 1
         if end > rest:
-            yield match.group(1), rest, end
+            yield match.group(1), named.group(1) if named else FIRST_TABLE, rest, end
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="report the pages whose table differs; write nothing")
     args = parser.parse_args(argv)
-    tables, stale = {}, []
+    stale = []
     for name in PAGES:
         path = os.path.join(ROOT, name)
         page = open(path).read()
         new = page
-        for folder, start, end in reversed(list(quoted_tables(page))):
-            if folder not in tables:
-                tables[folder] = report_table(folder)
-            new = new[:start] + tables[folder] + "\n" + new[end:]
+        for folder, section, start, end in reversed(list(quoted_tables(page))):
+            table = report_table(folder, section)
+            if not table:
+                print(f"{name}: the report of {folder} has no table under \"### {section}\"", file=sys.stderr)
+                return 2
+            new = new[:start] + table + "\n" + new[end:]
         if new != page:
             stale.append(name)
             if not args.check:
