@@ -82,8 +82,7 @@ class Args:
     """score every run as it was at this env step (its evaluations up to it); runs that reached it count
     whether or not they finished"""
     bootstrap_reps: int = 2000
-    """bootstrap resamples for the 95% CIs (rliable's stratified bootstrap for the aggregates; each cell's against
-    dense SAC)"""
+    """rliable's stratified-bootstrap resamples for the aggregates' 95% CIs"""
     bootstrap_seed: int = 0
     """seed of the bootstrap (the report is reproducible)"""
     plots: bool = True
@@ -688,23 +687,29 @@ def logged_mean(values: np.ndarray) -> float:
     return float(finite.mean()) if len(finite) else float("nan")
 
 
-CI_MIN_SEEDS = 3  # a cell's CI against dense SAC needs this many seeds of each
+CI_MIN_SEEDS = 2  # a cell's CI against dense SAC needs a spread of it and of dense SAC
 
 
-def score_ci(cell: Cell, dense: Cell, reps: int, seed: int) -> Tuple[float, float]:
-    """95% percentile-bootstrap CI of a cell's headline in % of dense SAC: mean(cell) / mean(dense) x 100, the
-    cell's runs and dense SAC's resampled each on their own (the seeds are not paired: a seed gives unrelated runs
-    in two methods), so the CI holds dense SAC's own spread too. The percentile bootstrap, as rliable's; with 5 seeds
-    it is narrower than a t-interval. (NaN, NaN) where either has fewer than CI_MIN_SEEDS runs: a bootstrap over
-    two runs has three distinct means, no interval."""
-    scores, reference = np.asarray(cell.scores, float), np.asarray(dense.normalized, float)
-    if min(len(scores), len(reference)) < CI_MIN_SEEDS or not (np.isfinite(scores).all() and np.isfinite(reference).all()):
+def score_ci(cell: Cell, dense: Cell, confidence: float = 0.95) -> Tuple[float, float]:
+    """95% CI of a cell's headline in % of dense SAC, R = mean(cell) / mean(dense) x 100, the two methods' seeds
+    independent (a seed gives unrelated runs in two methods): the delta method's standard error of a ratio of two
+    means, se^2 = (s_cell^2 / n_cell + (R / 100)^2 s_dense^2 / n_dense) (100 / mean(dense))^2 in % units, with
+    Student's t at Welch-Satterthwaite's degrees of freedom. It is Welch's t-test turned into an interval (the test
+    Colas et al. 2018 advise for comparing RL algorithms over a few seeds), and it holds dense SAC's own spread.
+    A percentile bootstrap over a few seeds is narrower than its 95% says (at 3 seeds of each, about half this width).
+    (NaN, NaN) where either has fewer than CI_MIN_SEEDS runs, or neither has any spread."""
+    from scipy import stats
+
+    x, d = np.asarray(cell.scores, float), np.asarray(dense.normalized, float)
+    if min(len(x), len(d)) < CI_MIN_SEEDS or not (np.isfinite(x).all() and np.isfinite(d).all()) or d.mean() <= 0:
         return float("nan"), float("nan")
-    rng = np.random.default_rng(seed)  # (one seed per cell: a cell's CI does not depend on the others)
-    ours = scores[rng.integers(0, len(scores), size=(reps, len(scores)))].mean(axis=1)
-    theirs = reference[rng.integers(0, len(reference), size=(reps, len(reference)))].mean(axis=1)
-    low, high = np.percentile(100.0 * ours / theirs, [2.5, 97.5])
-    return float(low), float(high)
+    ratio = 100.0 * x.mean() / d.mean()
+    ours, theirs = x.var(ddof=1) / len(x), (ratio / 100.0) ** 2 * d.var(ddof=1) / len(d)
+    if ours + theirs == 0:
+        return float("nan"), float("nan")
+    df = (ours + theirs) ** 2 / (ours ** 2 / (len(x) - 1) + theirs ** 2 / (len(d) - 1))
+    half = float(stats.t.ppf(0.5 + confidence / 2, df)) * np.sqrt(ours + theirs) * 100.0 / d.mean()
+    return float(ratio - half), float(ratio + half)
 
 
 # Against dense SAC, from where the CI lies: a table of the three outcomes (an interval that is NaN has none)
@@ -715,7 +720,7 @@ ANSWERS = {"below": "below (the CI is under 100%)", "above": "above (the CI is o
 def answer(ci: Tuple[float, float]) -> str:
     low, high = ci
     if not (np.isfinite(low) and np.isfinite(high)):
-        return f"no interval (under {CI_MIN_SEEDS} seeds)"
+        return f"no interval (under {CI_MIN_SEEDS} seeds, or no spread)"
     return ANSWERS["below" if high < 100.0 else "above" if low > 100.0 else "within"]
 
 
@@ -728,8 +733,9 @@ def answer_table(cells: Dict[tuple, Cell], cis: Dict[tuple, Tuple[float, float]]
         return ""
     out = ["### Against dense SAC, per env\n",
            "Each method's final performance in % of dense SAC on the same env: at equal env data where its runs took "
-           "more env steps than dense SAC's, else at the counted step. Mean ± std over seeds; the 95% CI is a "
-           "bootstrap over both methods' seeds (the report's --bootstrap-reps and --bootstrap-seed).\n",
+           "more env steps than dense SAC's, else at the counted step. Mean ± std over seeds; the 95% CI is Welch's "
+           "t-interval of the ratio of the two methods' means, dense SAC's spread included (docs/implementation-notes.md"
+           ", \"A cell against dense SAC\").\n",
            "| env | method | steps | seeds | scored at | % of dense SAC | 95% CI | against dense SAC | dense SAC's return "
            "(the 100%) |",
            "|---|---|---|---|---|---|---|---|---|"]
@@ -747,10 +753,10 @@ def dense_return(c: Cell) -> str:
     return f"{mean_std(float(np.mean(c.finals)), spread(c.finals), len(c.finals))} ({len(c.finals)} seeds)"
 
 
-def score_cis(cells: Dict[tuple, Cell], reps: int, seed: int) -> Dict[tuple, Tuple[float, float]]:
+def score_cis(cells: Dict[tuple, Cell]) -> Dict[tuple, Tuple[float, float]]:
     """score_ci for every cell with a dense SAC reference on its env ((NaN, NaN) for the others and dense SAC)."""
     dense = {c.env: c for c in cells.values() if c.method == DENSE}
-    return {key: score_ci(c, dense[c.env], reps, seed) if c.method != DENSE and c.env in dense
+    return {key: score_ci(c, dense[c.env]) if c.method != DENSE and c.env in dense
             else (float("nan"), float("nan")) for key, c in cells.items()}
 
 
@@ -1184,7 +1190,7 @@ def main(argv: Optional[List[str]] = None) -> str:
     except OSError as e:
         fail(f"--out {out_dir!r} is not a writable folder ({e.strerror})")
     paper = paper_values()
-    cis = score_cis(cells, args.bootstrap_reps, args.bootstrap_seed)
+    cis = score_cis(cells)
     final = (f"mean of the last {args.last_evals} evaluations" + (f" at or before step {args.at_step}" if args.at_step else ""))
     text = [f"# Report: {', '.join(args.folders)}\n", protocol_note(cells), f"Final performance = {final} (eval/episodic_return, "
             f"deterministic policy). {len(ok)} runs counted.\n", answer_table(cells, cis),

@@ -753,11 +753,14 @@ def test_a_sweep_never_starts_a_second_writer_beside_a_live_one(tmp_path, capsys
 
 
 def test_each_cell_is_answered_against_dense_sac_by_a_ci_at_equal_data(tmp_path):
-    """The report's first table answers "does it match dense SAC?" per env from a 95% CI. Bugs caught: the CI
-    taken around the counted score of a cell that took more env data (here 300% counted, 20% at equal data); a CI
-    that leaves out dense SAC's own spread (a cell whose three runs score alike still has dense SAC's 200-400 in
-    its interval); an interval claimed from two seeds. --last-evals 2: a run's final is its last two evaluations'
-    mean. Dense SAC 300, 200, 400 (the 100% is 300)."""
+    """The report's first table answers "does it match dense SAC?" per env from a 95% CI (Welch's t-interval of a
+    ratio of means). Bugs caught: the CI taken around the counted score of a cell that took more env data (here
+    300% counted, 20% at equal data); a CI that leaves out dense SAC's own spread (a cell whose three runs score
+    alike still has dense SAC's 200-400 in its interval); a normal quantile or the wrong degrees of freedom in
+    place of Welch's t; an interval claimed from one seed. --last-evals 2: a run's final is its last two
+    evaluations' mean. Dense SAC 300, 200, 400 (the 100% is 300: 100, 66.7, 133.3%, s = 33.3). By hand, PlaD at
+    equal data 10, 20, 30% (s = 10): se^2 = 100/3 + 0.2^2 (33.3^2)/3 = 48.15, Welch's df = 3.48, t = 2.946, so
+    20 ± 20.44; Static 100, 100, 100%: se^2 = 33.3^2/3, df = 2, t = 4.303, so 100 ± 82.80."""
     for seed, final in zip((1, 2, 3), (300, 200, 400)):
         write_run(tmp_path, f"dense{seed}", H, "dense", seed, [0, 100, final, final])
         write_run(tmp_path, f"static{seed}", H, "static", seed, [0, 100, 300, 300])  # 100% each
@@ -765,24 +768,21 @@ def test_each_cell_is_answered_against_dense_sac_by_a_ci_at_equal_data(tmp_path)
         # by counted step 1500 the refills have taken 3000 env steps: at equal data 30, 60, 90 (10-30%)
         write_run(tmp_path, f"plad{seed}", H, "plad", seed, [30 * seed, 30 * seed, 900, 900],
                   scalars={"charts/extra_env_steps": {1000: 1500}})
-    for seed in (1, 2):
-        write_run(tmp_path, f"rigl{seed}", H, "rigl", seed, [0, 100, 300, 300])
-    report.main([str(tmp_path), "--no-plots", "--out", str(tmp_path / "r"), "--last-evals", "2", "--bootstrap-reps", "500"])
+    write_run(tmp_path, "rigl1", H, "rigl", 1, [0, 100, 300, 300])
+    report.main([str(tmp_path), "--no-plots", "--out", str(tmp_path / "r"), "--last-evals", "2"])
     text = (tmp_path / "r" / "report.md").read_text()
     assert text.index("### Against dense SAC, per env") < text.index("(Tables 2-5 layout)")  # the first table
     first = text.split("### Against dense SAC, per env")[1].split("###")[0]
     rows = {line.split(" | ")[1]: line for line in first.splitlines() if line.startswith(f"| {H} | ")}
-    assert "| equal data | 20.0 ± 10.0 |" in rows["plad 0.9"], rows["plad 0.9"]
+    assert "| equal data | 20.0 ± 10.0 | [-0.4, 40.4] |" in rows["plad 0.9"], rows["plad 0.9"]
     assert "| below (the CI is under 100%) |" in rows["plad 0.9"], rows["plad 0.9"]
     assert "| not told apart (the CI holds 100%) |" in rows["magnitude 0.9"], rows["magnitude 0.9"]
-    assert "| 100.0 ± 0.0 |" in rows["static 0.9"] and "not told apart" in rows["static 0.9"], rows["static 0.9"]
-    assert "| 2 | counted step | 100.0 ± 0.0 | - | no interval" in rows["rigl 0.9"], rows["rigl 0.9"]
+    assert "| 100.0 ± 0.0 | [17.2, 182.8] | not told apart" in rows["static 0.9"], rows["static 0.9"]
+    assert "| 1 | counted step | 100.0 | - | no interval" in rows["rigl 0.9"], rows["rigl 0.9"]
     assert rows["rigl 0.9"].endswith("| 300.0 ± 100.0 (3 seeds) |"), rows["rigl 0.9"]  # dense SAC's 100%
     csv_rows = {r["method"]: r for r in csv.DictReader(open(tmp_path / "r" / "report.csv"))}
-    low, high = float(csv_rows["plad"]["score_ci_low"]), float(csv_rows["plad"]["score_ci_high"])
-    assert 10.0 <= low < 20.0 < high <= 45.0, (low, high)  # (the extremes: 10/1.33 and 30/0.67 of the 100%)
-    low, high = float(csv_rows["static"]["score_ci_low"]), float(csv_rows["static"]["score_ci_high"])
-    assert low < 85.0 and high > 115.0, (low, high)  # dense SAC's 67-133% resampled
+    assert float(csv_rows["plad"]["score_ci_low"]) == pytest.approx(-0.443, abs=0.001)
+    assert float(csv_rows["plad"]["score_ci_high"]) == pytest.approx(40.443, abs=0.001)
     assert csv_rows["rigl"]["score_ci_low"] == "" and csv_rows["dense"]["score_ci_low"] == ""
 
 
