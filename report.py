@@ -861,6 +861,23 @@ def plasticity_csv_rows(cells: Dict[tuple, Cell]) -> List[dict]:
     return rows
 
 
+def run_csv_rows(cells: Dict[tuple, Cell]) -> List[dict]:
+    """runs.csv: one row per run counted, the scores every cell's mean, std and CI are made of (for one's own
+    statistics: rliable wants runs x envs). score is the headline (score_at says which); the others in full."""
+    rows = []
+    for c in sorted_cells(cells):
+        for i, seed in enumerate(c.seeds):
+            equal = c.more_data and np.isfinite(c.equal_data[i])
+            rows.append({"env": c.env, "method": c.method, "sparsity": "" if c.sparsity is None else c.sparsity,
+                         "variant": c.variant, "seed": seed, "steps": c.steps, "final": float(c.finals[i]),
+                         "score": float(c.scores[i]), "score_at": "equal data" if c.more_data else "counted step",
+                         "score_counted": float(c.normalized[i]),
+                         "score_equal_data": float(c.equal_data[i]) if equal else "",
+                         "equal_data_step": int(c.equal_data_steps[i]) if equal else "",
+                         "env_steps_taken": int(c.env_steps[i])})
+    return rows
+
+
 def write_csv(path: str, cells: Dict[tuple, Cell], paper: dict, cis: Dict[tuple, Tuple[float, float]]):
     rows = []
     for key, c in sorted(cells.items(), key=lambda kv: format_key(kv[0])):
@@ -1180,8 +1197,8 @@ def main(argv: Optional[List[str]] = None) -> str:
     try:
         if args.out is None:  # (a given --out is the user's own path; the default is inside the folder read)
             refuse_link(out_dir)
-        for name in ("report.md", "report.csv", "aggregates.csv", "plasticity.csv", "curves.png", "sparsity.png",
-                     "plasticity.png", "stability.png"):
+        for name in ("report.md", "report.csv", "aggregates.csv", "plasticity.csv", "runs.csv", "curves.png",
+                     "sparsity.png", "plasticity.png", "stability.png"):
             refuse_link(os.path.join(out_dir, name))
         os.makedirs(out_dir, exist_ok=True)
         tempfile.TemporaryFile(dir=out_dir).close()  # can it be written at all (an earlier report stays as it is)
@@ -1212,6 +1229,7 @@ def main(argv: Optional[List[str]] = None) -> str:
         write_csv(os.path.join(out_dir, "report.csv"), cells, paper, cis)
         save_atomic(os.path.join(out_dir, "aggregates.csv"), to_csv(agg_rows))
         save_atomic(os.path.join(out_dir, "plasticity.csv"), to_csv(plasticity_csv_rows(cells)))
+        save_atomic(os.path.join(out_dir, "runs.csv"), to_csv(run_csv_rows(cells)))
         if args.plots and ok:  # (no run to plot: no empty figure)
             plot_curves(ok, os.path.join(out_dir, "curves.png"), args.at_step, args.x)
             plot_sparsity(cells, os.path.join(out_dir, "sparsity.png"))
@@ -1223,7 +1241,8 @@ def main(argv: Optional[List[str]] = None) -> str:
     except OSError as e:
         fail(f"--out {out_dir!r}: the report cannot be written ({e.strerror})")
     print(report)
-    print(f"written to {out_dir}/: report.md, report.csv, aggregates.csv, plasticity.csv" + "".join(f", {w}" for w in written)
+    print(f"written to {out_dir}/: report.md, report.csv, aggregates.csv, plasticity.csv, runs.csv"
+          + "".join(f", {w}" for w in written)
           + ("" if ok else " (no run could be counted: see Not counted)"))
     return out_dir
 

@@ -784,6 +784,12 @@ def test_each_cell_is_answered_against_dense_sac_by_a_ci_at_equal_data(tmp_path)
     assert float(csv_rows["plad"]["score_ci_low"]) == pytest.approx(-0.443, abs=0.001)
     assert float(csv_rows["plad"]["score_ci_high"]) == pytest.approx(40.443, abs=0.001)
     assert csv_rows["rigl"]["score_ci_low"] == "" and csv_rows["dense"]["score_ci_low"] == ""
+    runs = {(r["method"], r["seed"]): r for r in csv.DictReader(open(tmp_path / "r" / "runs.csv"))}  # one row a run
+    assert len(runs) == 13
+    plad2 = runs[("plad", "2")]  # 900 at the counted step (300%), 60 at equal data (20%), by counted step 1500
+    assert (float(plad2["final"]), float(plad2["score"]), plad2["score_at"]) == (900.0, pytest.approx(20.0), "equal data")
+    assert (float(plad2["score_counted"]), plad2["equal_data_step"], plad2["env_steps_taken"]) == (300.0, "1500", "4500")
+    assert runs[("static", "1")]["score_equal_data"] == "" and float(runs[("dense", "3")]["score"]) == pytest.approx(133.33, abs=0.01)
 
 
 def test_a_resumed_run_is_read_as_it_resumed_without_a_warning(tmp_path, caplog):
