@@ -1,6 +1,6 @@
 """The paper's tables and figures from a folder of runs (a sweep folder, a runs/ folder, or run folders).
 
-    python report.py sweeps/repro                       # -> sweeps/repro/report/: report.md, report.csv, PNGs
+    python report.py sweeps/repro                       # -> sweeps/repro/report/: report.md, CSVs, PNGs
     python report.py sweeps/fig5 --last-evals 5         # "final performance" = mean of the last 5 evaluations
     python report.py sweeps/repro --at-step 50000       # every run as it was at step 50000 (unfinished ones too)
 
@@ -9,6 +9,9 @@ grouped by env, method, target sparsity and any other flag that differs between 
 env, method and sparsity. A cell's score is each seed's final performance divided by the mean final
 performance of dense SAC on the same env (%), reported as mean ± std over seeds with the seed count,
 and the paper's own value beside it where the paper has that cell (paper_results.csv, Tables 1-5).
+Where a cell took more env data than dense SAC (the reference reading's refills), its score is at equal
+data. The first table answers per env whether each method is below, above or not told apart from dense
+SAC, by a 95% CI (Welch's t-interval of the ratio of means). runs.csv has every run's scores.
 Aggregates across envs use rliable: the IQM of normalized scores with 95% stratified-bootstrap CIs,
 and the probability that each PlaD variant improves on each baseline. Beside the scores: the env data and
 training FLOPs of each cell, the plasticity metrics, and Figs. 4 and 24's training signals (critic loss,
