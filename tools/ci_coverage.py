@@ -1,0 +1,58 @@
+"""How often does a 95% CI of "% of dense SAC" hold the true value, at the seed counts a study has?
+
+Simulated cells: n seeds of a method and n of dense SAC, each run's score normal around its method's mean, the
+method's true value `--ratio` x 100% of dense SAC. For each trial, report.score_ci (Welch's t-interval of the ratio
+of means, the report's first table) and a 95% percentile bootstrap of the same ratio (each method's seeds resampled
+on their own, as rliable resamples runs), and whether each holds the true value.
+
+    python tools/ci_coverage.py                     # 3 and 5 seeds, 2000 trials each (about 30 s)
+"""
+
+import argparse
+import os
+import sys
+from types import SimpleNamespace
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import report  # noqa: E402
+
+
+def bootstrap_ci(x: np.ndarray, d: np.ndarray, reps: int, rng) -> tuple:
+    ours = x[rng.integers(0, len(x), size=(reps, len(x)))].mean(axis=1)
+    theirs = d[rng.integers(0, len(d), size=(reps, len(d)))].mean(axis=1)
+    return tuple(np.percentile(100.0 * ours / theirs, [2.5, 97.5]))
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[3, 5], help="seeds per method")
+    parser.add_argument("--trials", type=int, default=2000, help="simulated cells per seed count")
+    parser.add_argument("--ratio", type=float, default=1.0, help="the method's true mean over dense SAC's")
+    parser.add_argument("--cv-dense", type=float, default=0.15, help="dense SAC's std over its mean (Walker2d: 0.12)")
+    parser.add_argument("--cv", type=float, default=0.30, help="the method's std over dense SAC's mean")
+    parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
+    args = parser.parse_args(argv)
+    rng = np.random.default_rng(0)
+    truth = 100.0 * args.ratio
+    print(f"true value {truth:.0f}% of dense SAC; dense SAC's std {args.cv_dense:.2f} of its mean, the method's "
+          f"{args.cv:.2f}; {args.trials} trials per row")
+    print("| seeds of each | Welch (report.score_ci): covers | median width | percentile bootstrap: covers | median width |")
+    print("|---|---|---|---|---|")
+    for n in args.seeds:
+        hits, widths = {"welch": [], "boot": []}, {"welch": [], "boot": []}
+        for _ in range(args.trials):
+            d = rng.normal(100.0, 100.0 * args.cv_dense, n)
+            x = rng.normal(truth, 100.0 * args.cv, n)
+            mean_d = d.mean()  # (as make_cells normalizes: by dense SAC's mean)
+            cell, dense = SimpleNamespace(scores=x / mean_d * 100), SimpleNamespace(normalized=d / mean_d * 100)
+            for name, (low, high) in (("welch", report.score_ci(cell, dense)), ("boot", bootstrap_ci(x, d, args.reps, rng))):
+                hits[name].append(low <= truth <= high)
+                widths[name].append(high - low)
+        print(f"| {n} | {100 * np.mean(hits['welch']):.1f}% | {np.median(widths['welch']):.1f} | "
+              f"{100 * np.mean(hits['boot']):.1f}% | {np.median(widths['boot']):.1f} |")
+
+
+if __name__ == "__main__":
+    main()
