@@ -843,3 +843,18 @@ def test_the_aggregates_are_the_same_whatever_numpys_global_generator_holds(tmp_
         texts.append((tmp_path / f"r{global_seed}" / "aggregates.csv").read_text())
     assert texts[0] == texts[1]
     assert "probability_of_improvement,plad > magnitude" in texts[0]
+
+
+def test_a_cells_ci_holds_the_true_value_95_times_in_100_at_3_seeds():
+    """tools/ci_coverage.py on 400 simulated cells of 3 seeds each (normal scores, the method at 100% of dense SAC,
+    dense SAC spread 0.30 of its mean, the method 0.10):
+    report.score_ci holds the true value 92-98% of the time (2000 trials: 93.9%), a percentile bootstrap about 75%.
+    Bug caught: an interval that claims 95% and is too narrow (a bootstrap's, a normal quantile's, dense SAC's
+    spread left out)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("ci_coverage", os.path.join(ROOT, "tools", "ci_coverage.py"))
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    c = tool.coverage(3, 400, 1.0, 0.30, 0.10, reps=500)  # (dense SAC the more spread: its spread must count)
+    assert 0.92 <= c["welch"][0] <= 0.98, c
+    assert c["boot"][0] < 0.85, c  # (the tool's comparison still shows what it says)

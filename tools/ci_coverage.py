@@ -34,24 +34,29 @@ def main(argv=None):
     parser.add_argument("--cv", type=float, default=0.30, help="the method's std over dense SAC's mean")
     parser.add_argument("--reps", type=int, default=2000, help="bootstrap resamples")
     args = parser.parse_args(argv)
-    rng = np.random.default_rng(0)
-    truth = 100.0 * args.ratio
-    print(f"true value {truth:.0f}% of dense SAC; dense SAC's std {args.cv_dense:.2f} of its mean, the method's "
-          f"{args.cv:.2f}; {args.trials} trials per row")
+    print(f"true value {100 * args.ratio:.0f}% of dense SAC; dense SAC's std {args.cv_dense:.2f} of its mean, the "
+          f"method's {args.cv:.2f}; {args.trials} trials per row")
     print("| seeds of each | Welch (report.score_ci): covers | median width | percentile bootstrap: covers | median width |")
     print("|---|---|---|---|---|")
     for n in args.seeds:
-        hits, widths = {"welch": [], "boot": []}, {"welch": [], "boot": []}
-        for _ in range(args.trials):
-            d = rng.normal(100.0, 100.0 * args.cv_dense, n)
-            x = rng.normal(truth, 100.0 * args.cv, n)
-            mean_d = d.mean()  # (as make_cells normalizes: by dense SAC's mean)
-            cell, dense = SimpleNamespace(scores=x / mean_d * 100), SimpleNamespace(normalized=d / mean_d * 100)
-            for name, (low, high) in (("welch", report.score_ci(cell, dense)), ("boot", bootstrap_ci(x, d, args.reps, rng))):
-                hits[name].append(low <= truth <= high)
-                widths[name].append(high - low)
-        print(f"| {n} | {100 * np.mean(hits['welch']):.1f}% | {np.median(widths['welch']):.1f} | "
-              f"{100 * np.mean(hits['boot']):.1f}% | {np.median(widths['boot']):.1f} |")
+        c = coverage(n, args.trials, args.ratio, args.cv_dense, args.cv, args.reps)
+        print(f"| {n} | {100 * c['welch'][0]:.1f}% | {c['welch'][1]:.1f} | {100 * c['boot'][0]:.1f}% | {c['boot'][1]:.1f} |")
+
+
+def coverage(n: int, trials: int, ratio: float, cv_dense: float, cv: float, reps: int, seed: int = 0) -> dict:
+    """{"welch": (fraction of trials whose CI holds the true value, median width), "boot": (the same)}."""
+    rng = np.random.default_rng(seed)
+    truth = 100.0 * ratio
+    hits, widths = {"welch": [], "boot": []}, {"welch": [], "boot": []}
+    for _ in range(trials):
+        d = rng.normal(100.0, 100.0 * cv_dense, n)
+        x = rng.normal(truth, 100.0 * cv, n)
+        mean_d = d.mean()  # (as make_cells normalizes: by dense SAC's mean)
+        cell, dense = SimpleNamespace(scores=x / mean_d * 100), SimpleNamespace(normalized=d / mean_d * 100)
+        for name, (low, high) in (("welch", report.score_ci(cell, dense)), ("boot", bootstrap_ci(x, d, reps, rng))):
+            hits[name].append(low <= truth <= high)
+            widths[name].append(high - low)
+    return {name: (float(np.mean(hits[name])), float(np.median(widths[name]))) for name in hits}
 
 
 if __name__ == "__main__":
