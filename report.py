@@ -986,21 +986,22 @@ def aggregates(cells: Dict[tuple, Cell], reps: int, seed: int) -> Tuple[str, Lis
     pairs = {}
     for a in matrices:
         for b in matrices:
-            # the same envs and seed counts: rliable pairs the columns and bootstraps both together
-            if a[0].startswith("plad") and a != b and a[1] == b[1] and envs_of[a] == envs_of[b] \
-                    and matrices[a].shape == matrices[b].shape:
-                pairs[(a, b)] = (matrices[a], matrices[b])
+            # the same envs; as many runs per env in both (the lowest seeds): rliable pairs the columns and
+            # bootstraps both together, and arch wants as many rows in each (a sweep part-way through has more of one)
+            if a[0].startswith("plad") and a != b and a[1] == b[1] and envs_of[a] == envs_of[b]:
+                n = min(matrices[a].shape[0], matrices[b].shape[0])
+                pairs[(a, b)] = (matrices[a][:n], matrices[b][:n])
     if pairs:
         labels = {p: f"{names[p[0]]} > {names[p[1]]}" for p in pairs}
         prob, prob_ci = seeded_interval_estimates({labels[p]: v for p, v in pairs.items()},
                                                   probability_of_improvement, reps, seed)
         lines += ["", "### Probability of improvement, P(X > Y), 95% stratified-bootstrap CI\n",
-                  "| X > Y | P | 95% CI |", "|---|---|---|"]
+                  "| X > Y | envs | runs per env | P | 95% CI |", "|---|---|---|---|---|"]
         for p in sorted(pairs, key=lambda p: labels[p]):
             n = labels[p]
             value, (low, high) = float(np.ravel(prob[n])[0]), np.ravel(prob_ci[n])[:2].astype(float)
             ci = f"[{low:.2f}, {high:.2f}]" if pairs[p][0].shape[0] > 1 else "n/a, 1 run per env"
-            lines.append(f"| {n} | {value:.2f} | {ci} |")
+            lines.append(f"| {n} | {pairs[p][0].shape[1]} | {pairs[p][0].shape[0]} | {value:.2f} | {ci} |")
             rows.append({"kind": "probability_of_improvement", "method": f"{p[0][0]} > {p[1][0]}", "sparsity": p[0][1],
                          "variant": p[0][2], "unit": "probability", "value": value, "ci_low": low, "ci_high": high})
     return "\n".join(lines) + "\n", rows

@@ -858,3 +858,19 @@ def test_a_cells_ci_holds_the_true_value_95_times_in_100_at_3_seeds():
     c = tool.coverage(3, 400, 1.0, 0.30, 0.10, reps=500)  # (dense SAC the more spread: its spread must count)
     assert 0.92 <= c["welch"][0] <= 0.98, c
     assert c["boot"][0] < 0.85, c  # (the tool's comparison still shows what it says)
+
+
+def test_a_sweep_part_way_through_still_gets_its_probability_of_improvement(tmp_path):
+    """The 100k study with 3 seeds of plad on one env and 2 of the other refill lost its probability-of-improvement
+    table (the pair needed as many runs of both). Both are now taken at the seeds they share, the lowest: here plad
+    beats magnitude on every pair of seeds 1-2 on both envs (P = 1), and the table says 2 runs per env."""
+    for env in (H, P):
+        for seed in (1, 2, 3):
+            write_run(tmp_path, f"{env}__dense__s{seed}", env, "dense", seed, [0, 100, 300, 300])
+            write_run(tmp_path, f"{env}__plad__s{seed}", env, "plad", seed, [0, 100, 400 + seed, 400 + seed])
+    for env, seeds in ((H, (1, 2)), (P, (1, 2, 3))):
+        for seed in seeds:
+            write_run(tmp_path, f"{env}__magnitude__s{seed}", env, "magnitude", seed, [0, 100, 200 + seed, 200 + seed])
+    report.main([str(tmp_path), "--no-plots", "--out", str(tmp_path / "r"), "--bootstrap-reps", "200"])
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert "| plad @ 0.9 > magnitude @ 0.9 | 2 | 2 | 1.00 |" in text, text.split("### Probability")[-1][:600]
