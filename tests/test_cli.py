@@ -167,4 +167,3 @@ def test_every_help_screen_gives_each_flag_one_paragraph_and_its_default_once(co
     with_help = lambda line: re.match(r"│ \S.*?\S {2,}\S", line) is not None  # noqa: E731 - a flag and its help
     for line, nxt in zip(inside, inside[1:]):  # a help on the next line follows a flag without one, and only once
         assert not (continued(nxt) and (continued(line) or with_help(line))), f"a help broken across lines:\n{line}\n{nxt}"
-
