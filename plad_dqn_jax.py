@@ -11,8 +11,8 @@ same rules as `plad_sac_jax.py` (`--prune-method {dense,plad,magnitude,random}`)
 
 Reading order: Args, make_env, the Q-network, PlaD's parts, the DQN update, the training loop;
 after it what the loop carries (LoopState) and what it checks and measures (the invariant, FLOPs, probe
-gradient, diagnostics), evaluating a saved model, the flag table, and what the run plumbing (run_plumbing.py) needs of
-this script. The replay memory is replay_buffers.py's.
+gradient, diagnostics), evaluating a saved model, the flag table, and what the run's support code (the plad_utils
+package) needs of this script. The replay memory is plad_utils/buffers.py's.
 """
 
 import dataclasses
@@ -34,8 +34,13 @@ from flax import serialization
 
 import common_prune as cp
 import plasticity as pl
-import run_plumbing as rp
-from replay_buffers import FrameBatch, FrameReplayMemory
+from plad_utils.atari_envs import EpisodicLife, FireReset, ale_env_state, restore_ale_env_state
+from plad_utils.buffers import FrameBatch, FrameReplayMemory
+from plad_utils.checkpoints import checkpoint_due, read_saved_model, rng_state, set_rng_state
+from plad_utils.events import Clock
+from plad_utils.flags import (PLUMBING_FLAGS, PLUMBING_PARTS, RESUMABLE_FLAGS, Part, check_flags, check_run_flags,
+                              check_types, cli, fail, flags_given, given_flags, optional_part, resolved)
+from plad_utils.run import Run, Script, run_script
 
 gym.register_envs(ale_py)
 
@@ -68,7 +73,7 @@ class Args:
     """final exploration epsilon"""
     exploration_fraction: float = 0.1
     """fraction of --total-timesteps over which epsilon decays linearly"""
-    exploration_steps: Annotated[Optional[int], rp.resolved("--exploration-fraction x --total-timesteps")] = None
+    exploration_steps: Annotated[Optional[int], resolved("--exploration-fraction x --total-timesteps")] = None
     """env steps of the epsilon decay (fixed at the start: a resume to a longer total keeps it)"""
     learning_starts: int = 80_000
     """env steps before learning starts"""
@@ -81,23 +86,23 @@ class Args:
     prune_method: Literal["dense", "plad", "magnitude", "random"] = "dense"
     """dense (the default here: Section 4 studies dense DQN): no pruning; plad: magnitude pruning + memory reset +
     DWR; magnitude / random: iterative pruning alone"""
-    target_sparsity: Annotated[Optional[float], rp.resolved("0.9 for a sparse method, 0 for dense")] = None
+    target_sparsity: Annotated[Optional[float], resolved("0.9 for a sparse method, 0 for dense")] = None
     """final fraction of kernel weights pruned, in (0, 1) for a sparse method"""
     sparsity_distribution: Literal["erk", "uniform"] = "erk"
     """how the target sparsity is spread over the conv and dense kernels"""
-    prune_start: Annotated[Optional[int], rp.resolved("20% of the run")] = None
+    prune_start: Annotated[Optional[int], resolved("20% of the run")] = None
     """env step at which pruning starts"""
-    prune_end: Annotated[Optional[int], rp.resolved("80% of the run")] = None
+    prune_end: Annotated[Optional[int], resolved("80% of the run")] = None
     """env step at which the target sparsity is reached"""
     prune_freq: int = 1000
     """env steps between mask updates of the polynomial schedule"""
-    memory_reset: Annotated[tyro.conf.DisallowNone[Optional[bool]], rp.resolved("on for plad, off otherwise")] = None
+    memory_reset: Annotated[tyro.conf.DisallowNone[Optional[bool]], resolved("on for plad, off otherwise")] = None
     """periodic memory reset: empty the replay memory every --memory-reset-interval steps"""
     memory_reset_interval: int = 200_000
     """env steps between memory resets"""
     collection_after_reset: int = 50_000
     """new transitions collected after a reset before gradient steps resume"""
-    dwr: Annotated[tyro.conf.DisallowNone[Optional[bool]], rp.resolved("on for plad, off otherwise")] = None
+    dwr: Annotated[tyro.conf.DisallowNone[Optional[bool]], resolved("on for plad, off otherwise")] = None
     """dynamic weight rescaling (Eq. 4) of the hidden kernels in every forward pass"""
     dwr_gain: Literal["fan-in", "none"] = "fan-in"
     """fan-in: scale DWR's unit-variance weights by 1/sqrt(density*fan_in); none: Eq. 4 as printed"""
@@ -124,11 +129,11 @@ class Args:
     """log the run to Weights & Biases too (CleanRL's --track; needs `wandb login`, or WANDB_MODE=offline)"""
     wandb_project_name: str = "plad"
     """the W&B project (--track)"""
-    wandb_entity: Annotated[Optional[str], rp.resolved("your W&B default entity")] = None
+    wandb_entity: Annotated[Optional[str], resolved("your W&B default entity")] = None
     """the W&B entity (team or user) of the project (--track)"""
     save_model: bool = False
     """save the final Q-network, masked and rescaled, to runs/{run_name}/{exp_name}.cleanrl_model"""
-    eval_model: Annotated[Optional[str], rp.resolved("train a run")] = None
+    eval_model: Annotated[Optional[str], resolved("train a run")] = None
     """evaluate a saved model (runs/X/{exp_name}.cleanrl_model) for --eval-episodes games with epsilon --eval-epsilon,
     print the mean ± std return and the Q-network's sparsity, and exit; the run folder's args.json gives the rest"""
     eval_episodes: int = 10
@@ -140,14 +145,14 @@ class Args:
     evaluations while training, so a training run refuses it)"""
     runs_dir: str = "runs"
     """folder under which runs/{run_name} is created"""
-    run_name: Annotated[Optional[str], rp.resolved("the env id, exp name, method and sparsity, seed and unix time, joined by __")] = None
+    run_name: Annotated[Optional[str], resolved("the env id, exp name, method and sparsity, seed and unix time, joined by __")] = None
     """the run's folder name. An existing folder is refused unless --resume"""
-    resume: Annotated[Optional[str], rp.resolved("a new run")] = None
+    resume: Annotated[Optional[str], resolved("a new run")] = None
     """continue a run from its newest complete checkpoint (a run folder) or from one checkpoint file; its
     arguments come from the checkpoint: only --total-timesteps and logging/output flags may be given"""
 
 
-# --- Atari preprocessing (gymnasium's wrappers, and the two it lacks from run_plumbing, as CleanRL takes SB3's) --
+# --- Atari preprocessing (gymnasium's wrappers, and the two it lacks from atari_envs, as CleanRL takes SB3's) --
 def make_env(env_id: str, seed: int, video_dir: Optional[str] = None) -> gym.Env:
     """Standard DQN preprocessing: gymnasium's own wrappers (no-op reset, frame skip 4 with a max
     over the last two frames, 84x84 grayscale, reward sign, 4-frame stack) plus the two it has
@@ -159,9 +164,9 @@ def make_env(env_id: str, seed: int, video_dir: Optional[str] = None) -> gym.Env
                                        name_prefix="eval")
     env = gym.wrappers.RecordEpisodeStatistics(env)  # returns of whole games, unclipped
     env = gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84, grayscale_obs=True)
-    env = rp.EpisodicLife(env)
+    env = EpisodicLife(env)
     if "FIRE" in env.unwrapped.get_action_meanings():
-        env = rp.FireReset(env)
+        env = FireReset(env)
     env = gym.wrappers.TransformReward(env, lambda r: float(np.sign(r)))
     env = gym.wrappers.FrameStackObservation(env, 4)
     env.action_space.seed(seed)
@@ -231,7 +236,7 @@ class DQN(NamedTuple):
     masks: dict
     target_density: dict
     conv_positions: dict  # conv kernel name -> its output height x width (a conv weight's uses per input)
-    heads: tuple  # the output layer (left out of DWR unless --dwr-heads), found from the network: rp.output_layers
+    heads: tuple  # the output layer (left out of DWR unless --dwr-heads), found from the network: cp.output_layers
     update: callable = None
     probe_gradient: callable = None
     diagnostics: callable = None
@@ -269,7 +274,7 @@ def make_dqn(args, n_actions: int, obs: np.ndarray) -> DQN:
     masks = cp.init_masks(q_params) if args.prune_method != "dense" or args.dwr else jax.tree_util.tree_map(lambda _: None, q_params)
     target_density = cp.SPARSITY_DISTRIBUTIONS[args.sparsity_distribution](q_params, args.target_sparsity)
     dqn = DQN(args, q_network, tx, DQNState(q_params, q_params, tx.init(q_params)), masks, target_density,
-              conv_positions(q_network, q_params, obs[None]), rp.output_layers(q_network, obs[None]))
+              conv_positions(q_network, q_params, obs[None]), cp.output_layers(q_network, obs[None]))
     bind = lambda fn: jax.jit(lambda *a: fn(dqn, *a))  # noqa: E731
     return dqn._replace(update=bind(update), probe_gradient=bind(probe_gradient), diagnostics=bind(diagnostics),
                         greedy=bind(greedy), prune=jax.jit(lambda *a: prune(*a, args)))
@@ -285,7 +290,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
     random.seed(args.seed)
     np.random.seed(args.seed)
     env = make_env(args.env_id, args.seed)
-    run = rp.Run(SCRIPT, args, resumed)
+    run = Run(SCRIPT, args, resumed)
     writer = run.writer
 
     # ALGO LOGIC: the agent, the replay memory, the keys
@@ -311,7 +316,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
                 resumed, agent, acting_weights, loop, rb, diagnostics_rng, env, run)
 
     flops = update_flops(args, agent, masks)  # (one update's, at the current masks)
-    clock = rp.Clock(loop.global_step, args.total_timesteps, args.learning_starts)  # charts/SPS, the progress line
+    clock = Clock(loop.global_step, args.total_timesteps, args.learning_starts)  # charts/SPS, the progress line
     for global_step in range(loop.global_step + 1, args.total_timesteps + 1):
         loop.global_step = global_step
         epsilon = linear_schedule(args.start_e, args.end_e, args.exploration_steps, global_step)
@@ -386,8 +391,8 @@ def train(args, resumed: Optional[dict], stop) -> str:
             wsr_reference = (weights, grads, shrinking)
 
         # TRY NOT TO MODIFY: logging, checkpoints, progress
-        if rp.unaligned_check_due(global_step, args.log_freq, args.seed):  # (and at one step of each log interval)
-            rp.check_acting_weights(global_step, acting_weights, used_weights(state.q_params, masks, agent.heads, args),
+        if cp.unaligned_check_due(global_step, args.log_freq, args.seed):  # (and at one step of each log interval)
+            cp.check_acting_weights(global_step, acting_weights, used_weights(state.q_params, masks, agent.heads, args),
                                     "acting_weights = used_weights(state.q_params, masks, agent.heads, args)")
         if global_step % args.log_freq == 0:
             writer.add_scalar("charts/SPS", clock.window_sps(global_step), global_step)
@@ -406,12 +411,12 @@ def train(args, resumed: Optional[dict], stop) -> str:
                     for tag, value in jax.device_get(agent.diagnostics(
                             state, masks, rb.sample(args.batch_size, rng=diagnostics_rng))).items():
                         writer.add_scalar(tag, value, global_step)
-            rp.check_acting_weights(global_step, acting_weights, used_weights(state.q_params, masks, agent.heads, args),
+            cp.check_acting_weights(global_step, acting_weights, used_weights(state.q_params, masks, agent.heads, args),
                                     "acting_weights = used_weights(state.q_params, masks, agent.heads, args)")
             if sparse or args.dwr:
                 check_pruned_zero(state, masks, global_step)
                 writer.add_scalar("sparsity/q_network", cp.sparsity_report(masks)["total"], global_step)
-        if rp.checkpoint_due(args, global_step) or stop.signum is not None:
+        if checkpoint_due(args, global_step) or stop.signum is not None:
             run.checkpoint(global_step, checkpoint_payload(loop, state, masks, acting_weights, probe_batch,
                                                            wsr_reference, obs, pending, rb, diagnostics_rng, env),
                            rb, finite=(state,))
@@ -444,7 +449,7 @@ class LoopState:
 def check_pruned_zero(state: DQNState, masks: dict, step: int):
     """Eq. 3's invariant, checked after every mask change and every --log-freq steps (as in plad_sac_jax.py):
     the online and target weights are exactly 0 where the masks are; one line naming the tensor if not."""
-    rp.check_pruned_zero(step, {"Q-network": (state.q_params, masks), "target network": (state.target_params, masks)})
+    cp.check_pruned_zero(step, {"Q-network": (state.q_params, masks), "target network": (state.target_params, masks)})
 
 
 # Training FLOPs as plad_sac_jax.py counts them (common_prune.forward_flops, a conv weight once per output
@@ -487,7 +492,7 @@ def evaluate_saved_model(args) -> str:
     """--eval-model: the saved Q-network's epsilon-greedy policy for --eval-episodes whole games of the run's env."""
     path = args.eval_model
     try:
-        run_dir, run_args, weights = rp.read_saved_model(path, Args)
+        run_dir, run_args, weights = read_saved_model(path, Args)
         video_dir = os.path.join(run_dir, "videos", "eval-model") if args.capture_video else None
         env = make_env(run_args.env_id, run_args.seed + 20_000, video_dir)
         q_network = QNetwork(int(env.action_space.n), run_args.activation)
@@ -495,7 +500,7 @@ def evaluate_saved_model(args) -> str:
         obs, _ = env.reset(seed=run_args.seed + 20_000)  # games of their own seeds, unlike training's
         greedy_action(np.asarray(obs))
     except Exception as e:  # (a file of another script, or damaged: flax and the env raise many kinds)
-        rp.fail(f"--eval-model {path!r}: not a saved model of this script beside its run's args.json ({type(e).__name__}: {e})")
+        fail(f"--eval-model {path!r}: not a saved model of this script beside its run's args.json ({type(e).__name__}: {e})")
     rng = np.random.default_rng(run_args.seed + 20_000)
     returns = []
     while len(returns) < args.eval_episodes:
@@ -515,7 +520,7 @@ def evaluate_saved_model(args) -> str:
 
 
 # --- The flags: method defaults and checks (nothing is written before they pass) --------------------
-# Every flag of Args (the plumbing's from rp.PLUMBING_FLAGS): (its allowed values, a run_plumbing.RANGES key or
+# Every flag of Args (the plumbing's from PLUMBING_FLAGS): (its allowed values, a flags.RANGES key or
 # None; the part of the run it belongs to, a key of PARTS or None), as in plad_sac_jax.py. A flag missing here fails
 # tests/test_house.py.
 FLAGS = {
@@ -534,59 +539,59 @@ FLAGS = {
     "dwr": (None, None), "dwr_gain": (None, "DWR"), "dwr_eps": ("float>0", "DWR"), "dwr_heads": (None, "DWR"),
     # the plasticity metrics, evaluating a saved model; the flags of the run plumbing (run folder, logging, checkpoints)
     "track_wsr_freq": ("int>=0", None), "probe_batch_size": ("int>0", None), "eval_episodes": ("int>0", "evaluation games"),
-    "eval_epsilon": ("[0,1]", "evaluation games"), "capture_video": (None, None), **rp.PLUMBING_FLAGS,
+    "eval_epsilon": ("[0,1]", "evaluation games"), "capture_video": (None, None), **PLUMBING_FLAGS,
 }
 PARTS = {  # a part of a run -> whether this run has it, and the line that refuses its flags when it has not
-    "pruning schedule": rp.Part(lambda a: a.prune_method != "dense", "{flags} set the pruning schedule of "
+    "pruning schedule": Part(lambda a: a.prune_method != "dense", "{flags} set the pruning schedule of "
                                 f"--prune-method {', '.join(cp.PRUNE_RULES)}; {{method}} has none"),
-    "memory reset": rp.optional_part(lambda a: a.memory_reset, "PlaD's memory reset", switch="--memory-reset"),
-    "DWR": rp.optional_part(lambda a: a.dwr, "PlaD's DWR", switch="--dwr"),
-    "evaluation games": rp.Part(lambda a: a.eval_model is not None, "{flags} set{s} the games of --eval-model; this "
+    "memory reset": optional_part(lambda a: a.memory_reset, "PlaD's memory reset", switch="--memory-reset"),
+    "DWR": optional_part(lambda a: a.dwr, "PlaD's DWR", switch="--dwr"),
+    "evaluation games": Part(lambda a: a.eval_model is not None, "{flags} set{s} the games of --eval-model; this "
                                 "script runs no evaluation games while training"),
-    **rp.PLUMBING_PARTS,
+    **PLUMBING_PARTS,
 }
 
 
 def resolve_args(args: Args) -> Args:
     """Fill method-dependent defaults and reject bad input with one line naming the flag."""
     given, args = args, dataclasses.replace(args)
-    rp.check_types(args)  # (from Python: tyro checks the command line)
-    if len(rp.given_flags(given, ["exploration_steps", "exploration_fraction"])) == 2 and not args.resume:
-        rp.fail("--exploration-steps and --exploration-fraction both set the epsilon decay's length; give one")
+    check_types(args)  # (from Python: tyro checks the command line)
+    if len(given_flags(given, ["exploration_steps", "exploration_fraction"])) == 2 and not args.resume:
+        fail("--exploration-steps and --exploration-fraction both set the epsilon decay's length; give one")
     if args.exploration_steps is None and args.total_timesteps > 0:
         args.exploration_steps = max(1, int(args.exploration_fraction * args.total_timesteps))
     args.memory_reset = args.prune_method == "plad" if args.memory_reset is None else args.memory_reset
     args.dwr = args.prune_method == "plad" if args.dwr is None else args.dwr
-    rp.check_flags(FLAGS, PARTS, given, args)
+    check_flags(FLAGS, PARTS, given, args)
     try:
         spec = gym.spec(args.env_id)
     except gym.error.Error:
-        rp.fail(f"--env-id {args.env_id!r} is not a registered gymnasium env (e.g. BreakoutNoFrameskip-v4, PongNoFrameskip-v4)")
+        fail(f"--env-id {args.env_id!r} is not a registered gymnasium env (e.g. BreakoutNoFrameskip-v4, PongNoFrameskip-v4)")
     if "ale_py" not in str(spec.entry_point) or spec.kwargs.get("frameskip", 1) != 1:
-        rp.fail(f"--env-id {args.env_id!r} is not an ale-py Atari id without frame skip; allowed: *NoFrameskip-v4 ids "
+        fail(f"--env-id {args.env_id!r} is not an ale-py Atari id without frame skip; allowed: *NoFrameskip-v4 ids "
                 "such as BreakoutNoFrameskip-v4")
     if args.capture_video and args.eval_model is None:
-        rp.fail("--capture-video records the games of --eval-model; this script runs no evaluation games while training")
+        fail("--capture-video records the games of --eval-model; this script runs no evaluation games while training")
     try:
         args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
             args.prune_method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end, resumed=bool(args.resume))
     except ValueError as e:
-        rp.fail(str(e))
+        fail(str(e))
     if args.memory_reset and args.memory_reset_interval <= args.collection_after_reset:
-        rp.fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
+        fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
                 f"({args.collection_after_reset})")
     if args.end_e > args.start_e:
-        rp.fail(f"--start-e and --end-e need 0 <= end <= start <= 1, got {args.start_e} and {args.end_e}")
-    for warning in rp.check_run_flags(args, periodic=("checkpoint_freq", "track_wsr_freq")):
+        fail(f"--start-e and --end-e need 0 <= end <= start <= 1, got {args.start_e} and {args.end_e}")
+    for warning in check_run_flags(args, periodic=("checkpoint_freq", "track_wsr_freq")):
         print(warning)
     return args
 
 
 # --- What the run plumbing needs of this script, and what a DQN checkpoint holds -------------------------
-SCRIPT = rp.Script(
+SCRIPT = Script(
     file=os.path.basename(__file__), algorithm="dqn", checkpoint_format=4,  # 4: the env state as plain data (3: a pickle)
     rows_dir="memory", args_type=Args, resolve_args=resolve_args,
-    resumable_flags=rp.RESUMABLE_FLAGS + ("track_wsr_freq",),
+    resumable_flags=RESUMABLE_FLAGS + ("track_wsr_freq",),
     eval_model_flags=("eval_episodes", "capture_video", "eval_epsilon"),
     older_formats={3: "its env state is a pickle, which loading could run as code: start the run again"})
 
@@ -602,7 +607,7 @@ def checkpoint_payload(loop, state, masks, acting_weights, probe_batch, wsr_refe
         "wsr_reference": None if wsr_reference is None else to_dict(
             {"weights": wsr_reference[0], "grads": wsr_reference[1], "shrinking": wsr_reference[2]}),
         "probe_gradients": None if wsr_reference is None else to_dict(wsr_reference[1]),  # (for wsr_probe.py)
-        "diagnostics_rng": rp.rng_state(diagnostics_rng), "env": rp.ale_env_state(env),
+        "diagnostics_rng": rng_state(diagnostics_rng), "env": ale_env_state(env),
     }  # (the plumbing adds the memory's counters and RNG, the step, the args, the format)
 
 
@@ -622,16 +627,16 @@ def restore_checkpoint(ckpt, agent, acting_weights, loop, rb, diagnostics_rng, e
         ref, like = ckpt["wsr_reference"], jax.device_get(acting_weights)
         wsr_reference = (serialization.from_state_dict(like, ref["weights"]), serialization.from_state_dict(like, ref["grads"]),
                          None if ref["shrinking"] is None else np.asarray(ref["shrinking"]))
-    rp.set_rng_state(diagnostics_rng, ckpt["diagnostics_rng"])
-    rp.restore_ale_env_state(env, ckpt["env"])
+    set_rng_state(diagnostics_rng, ckpt["diagnostics_rng"])
+    restore_ale_env_state(env, ckpt["env"])
     run.restore_buffer(rb)  # (its rows, counters and RNG)
     return state, masks, acting_weights, probe_batch, wsr_reference, np.asarray(ckpt["obs"]), pending
 
 
 def main(args: Args, named: Optional[set] = None) -> str:
     """Train one run (or continue one with --resume; `named`: the flags on its command line); returns its folder."""
-    return rp.main(SCRIPT, args, named, train, evaluate_saved_model)
+    return run_script(SCRIPT, args, named, train, evaluate_saved_model)
 
 
 if __name__ == "__main__":
-    main(rp.cli(Args), rp.flags_given(sys.argv[1:], Args))
+    main(cli(Args), flags_given(sys.argv[1:], Args))

@@ -14,7 +14,8 @@ Reading order: Args, make_env, the networks, PlaD's three parts, the SAC update,
 after it what the loop carries (LoopState), the sparse-to-sparse baselines (Static, SET, RigL, RLx2),
 evaluating a saved model, what the loop checks and counts, the diagnostics, RLx2's n-step target and
 dynamic buffer, the flags (their table, PlaD's two readings as data, the methods' defaults, the checks), and
-what the run plumbing (run_plumbing.py: run folder, checkpoints, resume; a copier need not open it) needs.
+what the run's support code needs (the plad_utils package, one file per topic as the imports say; a copier need
+not open it).
 Copying it and changing it: docs/copy-and-modify.md.
 """
 
@@ -36,9 +37,15 @@ from flax import serialization
 
 import common_prune as cp
 import plasticity as pl
-import run_plumbing as rp
-from replay_buffers import ReplayBuffer
-import sparse_actor
+from plad_utils import sparse_actor
+from plad_utils.buffers import ReplayBuffer
+from plad_utils.checkpoints import checkpoint_due, rng_state, set_rng_state
+from plad_utils.events import Clock
+from plad_utils.flags import (PLUMBING_FLAGS, PLUMBING_PARTS, RESUMABLE_FLAGS, Part, check_flags, check_run_flags,
+                              check_types, cli, fail, flags_given, optional_part, resolved)
+from plad_utils.mujoco_envs import (EvalEnvs, check_mujoco_env_id, check_rendering, evaluate_saved_policy, gym_make,
+                                    mujoco_env_state, restore_mujoco_env_state)
+from plad_utils.run import Run, Script, allocating, run_script
 
 PruneMethod = Literal[  # the choices of --prune-method (and of the SPS benchmark's --methods)
     "dense", "plad", "magnitude", "random", "static", "set", "rigl", "rlx2"]
@@ -91,41 +98,41 @@ class Args:
     """dense: no pruning; plad (the default): magnitude pruning + memory reset + DWR; magnitude / random: iterative
     pruning alone; static / set / rigl: sparse from the start (random ERK mask), fixed / SET / RigL topology; rlx2:
     RigL from a magnitude ERK mask + delayed n-step TD target + dynamic buffer"""
-    target_sparsity: Annotated[Optional[float], rp.resolved("0.9 for a sparse method, 0 for dense")] = None
+    target_sparsity: Annotated[Optional[float], resolved("0.9 for a sparse method, 0 for dense")] = None
     """final fraction of kernel weights pruned, the same for actor and critics, in (0, 1) for a sparse method"""
     sparsity_distribution: Literal["erk", "uniform"] = "erk"
     """how the target sparsity is spread over the layers of each network"""
-    plad_reading: Annotated[Optional[PladReading], rp.resolved("reference for plad, text for the other methods")] = None
+    plad_reading: Annotated[Optional[PladReading], resolved("reference for plad, text for the other methods")] = None
     """which reading of PlaD fills the flags below whose default names the readings: text (Section 5 and Table 7 as
     printed) or reference (the public reference code, its intervals as fractions of the run; docs/readings.md)"""
-    prune_start: Annotated[Optional[int], rp.resolved("text: 20% of the run; reference: 1%")] = None
+    prune_start: Annotated[Optional[int], resolved("text: 20% of the run; reference: 1%")] = None
     """step at which pruning starts (plad, magnitude, random)"""
-    prune_end: Annotated[Optional[int], rp.resolved("text: 80% of the run; reference: 100%")] = None
+    prune_end: Annotated[Optional[int], resolved("text: 80% of the run; reference: 100%")] = None
     """step at which the target sparsity is reached (plad, magnitude, random)"""
-    prune_freq: Annotated[Optional[int], rp.resolved("text: 1000; reference: 1% of the run")] = None
+    prune_freq: Annotated[Optional[int], resolved("text: 1000; reference: 1% of the run")] = None
     """steps between mask updates of the polynomial schedule (plad, magnitude, random)"""
-    schedule_clock: Annotated[Optional[Literal["env", "grad"]], rp.resolved("text: env; reference: grad")] = None
+    schedule_clock: Annotated[Optional[Literal["env", "grad"]], resolved("text: env; reference: grad")] = None
     """what --prune-start, --prune-end and --prune-freq count (plad, magnitude, random): env steps, or gradient
     steps (Jaxpruner's optimizer-update count, as the reference code runs it)"""
 
     # PlaD's memory reset and DWR (on for plad, off for every other method)
-    memory_reset: Annotated[tyro.conf.DisallowNone[Optional[bool]], rp.resolved("on for plad, off otherwise")] = None
+    memory_reset: Annotated[tyro.conf.DisallowNone[Optional[bool]], resolved("on for plad, off otherwise")] = None
     """periodic memory reset (Section 5): empty the replay buffer every --memory-reset-interval steps"""
-    memory_reset_interval: Annotated[Optional[int], rp.resolved("text: 20000; reference: 20% of the run")] = None
+    memory_reset_interval: Annotated[Optional[int], resolved("text: 20000; reference: 20% of the run")] = None
     """env steps between memory resets"""
-    collection_after_reset: Annotated[Optional[int], rp.resolved("text: 5000; reference: 1% of the run, at least a batch")] = None
+    collection_after_reset: Annotated[Optional[int], resolved("text: 5000; reference: 1% of the run, at least a batch")] = None
     """new transitions collected (with the current policy) after a reset before gradient steps resume. The reference
     reading's 1% is the reference code's 10000 of its 1M steps, so that a shorter run takes the same share of extra
     env data; --collection-after-reset 10000 gives the reference code's fixed refill at any length"""
-    collection_counts_steps: Annotated[tyro.conf.DisallowNone[Optional[bool]], rp.resolved("text: on; reference: off")] = None
+    collection_counts_steps: Annotated[tyro.conf.DisallowNone[Optional[bool]], resolved("text: on; reference: off")] = None
     """on: the post-reset collection is part of the run's counted env steps, with gradient steps paused (Table 7);
     off: it is extra env steps taken at the reset, outside the step counter (charts/extra_env_steps), and training
     goes on at the next step (the reference code)"""
-    dwr: Annotated[tyro.conf.DisallowNone[Optional[bool]], rp.resolved("on for plad, off otherwise")] = None
+    dwr: Annotated[tyro.conf.DisallowNone[Optional[bool]], resolved("on for plad, off otherwise")] = None
     """dynamic weight rescaling of the hidden layers in every forward pass, in the form --dwr-form gives. Under the
     reference reading that is the LayerNorms: --no-dwr removes them. The dense-layernorm control is
     --prune-method dense --dwr --dwr-form layernorm (dense alone takes the text's reading, Eq. 4 on the weights)"""
-    dwr_form: Annotated[Optional[Literal["weights", "layernorm"]], rp.resolved("text: weights; reference: layernorm")] = None
+    dwr_form: Annotated[Optional[Literal["weights", "layernorm"]], resolved("text: weights; reference: layernorm")] = None
     """weights: DWR as Eq. 4 prints it, standardizing each hidden kernel's unpruned weights; layernorm: a LayerNorm
     (learned scale and bias) on each hidden layer's pre-activation, before the activation (the reference code)"""
     dwr_gain: Literal["fan-in", "none"] = "fan-in"
@@ -136,17 +143,17 @@ class Args:
     """--dwr-form weights: also rescale the output layers (actor mean/log-std, Q head); by default only masked"""
 
     # The baselines' own flags: dynamic sparse training (SET, RigL, RLx2) and RLx2's value learning
-    mask_update_freq: Annotated[Optional[int], rp.resolved("1000; rlx2: 10000")] = None
+    mask_update_freq: Annotated[Optional[int], resolved("1000; rlx2: 10000")] = None
     """set / rigl / rlx2: env steps between topology updates (drop and grow)"""
     drop_fraction: float = 0.5
     """set / rigl / rlx2: initial fraction of each layer's active weights dropped and regrown, cosine-decayed to 0"""
-    mask_update_end: Annotated[Optional[int], rp.resolved("80% of the run; rlx2: the run less --learning-starts")] = None
+    mask_update_end: Annotated[Optional[int], resolved("80% of the run; rlx2: the run less --learning-starts")] = None
     """set / rigl / rlx2: env step where the drop fraction reaches 0"""
-    nstep: Annotated[Optional[int], rp.resolved("rlx2: 3")] = None
+    nstep: Annotated[Optional[int], resolved("rlx2: 3")] = None
     """rlx2: steps of the multi-step TD target (Tan et al. 2023)"""
-    nstep_delay: Annotated[Optional[int], rp.resolved("rlx2: 300000")] = None
+    nstep_delay: Annotated[Optional[int], resolved("rlx2: 300000")] = None
     """rlx2: gradient steps with 1-step targets before the n-step target is used"""
-    dynamic_buffer: Annotated[tyro.conf.DisallowNone[Optional[bool]], rp.resolved("on for rlx2")] = None
+    dynamic_buffer: Annotated[tyro.conf.DisallowNone[Optional[bool]], resolved("on for rlx2")] = None
     """rlx2: drop the buffer's oldest data while it is far from the current policy"""
     buffer_min_size: int = 200_000
     """rlx2: the dynamic buffer never drops data below this many transitions"""
@@ -167,7 +174,7 @@ class Args:
     runs/{run_name}/videos/; MuJoCo renders headless with MUJOCO_GL=egl (set when unset)"""
     video_freq: int = 20
     """--capture-video: evaluations between recorded ones (a 1M run evaluates 200 times)"""
-    eval_model: Annotated[Optional[str], rp.resolved("train a run")] = None
+    eval_model: Annotated[Optional[str], resolved("train a run")] = None
     """evaluate a saved model (runs/X/{exp_name}.cleanrl_model) for --eval-episodes episodes, print the mean ± std
     return and each network's sparsity, and exit (with --capture-video: videos in runs/X/videos/eval-model/); the
     model's run folder's args.json gives every other setting"""
@@ -186,22 +193,22 @@ class Args:
     """log the run to Weights & Biases too (CleanRL's --track; needs `wandb login`, or WANDB_MODE=offline)"""
     wandb_project_name: str = "plad"
     """the W&B project (--track)"""
-    wandb_entity: Annotated[Optional[str], rp.resolved("your W&B default entity")] = None
+    wandb_entity: Annotated[Optional[str], resolved("your W&B default entity")] = None
     """the W&B entity (team or user) of the project (--track)"""
     save_model: bool = False
     """save the final actor and critics, masked and rescaled, to runs/{run_name}/{exp_name}.cleanrl_model, and the
-    actor alone as a small file that numpy runs, {exp_name}.sparse.npz (sparse_actor.py)"""
+    actor alone as a small file that numpy runs, {exp_name}.sparse.npz (plad_utils/sparse_actor.py)"""
     runs_dir: str = "runs"
     """folder under which runs/{run_name} is created"""
-    run_name: Annotated[Optional[str], rp.resolved("the env id, exp name, method and sparsity, seed and unix time, joined by __")] = None
+    run_name: Annotated[Optional[str], resolved("the env id, exp name, method and sparsity, seed and unix time, joined by __")] = None
     """the run's folder name. An existing folder is refused unless --resume"""
-    resume: Annotated[Optional[str], rp.resolved("a new run")] = None
+    resume: Annotated[Optional[str], resolved("a new run")] = None
     """continue a run from its newest complete checkpoint (a run folder) or from one checkpoint file; its
     arguments come from the checkpoint: only --total-timesteps and logging/output flags may be given"""
 
 
 def make_env(env_id: str, seed: int) -> gym.Env:
-    env = rp.gym_make(env_id)
+    env = gym_make(env_id)
     env = gym.wrappers.RecordEpisodeStatistics(env)
     env.action_space.seed(seed)
     return env
@@ -510,23 +517,23 @@ def train(args, resumed: Optional[dict], stop) -> str:
     np.random.seed(args.seed)
     env = make_env(args.env_id, args.seed)
     if not isinstance(env.action_space, gym.spaces.Box):
-        rp.fail(f"--env-id {args.env_id!r} has a discrete action space; SAC needs a continuous (Box) one")
+        fail(f"--env-id {args.env_id!r} has a discrete action space; SAC needs a continuous (Box) one")
     obs_dim, action_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     if args.capture_video:
-        rp.check_rendering(args.env_id)
+        check_rendering(args.env_id)
     action_scale = (env.action_space.high - env.action_space.low) / 2.0
     action_bias = (env.action_space.high + env.action_space.low) / 2.0
 
     # ALGO LOGIC: the agent and the buffer (before the run folder: networks too large for the memory write nothing)
-    with rp.allocating():
+    with allocating():
         agent = make_sac(args, obs_dim, action_dim, action_scale, action_bias)
         rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, args.seed)
     if args.prune_method != "dense" and not resumed:
         cp.warn_if_unreachable(args.target_sparsity, agent.state.actor_params, agent.target_density.actor, "actor")
         cp.warn_if_unreachable(args.target_sparsity, agent.state.critic_params, agent.target_density.critic, "critics")
-    run = rp.Run(SCRIPT, args, resumed)
+    run = Run(SCRIPT, args, resumed)
     writer = run.writer
-    eval_envs = rp.EvalEnvs(args, os.path.join(run.dir, "videos"), seed=args.seed + 10_000)  # (their own seeds)
+    eval_envs = EvalEnvs(args, os.path.join(run.dir, "videos"), seed=args.seed + 10_000)  # (their own seeds)
     state, masks = agent.state, agent.masks
     use_masks = bool(cp.named_kernels(masks.actor))
     print(f"run: {run.dir}  {run_settings(args)}  devices={jax.devices()}")
@@ -565,7 +572,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
         loop.extra_env_steps += 1
         env_step(*policy_step(collect_key, loop.extra_env_steps), global_step)
 
-    clock = rp.Clock(loop.global_step, args.total_timesteps, args.learning_starts)  # charts/SPS, the progress line
+    clock = Clock(loop.global_step, args.total_timesteps, args.learning_starts)  # charts/SPS, the progress line
     for global_step in range(loop.global_step + 1, args.total_timesteps + 1):
         loop.global_step = global_step
         # Act: uniform random actions before learning starts, the stochastic policy after
@@ -628,8 +635,8 @@ def train(args, resumed: Optional[dict], stop) -> str:
             check_pruned_zero(state, masks, global_step)
 
         # TRY NOT TO MODIFY: logging, the plasticity metrics, evaluation, checkpoints, progress
-        if rp.unaligned_check_due(global_step, args.log_freq, args.seed):  # (and at one step of each log interval)
-            rp.check_acting_weights(global_step, acting_weights, agent.used_weights_of(state, masks)[0],
+        if cp.unaligned_check_due(global_step, args.log_freq, args.seed):  # (and at one step of each log interval)
+            cp.check_acting_weights(global_step, acting_weights, agent.used_weights_of(state, masks)[0],
                                     "acting_weights = agent.used_weights_of(state, masks)[0]")
         if global_step % args.log_freq == 0:
             writer.add_scalar("charts/SPS", clock.window_sps(global_step), global_step)
@@ -642,7 +649,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
                     info.update(agent.diagnostics(state, masks, rb.sample(args.batch_size, rng=diagnostics_rng)))
                 run.add_scalars(jax.device_get(info), global_step)  # (a NaN or inf stops the run)
                 info = None
-            rp.check_acting_weights(global_step, acting_weights, agent.used_weights_of(state, masks)[0],
+            cp.check_acting_weights(global_step, acting_weights, agent.used_weights_of(state, masks)[0],
                                     "acting_weights = agent.used_weights_of(state, masks)[0]")
             if use_masks:
                 check_pruned_zero(state, masks, global_step)
@@ -665,7 +672,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
             with clock.paused():  # (evaluations are not training speed)
                 loop.last_eval = eval_envs.mean_return(lambda o: agent.act_deterministic(acting_weights, o), global_step)
             writer.add_scalar("eval/episodic_return", loop.last_eval, global_step)
-        if rp.checkpoint_due(args, global_step) or stop.signum is not None:
+        if checkpoint_due(args, global_step) or stop.signum is not None:
             run.checkpoint(global_step, checkpoint_payload(loop, state, masks, acting_weights, wsr_reference, obs,
                                                            info, rb, diagnostics_rng, env, eval_envs),
                            rb, finite=(state, acting_weights))
@@ -678,7 +685,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
     # The networks as they compute (masked weights exactly 0, DWR applied): load with
     # flax.serialization.from_bytes and run with a plain Actor(...).apply
     actor_used, critic_used = agent.used_weights_of(state, masks)
-    if args.save_model:  # and the actor as a small sparse file that numpy alone runs (sparse_actor.py)
+    if args.save_model:  # and the actor as a small sparse file that numpy alone runs (plad_utils/sparse_actor.py)
         sparse_actor.save(os.path.join(run.dir, f"{args.exp_name}.sparse.npz"), jax.device_get(actor_used)["params"],
                           args.activation, agent.actor.layer_norm, args.dwr_eps, action_scale, action_bias)
     run.finish(serialization.to_bytes({"actor": actor_used, "critic": critic_used}) if args.save_model else None,
@@ -763,30 +770,30 @@ def topology_update(sac, state: SACState, masks: PerNetwork, batch, drop_fractio
 # --- Evaluating a saved model (--eval-model) ------------------------------------------------------
 def evaluate_saved_model(args) -> str:
     """--eval-model: the saved actor's deterministic policy (its squashed mean action) for --eval-episodes episodes
-    of the run's env (run_plumbing.evaluate_saved_policy runs them and prints the returns)."""
+    of the run's env (mujoco_envs.evaluate_saved_policy runs them and prints the returns)."""
     def policy_of(run_args: Args, model: dict, space: gym.spaces.Box):
         actor = Actor(int(np.prod(space.shape)), run_args.hidden_dim, run_args.activation, has_layer_norm(run_args),
                       run_args.dwr_eps)
         scale, bias = (space.high - space.low) / 2.0, (space.high + space.low) / 2.0
         policy = jax.jit(lambda p, o: jnp.tanh(actor.apply(p, o)[0]) * scale + bias)
         return lambda o: policy(model["actor"], o)
-    return rp.evaluate_saved_policy(args, Args, policy_of)
+    return evaluate_saved_policy(args, Args, policy_of)
 
 
 # --- What the loop checks and counts: Eq. 3's invariant, the output layers, the training FLOPs ----------------
 def check_pruned_zero(state: SACState, masks: PerNetwork, step: int):
     """Eq. 3's invariant, which used_weights relies on, checked after every mask change and every --log-freq
     steps: each raw tree is exactly 0 where its mask is (a writer that does not re-mask stops the run)."""
-    rp.check_pruned_zero(step, {"actor": (state.actor_params, masks.actor), "critic": (state.critic_params, masks.critic),
+    cp.check_pruned_zero(step, {"actor": (state.actor_params, masks.actor), "critic": (state.critic_params, masks.critic),
                                 "target critic": (state.target_params, masks.critic)})
 
 
 def network_heads(actor: Actor, qf: QNetwork, obs_dim: int, action_dim: int) -> PerNetwork:
     """The output layers of actor and critics (kernel names), found from the networks' computation
-    (rp.output_layers), so that a layer added or renamed in Actor or QNetwork is still told from a head."""
+    (cp.output_layers), so that a layer added or renamed in Actor or QNetwork is still told from a head."""
     obs, action = jnp.zeros((1, obs_dim)), jnp.zeros((1, action_dim))
-    critic = rp.output_layers(qf, obs, action)
-    return PerNetwork(rp.output_layers(actor, obs), tuple(f"{m}/{k}" for m in ("qf1", "qf2") for k in critic))
+    critic = cp.output_layers(qf, obs, action)
+    return PerNetwork(cp.output_layers(actor, obs), tuple(f"{m}/{k}" for m in ("qf1", "qf2") for k in critic))
 
 
 # Training FLOPs as the sparse-training papers count them (RigL App. H, RLx2): forward passes of each
@@ -917,8 +924,8 @@ def adjust_dynamic_buffer(rb: ReplayBuffer, policy_mean_action, action_scale: np
 
 
 # --- The flags: their table, PlaD's two readings, the methods' defaults, the checks (before anything is written) --
-# Every flag of Args (the plumbing's from rp.PLUMBING_FLAGS): (its allowed values, a run_plumbing.RANGES key or
-# None; the part of the run it belongs to, a key of PARTS or None). run_plumbing.check_flags refuses a value out of
+# Every flag of Args (the plumbing's from PLUMBING_FLAGS): (its allowed values, a flags.RANGES key or
+# None; the part of the run it belongs to, a key of PARTS or None). flags.check_flags refuses a value out of
 # range, and a flag given to a part this run does not have (it would change nothing). A flag missing here fails
 # tests/test_house.py.
 FLAGS = {
@@ -945,26 +952,26 @@ FLAGS = {
     "dwr_gain": (None, "Eq. 4"), "dwr_heads": (None, "Eq. 4"),
     # evaluation and the plasticity metrics; the flags of the run plumbing (run folder, logging, checkpoints, W&B)
     "eval_freq": ("int>=0", None), "eval_episodes": ("int>0", "evaluations"), "capture_video": (None, None),
-    "video_freq": ("int>0", "videos"), "track_wsr_freq": ("int>=0", None), **rp.PLUMBING_FLAGS,
+    "video_freq": ("int>0", "videos"), "track_wsr_freq": ("int>=0", None), **PLUMBING_FLAGS,
 }
 PARTS = {  # a part of a run -> whether this run has it, and the line that refuses its flags when it has not
-    "pruning schedule": rp.Part(lambda a: a.prune_method in DENSE_TO_SPARSE, "{flags} set the pruning schedule of "
+    "pruning schedule": Part(lambda a: a.prune_method in DENSE_TO_SPARSE, "{flags} set the pruning schedule of "
                                 f"--prune-method {', '.join(DENSE_TO_SPARSE)}; {{method}} has none"),
-    "topology updates": rp.Part(lambda a: a.prune_method in DROP_AND_GROW, "{flags} set the topology updates of "
+    "topology updates": Part(lambda a: a.prune_method in DROP_AND_GROW, "{flags} set the topology updates of "
                                 f"--prune-method {', '.join(DROP_AND_GROW)}; {{method}} has none"),
-    "RLx2": rp.Part(lambda a: a.prune_method == "rlx2", "{flags} set{s} RLx2's multi-step target or dynamic buffer; "
+    "RLx2": Part(lambda a: a.prune_method == "rlx2", "{flags} set{s} RLx2's multi-step target or dynamic buffer; "
                     "use {it} with --prune-method rlx2"),
-    "dynamic buffer": rp.optional_part(lambda a: a.dynamic_buffer, "RLx2's dynamic buffer (--prune-method rlx2 --dynamic-buffer)"),
-    "memory reset": rp.optional_part(lambda a: a.memory_reset, "PlaD's memory reset", switch="--memory-reset"),
-    "DWR": rp.optional_part(lambda a: a.dwr, "PlaD's DWR", switch="--dwr"),
-    "Eq. 4": rp.optional_part(lambda a: a.dwr and a.dwr_form == "weights", "Eq. 4's rescaled weights (--dwr --dwr-form "
+    "dynamic buffer": optional_part(lambda a: a.dynamic_buffer, "RLx2's dynamic buffer (--prune-method rlx2 --dynamic-buffer)"),
+    "memory reset": optional_part(lambda a: a.memory_reset, "PlaD's memory reset", switch="--memory-reset"),
+    "DWR": optional_part(lambda a: a.dwr, "PlaD's DWR", switch="--dwr"),
+    "Eq. 4": optional_part(lambda a: a.dwr and a.dwr_form == "weights", "Eq. 4's rescaled weights (--dwr --dwr-form "
                               "weights)", why=" (the LayerNorm form has no gain and rescales no head)"),
-    "fixed temperature": rp.optional_part(lambda a: not a.autotune, "a fixed temperature (--no-autotune)"),
-    "autotuned temperature": rp.optional_part(lambda a: a.autotune, "the autotuned temperature (--autotune)"),
-    "evaluations": rp.Part(lambda a: a.eval_freq or a.eval_model, "{flags} set{s} the evaluations; --eval-freq 0 runs none"),
-    "videos": rp.Part(lambda a: a.capture_video, "{flags} set{s} which evaluations --capture-video records; "
+    "fixed temperature": optional_part(lambda a: not a.autotune, "a fixed temperature (--no-autotune)"),
+    "autotuned temperature": optional_part(lambda a: a.autotune, "the autotuned temperature (--autotune)"),
+    "evaluations": Part(lambda a: a.eval_freq or a.eval_model, "{flags} set{s} the evaluations; --eval-freq 0 runs none"),
+    "videos": Part(lambda a: a.capture_video, "{flags} set{s} which evaluations --capture-video records; "
                       "add --capture-video"),
-    **rp.PLUMBING_PARTS,
+    **PLUMBING_PARTS,
 }
 
 
@@ -1007,10 +1014,10 @@ def method_defaults(args: Args) -> dict:
 def resolve_args(args: Args) -> Args:
     """Fill the reading's and the method's defaults, then refuse bad input with one line naming the flag."""
     given, args = args, dataclasses.replace(args)  # the caller's object is left as it was
-    rp.check_types(args)  # (from Python: tyro checks the command line)
+    check_types(args)  # (from Python: tyro checks the command line)
     method = args.prune_method
     if args.plad_reading == "reference" and method not in DENSE_TO_SPARSE + ("dense",):
-        rp.fail(f"--plad-reading reference sets a pruning schedule and PlaD's components, for --prune-method "
+        fail(f"--plad-reading reference sets a pruning schedule and PlaD's components, for --prune-method "
                 f"{', '.join(DENSE_TO_SPARSE)} or dense, not {method}")
     args.plad_reading = args.plad_reading or (DEFAULT_PLAD_READING if method == "plad" else "text")
     if args.total_timesteps > 0:  # (a bad value is refused by the table)
@@ -1019,18 +1026,18 @@ def resolve_args(args: Args) -> Args:
         for name, value in defaults.items():
             if getattr(args, name) is None:
                 setattr(args, name, value)
-    rp.check_flags(FLAGS, PARTS, given, args)
-    rp.check_mujoco_env_id(args.env_id, args.capture_video)
+    check_flags(FLAGS, PARTS, given, args)
+    check_mujoco_env_id(args.env_id, args.capture_video)
     if args.capture_video and not args.eval_freq and not args.eval_model:
-        rp.fail("--capture-video records evaluation episodes; --eval-freq 0 runs none")
+        fail("--capture-video records evaluation episodes; --eval-freq 0 runs none")
     try:
         args.target_sparsity, args.prune_start, args.prune_end = cp.resolve_schedule(
             method, args.target_sparsity, args.total_timesteps, args.prune_start, args.prune_end, resumed=bool(args.resume))
     except ValueError as e:
-        rp.fail(str(e))
+        fail(str(e))
     if method in DROP_AND_GROW and not 0 < args.mask_update_end <= args.total_timesteps:
-        rp.fail(f"--mask-update-end must be in (0, --total-timesteps={args.total_timesteps}], got {args.mask_update_end}")
-    warnings = rp.check_run_flags(args, periodic=("eval_freq", "checkpoint_freq", "track_wsr_freq"))
+        fail(f"--mask-update-end must be in (0, --total-timesteps={args.total_timesteps}], got {args.mask_update_end}")
+    warnings = check_run_flags(args, periodic=("eval_freq", "checkpoint_freq", "track_wsr_freq"))
     warnings += check_memory_reset(args)
     if args.schedule_clock == "grad" and method in DENSE_TO_SPARSE:
         warnings += check_grad_clock(args)
@@ -1045,14 +1052,14 @@ def check_memory_reset(args: Args) -> list:
     warnings = []
     if args.memory_reset and args.memory_reset_interval <= args.collection_after_reset:
         if args.collection_counts_steps:
-            rp.fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
+            fail(f"--memory-reset-interval ({args.memory_reset_interval}) must be larger than --collection-after-reset "
                     f"({args.collection_after_reset})")
         warnings.append(f"warning: --collection-after-reset ({args.collection_after_reset}) is not below "
                         f"--memory-reset-interval ({args.memory_reset_interval}): every reset refills more transitions "
                         f"than the run takes between resets (the reference reading's interval is 20% of "
                         f"--total-timesteps; give a smaller --collection-after-reset or a longer run)")
     if args.memory_reset and args.collection_after_reset < max(args.batch_size, args.nstep):
-        rp.fail(f"--collection-after-reset ({args.collection_after_reset}) must be at least --batch-size ({args.batch_size})"
+        fail(f"--collection-after-reset ({args.collection_after_reset}) must be at least --batch-size ({args.batch_size})"
                 f"{f' and --nstep ({args.nstep})' if args.nstep > 1 else ''}: updates resume after a memory reset once the "
                 "buffer holds that many transitions, and every batch would sample a handful of them again and again")
     return warnings
@@ -1063,7 +1070,7 @@ def check_grad_clock(args: Args) -> list:
     most = gradient_steps_in_run(args)
     last = cp.last_prune_step(args.prune_start, args.prune_end, args.prune_freq, most)
     if last is None:
-        rp.fail(f"--schedule-clock grad: {most} gradient steps happen, before --prune-start ({args.prune_start}): "
+        fail(f"--schedule-clock grad: {most} gradient steps happen, before --prune-start ({args.prune_start}): "
                 f"the run would never prune; give a smaller --prune-start or a longer run")
     reached = cp.polynomial_sparsity(last, args.target_sparsity, args.prune_start, args.prune_end)
     if reached >= args.target_sparsity - 5e-4:  # (the reference reading at 1M: 0.9 to four decimals, no warning)
@@ -1093,10 +1100,10 @@ def gradient_steps_in_run(args) -> int:
 
 
 # --- What the run plumbing needs of this script, and what a SAC checkpoint holds -------------------------
-SCRIPT = rp.Script(
+SCRIPT = Script(
     file=os.path.basename(__file__), algorithm="sac", checkpoint_format=3,  # 3: one loop state (2: counters and loop apart)
     rows_dir="buffer", args_type=Args, resolve_args=resolve_args,
-    resumable_flags=rp.RESUMABLE_FLAGS + ("eval_freq", "track_wsr_freq", "capture_video", "video_freq"))
+    resumable_flags=RESUMABLE_FLAGS + ("eval_freq", "track_wsr_freq", "capture_video", "video_freq"))
 
 
 def checkpoint_payload(loop, state, masks, acting_weights, wsr_reference, obs, info, rb, diagnostics_rng, env,
@@ -1108,7 +1115,7 @@ def checkpoint_payload(loop, state, masks, acting_weights, wsr_reference, obs, i
         "wsr_reference": None if wsr_reference is None else to_dict(wsr_reference),
         "loop": vars(loop), "obs": obs,
         "pending_info": None if info is None else {k: np.asarray(v) for k, v in jax.device_get(info).items()},
-        "diagnostics_rng": rp.rng_state(diagnostics_rng), "env": rp.mujoco_env_state(env),
+        "diagnostics_rng": rng_state(diagnostics_rng), "env": mujoco_env_state(env),
         "eval_envs": eval_envs.rng_states(),
     }  # (the plumbing adds the buffer's counters and RNG, the step, the args, the format)
 
@@ -1125,8 +1132,8 @@ def restore_checkpoint(ckpt, agent, acting_weights, wsr_reference, loop, rb, dia
     if "train_flops" not in ckpt["loop"]:  # a checkpoint from before the FLOPs count
         loop.train_flops = float("nan")
     info = None if ckpt["pending_info"] is None else {k: jnp.asarray(v) for k, v in ckpt["pending_info"].items()}
-    rp.set_rng_state(diagnostics_rng, ckpt["diagnostics_rng"])
-    rp.restore_mujoco_env_state(env, ckpt["env"])
+    set_rng_state(diagnostics_rng, ckpt["diagnostics_rng"])
+    restore_mujoco_env_state(env, ckpt["env"])
     eval_envs.set_rng_states(ckpt["eval_envs"])
     run.restore_buffer(rb)  # (its rows, counters and RNG)
     return state, masks, acting_weights, wsr_reference, np.asarray(ckpt["obs"]), info
@@ -1134,8 +1141,8 @@ def restore_checkpoint(ckpt, agent, acting_weights, wsr_reference, loop, rb, dia
 
 def main(args: Args, named: Optional[set] = None) -> str:
     """Train one run (or continue one with --resume; `named`: the flags on its command line); returns its folder."""
-    return rp.main(SCRIPT, args, named, train, evaluate_saved_model)
+    return run_script(SCRIPT, args, named, train, evaluate_saved_model)
 
 
 if __name__ == "__main__":
-    main(rp.cli(Args), rp.flags_given(sys.argv[1:], Args))
+    main(cli(Args), flags_given(sys.argv[1:], Args))

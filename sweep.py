@@ -31,8 +31,8 @@ from typing import Annotated, Dict, List, Literal, Optional, Tuple
 
 import tyro
 
-from cli_help import cli, resolved
-from safe_files import LinkRefused, open_append, refuse_link, save_atomic
+from plad_utils.cli_help import cli, resolved
+from plad_utils.safe_files import LinkRefused, open_append, refuse_link, save_atomic
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SAC, DQN = "plad_sac_jax.py", "plad_dqn_jax.py"
@@ -292,7 +292,7 @@ def expand(args: Args, extra: List[str]) -> List[Run]:
 
 
 def copied_algorithm(path: str) -> str:
-    """Which original a copied script is a copy of (its run_plumbing.Script's algorithm), or one line."""
+    """Which original a copied script is a copy of (its plad_utils.run.Script's algorithm), or one line."""
     if not (path.endswith(".py") and os.path.isfile(path)):
         fail(f"--script {path!r} is not a Python file (a copy of {SAC} or {DQN})")
     name = os.path.basename(path)[:-len(".py")]
@@ -303,7 +303,7 @@ def copied_algorithm(path: str) -> str:
     with open(path, errors="replace") as f:
         found = re.search(r'algorithm="(sac|dqn)"', f.read())
     if found is None:
-        fail(f"--script {path!r} defines no run_plumbing.Script with algorithm=\"sac\" or \"dqn\": copy {SAC} or {DQN} "
+        fail(f"--script {path!r} defines no plad_utils.run.Script with algorithm=\"sac\" or \"dqn\": copy {SAC} or {DQN} "
              "and keep its SCRIPT")
     return {"sac": SAC, "dqn": DQN}[found.group(1)]
 
@@ -362,7 +362,7 @@ def plan(run: Run, sweep_dir: str, args: Args) -> Tuple[str, List[str]]:
 
 
 def writer_of(run_dir: str) -> Optional[str]:
-    """Who holds the run folder's writer lock (run_plumbing.hold_lock), or None: a live training process of an
+    """Who holds the run folder's writer lock (plad_utils.run.hold_lock), or None: a live training process of an
     earlier sweep (its parent killed) still writing it."""
     import fcntl
 
@@ -484,7 +484,7 @@ class Status:
 
 def run_env() -> dict:
     """The runs' environment: this one, with the repository on PYTHONPATH (a copied script kept elsewhere
-    imports run_plumbing.py and the other modules from here)."""
+    imports plad_utils and the other modules from here)."""
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([HERE] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     return env

@@ -30,14 +30,16 @@ import tyro
 from flax import serialization
 from tyro.conf import Positional
 
-import cli_help
 import common_prune as cp
 import plasticity as pl
 import plad_dqn_jax as dqn
 import plad_sac_jax as sac
-import replay_buffers
-import run_plumbing as rp
-from safe_files import save_atomic
+from plad_utils import buffers, cli_help
+from plad_utils.checkpoints import DamagedCheckpoint, read_checkpoint
+from plad_utils.events import SummaryWriter
+from plad_utils.mujoco_envs import gym_make
+from plad_utils.run import hold_lock, release_lock
+from plad_utils.safe_files import save_atomic
 
 SCRIPTS = {"sac": sac, "dqn": dqn}  # the checkpoint's "algorithm" -> the script that wrote it
 # Flags that never make two runs different configurations (seeds, bookkeeping, logging, output)
@@ -88,8 +90,8 @@ def check_checkpoints(paths: List[str]):
 
 def read_raw(path: str) -> dict:
     try:
-        return rp.read_checkpoint(path)  # (the two scripts' readers are one text: either reads both)
-    except rp.DamagedCheckpoint as e:
+        return read_checkpoint(path)  # (the two scripts' readers are one text: either reads both)
+    except DamagedCheckpoint as e:
         fail(str(e))
 
 
@@ -100,7 +102,7 @@ def sac_heads(args) -> "sac.PerNetwork":
 
 @functools.lru_cache(maxsize=None)
 def _sac_heads(env_id: str, hidden_dim: int, activation: str, layer_norm: bool) -> "sac.PerNetwork":
-    env = rp.gym_make(env_id)
+    env = gym_make(env_id)
     obs_dim, action_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
     env.close()
     return sac.network_heads(sac.Actor(action_dim, hidden_dim, activation, layer_norm),
@@ -114,7 +116,7 @@ def _dqn_heads(env_id: str, activation: str) -> tuple:
     obs = np.zeros((1, *env.observation_space.shape), np.uint8)
     q_network = dqn.QNetwork(int(env.action_space.n), activation)
     env.close()
-    return rp.output_layers(q_network, obs)
+    return cp.output_layers(q_network, obs)
 
 
 def load_checkpoint(path: str, raw: Optional[dict] = None) -> Checkpoint:
@@ -344,12 +346,12 @@ def curves(runs: RUNS, k: int = 1, out: PLOTS_OUT = None, batch_size: int = 256,
     for r in runs:
         check_enough_checkpoints(r, k)
     out_dir = writable_outputs(runs, out)
-    held = [rp.hold_lock(r) for r in runs]  # it writes into each run folder: never beside a live training
+    held = [hold_lock(r) for r in runs]  # it writes into each run folder: never beside a live training
     try:
         all_rows = [run_curves(r, k, batch_size, seed) for r in runs]  # everything is read before anything is written
         for run_dir, rows in zip(runs, all_rows):
             write_csv(os.path.join(run_dir, "curves.csv"), rows, ["step", "network", "layer", "metric", "value"])
-            writer = rp.SummaryWriter(os.path.join(run_dir, "probe"))
+            writer = SummaryWriter(os.path.join(run_dir, "probe"))
             for r in rows:
                 suffix = "" if r["layer"] == "model" else f"/{r['layer']}"
                 tag = "wsr" if r["metric"] == "wsr_sum" else r["metric"]
@@ -378,7 +380,7 @@ def curves(runs: RUNS, k: int = 1, out: PLOTS_OUT = None, batch_size: int = 256,
         print(f"wrote curves.csv and probe/ TensorBoard scalars per run; {', '.join(written)} in {out_dir}")
     finally:
         for fd in held:
-            rp.release_lock(fd)
+            release_lock(fd)
 
 
 # --- plasticity ---------------------------------------------------------------------
@@ -394,7 +396,7 @@ def fixed_batch(raw: dict, run_dir: str, algorithm: str, size: int, seed: int):
         if raw.get("probe_batch") is None:
             fail(f"run folder {run_dir!r}: the newest checkpoint has no probe batch (it is drawn at the first "
                  "--track-wsr-freq step)")
-        return replay_buffers.FrameBatch(**{k: np.asarray(v) for k, v in raw["probe_batch"].items()})
+        return buffers.FrameBatch(**{k: np.asarray(v) for k, v in raw["probe_batch"].items()})
     files = raw["buffer"]["files"]
     if not files:
         fail(f"run folder {run_dir!r}: the newest checkpoint's buffer is empty")
@@ -403,13 +405,13 @@ def fixed_batch(raw: dict, run_dir: str, algorithm: str, size: int, seed: int):
         path = os.path.join(run_dir, "checkpoints", sac.SCRIPT.rows_dir, f)
         try:
             with np.load(path, allow_pickle=False) as saved:  # (an object array, which would unpickle, is refused)
-                for k in replay_buffers.Batch._fields:
+                for k in buffers.Batch._fields:
                     rows.setdefault(k, []).append(np.asarray(saved[k], np.float32))
         except (OSError, ValueError, KeyError) as e:
             fail(f"the buffer file {path} cannot be read ({type(e).__name__}: {e})")
     rows = {k: np.concatenate(v) for k, v in rows.items()}
     pick = np.random.default_rng(seed).choice(len(rows["obs"]), min(size, len(rows["obs"])), replace=False)
-    return replay_buffers.Batch(**{k: v[pick] for k, v in rows.items()})
+    return buffers.Batch(**{k: v[pick] for k, v in rows.items()})
 
 
 def make_agent(algorithm: str, args, batch, raw: dict):
@@ -417,7 +419,7 @@ def make_agent(algorithm: str, args, batch, raw: dict):
     if algorithm == "dqn":
         n_actions = int(np.asarray(raw["state"]["q_params"]["params"]["q_head"]["kernel"]).shape[-1])
         return dqn.make_dqn(args, n_actions, np.asarray(batch.obs[0]))
-    space = rp.gym_make(args.env_id).action_space  # SAC's action scale enters the actor's loss
+    space = gym_make(args.env_id).action_space  # SAC's action scale enters the actor's loss
     return sac.make_sac(args, batch.obs.shape[-1], space.shape[0], (space.high - space.low) / 2.0,
                         (space.high + space.low) / 2.0)
 
@@ -489,12 +491,12 @@ def plasticity(runs: RUNS, batch_size: int = 256, seed: int = 0, out: PLOTS_OUT 
     for r in runs:
         check_checkpoints(checkpoint_paths(r))
     out_dir = writable_outputs(runs, out)
-    held = [rp.hold_lock(r) for r in runs]  # (as curves: plasticity.csv and probe/ go into each run folder)
+    held = [hold_lock(r) for r in runs]  # (as curves: plasticity.csv and probe/ go into each run folder)
     try:
         all_rows = [run_plasticity(r, batch_size, seed) for r in runs]  # everything is read before anything is written
         for run_dir, rows in zip(runs, all_rows):
             write_csv(os.path.join(run_dir, "plasticity.csv"), rows, ["step", "network", "layer", "metric", "value"])
-            writer = rp.SummaryWriter(os.path.join(run_dir, "probe"))
+            writer = SummaryWriter(os.path.join(run_dir, "probe"))
             for r in rows:
                 writer.add_scalar("probe/" + pl.plasticity_tag(r["metric"], r["network"], "" if r["layer"] == "model"
                                                                else r["layer"])[len("plasticity/"):], r["value"], r["step"])
@@ -510,7 +512,7 @@ def plasticity(runs: RUNS, batch_size: int = 256, seed: int = 0, out: PLOTS_OUT 
         print(f"wrote plasticity.csv and probe/ TensorBoard scalars per run; plasticity.png in {out_dir}")
     finally:
         for fd in held:
-            rp.release_lock(fd)
+            release_lock(fd)
 
 
 # --- feasible -----------------------------------------------------------------------
@@ -532,7 +534,7 @@ def evaluate_ratios(ckpt: Checkpoint, ratios: List[float], episodes: int, max_st
     stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs),
                                      *[prune_one_shot(ckpt.networks[POLICY[ckpt.algorithm]], r) for r in ratios])
     if ckpt.algorithm == "sac":
-        envs = gym.vector.SyncVectorEnv([lambda: rp.gym_make(args.env_id) for _ in range(n)])
+        envs = gym.vector.SyncVectorEnv([lambda: gym_make(args.env_id) for _ in range(n)])
         space = envs.single_action_space
         scale, bias = (space.high - space.low) / 2.0, (space.high + space.low) / 2.0
         actor = sac.Actor(int(np.prod(space.shape)), args.hidden_dim, args.activation, sac.has_layer_norm(args), args.dwr_eps)

@@ -26,7 +26,9 @@ from flax import serialization
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import plad_dqn_jax as dqn  # noqa: E402
 import plad_sac_jax as sac  # noqa: E402
-import run_plumbing as rp  # noqa: E402
+from plad_utils.checkpoints import ring_pieces  # noqa: E402
+from plad_utils.run import cpu_model  # noqa: E402
+from plad_utils.safe_files import save_atomic  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -47,12 +49,12 @@ class Bench:
 
 def time_write(path: str, data: bytes) -> float:
     t0 = time.perf_counter()
-    rp.save_atomic(path, data)
+    save_atomic(path, data)
     return time.perf_counter() - t0
 
 
 def main(b: Bench):
-    print(f"machine: {rp.cpu_model()}")
+    print(f"machine: {cpu_model()}")
     for env_id in b.env_ids:
         env = gym.make(env_id)
         obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -72,7 +74,7 @@ def main(b: Bench):
             for n in b.rows:
                 t0 = time.perf_counter()
                 path = os.path.join(tmp, f"rows_{n}.npz")
-                rp.save_atomic(path, lambda f: np.savez(f, **rb.rows(rb.written - n, rb.written)))
+                save_atomic(path, lambda f: np.savez(f, **rb.rows(rb.written - n, rb.written)))
                 t_rows = time.perf_counter() - t0
                 total = t_params + t_rows
                 line = f"{env_id}: {n:>9,d} buffer rows: {os.path.getsize(path) / 1e6:7.1f} MB, written in {t_rows:.2f} s"
@@ -96,9 +98,9 @@ def dqn_memory(b: Bench):
         with tempfile.TemporaryDirectory(dir=".") as tmp:
             for n in sorted({min(b.checkpoint_freq, capacity), capacity}):
                 t0, size = time.perf_counter(), 0
-                for a, c in rp.ring_pieces(rb.next_slot - n, rb.next_slot, capacity):
+                for a, c in ring_pieces(rb.next_slot - n, rb.next_slot, capacity):
                     path = os.path.join(tmp, f"rows_{a}_{c}.npz")
-                    rp.save_atomic(path, lambda f: np.savez(f, **rb.rows(a, c)))
+                    save_atomic(path, lambda f: np.savez(f, **rb.rows(a, c)))
                     size += os.path.getsize(path)
                     os.remove(path)
                 print(f"DQN frame memory of {capacity:,d} ({rb.nbytes / 1e9:.2f} GB, peak RSS {rss:.2f} GB): "

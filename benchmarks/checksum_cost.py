@@ -15,7 +15,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import plad_sac_jax as sac  # noqa: E402
-import run_plumbing as rp  # noqa: E402
+from plad_utils.checkpoints import checkpoint_bytes  # noqa: E402
+from plad_utils.safe_files import save_atomic  # noqa: E402
 from flax import serialization  # noqa: E402
 args = sac.resolve_args(sac.Args(env_id="Ant-v4"))
 agent = sac.make_sac(args, 27, 8, np.ones(8), np.zeros(8))
@@ -26,13 +27,13 @@ def timed(f, n=3):
     for _ in range(n):
         t = time.perf_counter(); f(); ts.append(time.perf_counter() - t)
     return min(ts)
-plain = timed(lambda: rp.save_atomic(os.path.join(d, "p.msgpack"), serialization.msgpack_serialize(payload)))
-crc = timed(lambda: rp.save_atomic(os.path.join(d, "c.msgpack"), rp.checkpoint_bytes(payload)))
+plain = timed(lambda: save_atomic(os.path.join(d, "p.msgpack"), serialization.msgpack_serialize(payload)))
+crc = timed(lambda: save_atomic(os.path.join(d, "c.msgpack"), checkpoint_bytes(payload)))
 rb = sac.ReplayBuffer(1_000_000, 27, 8, 0)
 rb.written = rb.size = 1_000_000
 for k in rb.FIELDS: getattr(rb, k)[:] = np.random.default_rng(0).standard_normal(getattr(rb, k).shape)
 path = os.path.join(d, "rows.npz")
-write = timed(lambda: rp.save_atomic(path, lambda f: np.savez(f, **rb.rows(0, 1_000_000))), n=2)
+write = timed(lambda: save_atomic(path, lambda f: np.savez(f, **rb.rows(0, 1_000_000))), n=2)
 size = os.path.getsize(path)
 test = timed(lambda: zipfile.ZipFile(path).testzip(), n=2)
 load = timed(lambda: dict(np.load(path)), n=2)

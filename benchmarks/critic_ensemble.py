@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import plad_sac_jax as sac  # noqa: E402
-import run_plumbing as rp  # noqa: E402
+from plad_utils.run import cpu_model  # noqa: E402
 
 
 @jax.custom_vjp
@@ -81,7 +81,7 @@ def main():
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--iters", type=int, default=200, help="calls per timed block")
     flags = parser.parse_args()
-    model = rp.cpu_model()
+    model = cpu_model()
     print(f"machine: {model}; cores this process may use: {len(os.sched_getaffinity(0))}; {jax.devices()}")
     obs = jax.random.normal(jax.random.PRNGKey(1), (256, 17))
     act = jax.random.normal(jax.random.PRNGKey(2), (256, 6))

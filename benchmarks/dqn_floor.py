@@ -24,8 +24,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import plad_dqn_jax as dqn  # noqa: E402
-from replay_buffers import FrameReplayMemory  # noqa: E402
-import run_plumbing as rp  # noqa: E402
+from plad_utils.buffers import FrameReplayMemory  # noqa: E402
+from plad_utils.run import cpu_model  # noqa: E402
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--rounds", type=int, default=5, help="rounds (medians are reported)")
@@ -33,7 +33,7 @@ parser.add_argument("--updates", type=int, default=50, help="updates timed per r
 parser.add_argument("--steps", type=int, default=400, help="env steps timed per round for the shares")
 parser.add_argument("--no-env", action="store_true", help="random frames, no env and no shares (no OpenCV needed)")
 flags = parser.parse_args()
-model = rp.cpu_model()
+model = cpu_model()
 print(f"machine: {model}; {jax.devices()}")
 
 

@@ -27,13 +27,13 @@ import numpy as np
 from jax import lax
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import run_plumbing as rp  # noqa: E402
+from plad_utils.run import cpu_model  # noqa: E402
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (medians and ranges are reported)")
 parser.add_argument("--calls", type=int, default=30, help="gradient calls timed per variant and round")
 flags = parser.parse_args()
-model = rp.cpu_model()
+model = cpu_model()
 print(f"machine: {model}; {jax.devices()}")
 
 BATCH = 32

@@ -36,8 +36,8 @@ import tyro
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-from replay_buffers import FrameReplayMemory  # noqa: E402
-import run_plumbing as rp  # noqa: E402
+from plad_utils.buffers import FrameReplayMemory  # noqa: E402
+from plad_utils.run import cpu_model  # noqa: E402
 
 # Runs a training script as `python script.py ...` would, and prints its wall time. ale-py 0.9 and
 # newer register the Atari ids with gymnasium when imported; CleanRL's script does not import it.
@@ -127,7 +127,7 @@ def main(bench: Bench):
     if bench.vs_cleanrl and not os.path.isfile(os.path.join(bench.cleanrl_dir, "cleanrl", "dqn_atari_jax.py")):
         raise SystemExit(f"error: --cleanrl-dir: no cleanrl/dqn_atari_jax.py in {bench.cleanrl_dir!r} "
                          "(git clone https://github.com/vwxyzjn/cleanrl there)")
-    model = rp.cpu_model()
+    model = cpu_model()
     print(f"machine: {model}; cores this process may use: {len(os.sched_getaffinity(0))}", flush=True)
     memory = FrameReplayMemory(1_000_000)  # numpy allocates lazily: nothing is touched here
     print(f"replay memory at 1M transitions: {memory.nbytes / 1e9:.2f} GB, "

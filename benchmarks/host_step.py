@@ -24,7 +24,7 @@ import tyro
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import sac_sps  # noqa: E402
 from sac_sps import sac  # noqa: E402
-import run_plumbing as rp  # noqa: E402
+from plad_utils.run import cpu_model  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -111,7 +111,7 @@ def main(bench: Bench):
         raise SystemExit(f"error: --methods {' '.join(unknown)}: not one of {', '.join(sac_sps.BENCH_METHODS)}")
     if bench.rounds < 1 or bench.calls < 1:
         raise SystemExit(f"error: --rounds and --calls must be >= 1, got {bench.rounds} and {bench.calls}")
-    model = rp.cpu_model()
+    model = cpu_model()
     print(f"machine: {model}, {os.cpu_count()} cores, cores usable here {sorted(os.sched_getaffinity(0))}; "
           f"{bench.env_id}, {bench.rounds} rounds of {bench.calls} calls", flush=True)
     steps = {m: Step(m, bench.env_id) for m in bench.methods}

@@ -17,20 +17,20 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import common_prune as cp  # noqa: E402
 import plad_sac_jax as sac  # noqa: E402
-import replay_buffers  # noqa: E402
-import run_plumbing as rp  # noqa: E402
+from plad_utils import buffers  # noqa: E402
+from plad_utils.run import cpu_model  # noqa: E402
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (the median is reported)")
 parser.add_argument("--updates", type=int, default=200, help="updates timed per round")
 flags = parser.parse_args()
-model = rp.cpu_model()
+model = cpu_model()
 print(f"machine: {model}; {jax.devices()}")
 
 obs_dim, act_dim = 11, 3
 args = sac.resolve_args(sac.Args(env_id="Hopper-v4", prune_method="plad"))
 rng = np.random.default_rng(0)
-batch = replay_buffers.Batch(rng.standard_normal((256, obs_dim), np.float32), rng.uniform(-1, 1, (256, act_dim)).astype(np.float32),
+batch = buffers.Batch(rng.standard_normal((256, obs_dim), np.float32), rng.uniform(-1, 1, (256, act_dim)).astype(np.float32),
                              rng.standard_normal(256).astype(np.float32), rng.standard_normal((256, obs_dim), np.float32),
                              np.zeros(256, np.float32), np.zeros(256, np.float32))
 keep_pruned = cp.keep_pruned
@@ -72,7 +72,7 @@ _, state, acting = time_updates(agent, state, masks)
 start = time.perf_counter()
 for _ in range(20):
     sac.check_pruned_zero(state, masks, 1)
-    rp.check_acting_weights(1, acting, agent.used_weights_of(state, masks)[0], "")
+    cp.check_acting_weights(1, acting, agent.used_weights_of(state, masks)[0], "")
 checks = (time.perf_counter() - start) / 20
 window = args.log_freq * np.median(times["keep_pruned (now)"])
 print(f"the --log-freq checks: {1e3 * checks:.2f} ms each, {100 * checks / window:.2f}% of a --log-freq window's "

@@ -16,15 +16,15 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import plasticity as pl  # noqa: E402
-import replay_buffers  # noqa: E402
+from plad_utils import buffers  # noqa: E402
 import plad_sac_jax as sac  # noqa: E402
-import run_plumbing as rp  # noqa: E402
+from plad_utils.run import cpu_model  # noqa: E402
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (the median is reported)")
 parser.add_argument("--updates", type=int, default=200, help="updates timed per round")
 flags = parser.parse_args()
-model = rp.cpu_model()
+model = cpu_model()
 print(f"machine: {model}; {jax.devices()}")
 
 SHAPES = {"Hopper-v4": (11, 3), "Ant-v4": (27, 8)}
@@ -35,7 +35,7 @@ for env, (obs_dim, act_dim) in SHAPES.items():
         args = sac.resolve_args(sac.Args(env_id=env, **kw))
         agent = sac.make_sac(args, obs_dim, act_dim, np.ones(act_dim), np.zeros(act_dim))
         rng = np.random.default_rng(0)
-        batch = replay_buffers.Batch(rng.standard_normal((256, obs_dim), np.float32), rng.uniform(-1, 1, (256, act_dim)).astype(np.float32),
+        batch = buffers.Batch(rng.standard_normal((256, obs_dim), np.float32), rng.uniform(-1, 1, (256, act_dim)).astype(np.float32),
                           rng.standard_normal(256).astype(np.float32), rng.standard_normal((256, obs_dim), np.float32),
                           np.zeros(256, np.float32), np.zeros(256, np.float32))
         state, masks = agent.state, agent.masks

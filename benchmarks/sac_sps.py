@@ -48,7 +48,7 @@ import tyro
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import common_prune as cp  # noqa: E402
 import plad_sac_jax as sac  # noqa: E402
-import run_plumbing as rp  # noqa: E402
+from plad_utils.run import cpu_model  # noqa: E402
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
 
 
@@ -205,7 +205,7 @@ def main(bench: Bench):
     total = learning_starts + bench.learning_steps
     methods = tuple(dict.fromkeys(bench.methods))
     results = {m: {"update/s": [], "loop SPS": []} for m in methods}
-    model = rp.cpu_model()
+    model = cpu_model()
     print(f"machine: {model}; cores this process may use: {len(os.sched_getaffinity(0))}; {jax.devices()}", flush=True)
     # update-only: both agents built once, then short blocks alternated many times (drift-proof)
     timers = {m: update_timer(method_args(m, bench.env_id, total, learning_starts)) for m in methods}

@@ -4,7 +4,7 @@
 Sizes: the actor's dense float32 arrays as flax msgpack (its part of the .cleanrl_model), the
 bitmask + values .sparse.npz that --save-model writes, and the same kernels as CSR (int16 column
 indices) for comparison. Latency of the deterministic action at batch 1 and 256: the jitted JAX
-actor (with its host copy), the dense numpy actor and the sparse (CSR) numpy actor of sparse_actor.py.
+actor (with its host copy), the dense numpy actor and the sparse (CSR) numpy actor of plad_utils/sparse_actor.py.
 Median of interleaved rounds; pin it (taskset -c 1).
 
     python benchmarks/sparse_actor.py [--rounds 5]
@@ -24,13 +24,13 @@ from flax import serialization
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import common_prune as cp  # noqa: E402
 import plad_sac_jax as sac  # noqa: E402
-import run_plumbing as rp  # noqa: E402
-import sparse_actor  # noqa: E402
+from plad_utils.run import cpu_model  # noqa: E402
+from plad_utils import sparse_actor  # noqa: E402
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (the median is reported)")
 flags = parser.parse_args()
-model = rp.cpu_model()
+model = cpu_model()
 print(f"machine: {model}; {jax.devices()}")
 
 

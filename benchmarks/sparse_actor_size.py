@@ -16,13 +16,13 @@ import tempfile
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import run_plumbing as rp  # noqa: E402
-import sparse_actor  # noqa: E402
+from plad_utils.checkpoints import read_checkpoint  # noqa: E402
+from plad_utils import sparse_actor  # noqa: E402
 
 
 def measure(run_dir: str) -> dict:
     newest = sorted(glob.glob(os.path.join(run_dir, "checkpoints", "step_*.msgpack")))[-1]
-    ckpt = rp.read_checkpoint(newest)
+    ckpt = read_checkpoint(newest)
     args = json.loads(ckpt["args"])
     params = ckpt["acting_weights"]["params"]
     dense = sum(np.asarray(leaf).size * 4 for layer in params.values() for leaf in layer.values())

@@ -27,7 +27,7 @@ from jax.profiler import ProfileData
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sac_sps  # noqa: E402  (benchmarks/ is on sys.path when this file runs)
-import run_plumbing as rp  # noqa: E402
+from plad_utils.run import cpu_model  # noqa: E402
 
 
 @dataclasses.dataclass
@@ -105,7 +105,7 @@ def profile_once(run, iters: int) -> tuple:
 
 
 def main(p: Profile):
-    print(f"machine: {rp.cpu_model()}; jax {jax.__version__}; {p.env_id}; {p.iters} updates x {p.rounds} rounds per method")
+    print(f"machine: {cpu_model()}; jax {jax.__version__}; {p.env_id}; {p.iters} updates x {p.rounds} rounds per method")
     built = {m: build(m, p.env_id) for m in p.methods}
     walls, kernels = collections.defaultdict(list), collections.defaultdict(list)
     for _ in range(p.rounds):

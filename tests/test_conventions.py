@@ -65,7 +65,7 @@ def test_capture_video_records_every_video_freq_th_evaluation_and_eval_model_rea
     assert evaluated.returncode == 0, evaluated.stderr[-2000:]
     line = evaluated.stdout.strip().splitlines()[-1]
     assert "InvertedPendulum-v4, 3 episodes: return" in line and " ± " in line and "sparsity actor 0.000" not in line
-    import sparse_actor
+    from plad_utils import sparse_actor
     assert f"sparsity actor {sparse_actor.file_sparsity(str(tmp_path / 'r' / 'plad_sac_jax.sparse.npz')):.3f}," in line
     missing = script("--eval-model", str(tmp_path / "nope.cleanrl_model"))
     assert missing.returncode != 0 and missing.stderr.strip().splitlines()[-1].startswith("error: --eval-model")

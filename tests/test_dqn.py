@@ -11,7 +11,7 @@ from flax import serialization
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import plad_dqn_jax as dqn
-import run_plumbing as rp
+from plad_utils.checkpoints import read_checkpoint
 
 
 def collect(env, rb, steps, seed=0):
@@ -129,10 +129,10 @@ def test_end_to_end_trains_prunes_and_logs_plasticity(tmp_path):
     assert zeros / sum(k.size for k in kernels) == pytest.approx(0.9, abs=0.002)
     ckpts = sorted(glob.glob(os.path.join(run_dir, "checkpoints", "*.msgpack")))
     assert [os.path.basename(c) for c in ckpts] == [f"step_{s:08d}.msgpack" for s in (175, 350, 525, 700)]
-    ckpt = rp.read_checkpoint(ckpts[-1])
+    ckpt = read_checkpoint(ckpts[-1])
     assert ckpt["algorithm"] == "dqn" and ckpt["probe_gradients"] is not None
     # the online WSR at 700 (k = 175) against Eq. 2 computed here from the two checkpoints' weights
-    old = rp.read_checkpoint(ckpts[-2])
+    old = read_checkpoint(ckpts[-2])
     kernels = lambda c: [v["kernel"] for v in c["state"]["q_params"]["params"].values()]  # noqa: E731
     per_layer = [np.mean(np.abs(new) < np.abs(prev)) for new, prev in zip(kernels(ckpt), kernels(old))]
     # every k steps after the first (the reference), the memory reset's step at 350 included: it was skipped,
@@ -154,7 +154,7 @@ def test_dqn_speed_benchmark_runs_what_it_says():
     as a failed benchmark; a memory reset (updates paused) or pruning inside the measured phase would inflate or
     deflate PlaD's SPS. Each command must parse, and PlaD's must be at 0.9 and without a reset in the run."""
     import importlib.util
-    import cli_help
+    from plad_utils import cli_help
     spec = importlib.util.spec_from_file_location("dqn_sps", os.path.join(os.path.dirname(dqn.__file__), "benchmarks", "dqn_sps.py"))
     bench_module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench_module)

@@ -8,13 +8,18 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 
 import plad_dqn_jax as dqn
 import plad_sac_jax as sac
-import run_plumbing as rp
+import plad_utils.run
+from plad_utils.checkpoints import checkpoint_bytes, newest_complete_checkpoint, read_checkpoint
+from plad_utils.events import Clock
+from plad_utils.flags import flags_given, resume_args
+from plad_utils.safe_files import save_atomic
 import sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -51,7 +56,7 @@ def fake_run(tmp_path, module, step: int, **args) -> str:
     ckpt_dir.mkdir(parents=True)
     payload = {"format_version": module.SCRIPT.checkpoint_format, "algorithm": module.SCRIPT.algorithm, "step": step,
                "args": json.dumps(stored), "buffer": {"files": []}}
-    (ckpt_dir / f"step_{step:08d}.msgpack").write_bytes(rp.checkpoint_bytes(payload))
+    (ckpt_dir / f"step_{step:08d}.msgpack").write_bytes(checkpoint_bytes(payload))
     return str(tmp_path / "run")
 
 
@@ -84,7 +89,7 @@ def test_resume_accepts_the_runs_own_values_and_resumable_flags():
     stored = dataclasses.asdict(sac.resolve_args(sac.Args(env_id="Hopper-v4", prune_method="dense", total_timesteps=1500,
                                                           learning_starts=200)))
     given = sac.Args(resume="r", prune_method="dense", total_timesteps=3000, log_freq=50)
-    merged = rp.resume_args(sac.SCRIPT, given, stored, named={"resume", "prune_method", "total_timesteps", "log_freq"})
+    merged = resume_args(sac.SCRIPT, given, stored, named={"resume", "prune_method", "total_timesteps", "log_freq"})
     assert (merged.prune_method, merged.total_timesteps, merged.log_freq, merged.learning_starts) == ("dense", 3000, 50, 200)
 
 
@@ -99,7 +104,7 @@ def test_a_run_stored_at_target_sparsity_0_still_resumes(which, method):
 
 
 def test_flags_given_tells_a_flag_at_its_default_from_one_not_given():
-    assert rp.flags_given(["--prune-method", "plad", "--no-dwr", "--seed=3", "--resume", "r"], sac.Args) == \
+    assert flags_given(["--prune-method", "plad", "--no-dwr", "--seed=3", "--resume", "r"], sac.Args) == \
         {"prune_method", "dwr", "seed", "resume"}
 
 
@@ -163,7 +168,7 @@ def test_a_pickle_in_a_dqn_checkpoint_never_runs(tmp_path):
         payload = {"format_version": version, "algorithm": "dqn", "step": 1000, "args": json.dumps(stored),
                    "buffer": {"files": []}, "host_state": pickle.dumps(Marker(marker)),
                    "env": {"ale": pickle.dumps(Marker(marker))}}
-        (ckpts / "step_00001000.msgpack").write_bytes(rp.checkpoint_bytes(payload))
+        (ckpts / "step_00001000.msgpack").write_bytes(checkpoint_bytes(payload))
         out = run("plad_dqn_jax.py", "--resume", str(tmp_path / "run"))  # (ALE prints its banner on stderr first)
         assert out.returncode != 0 and "Traceback" not in out.stderr, out.stderr[-3000:]
         assert out.stderr.strip().splitlines()[-1].startswith("error: --resume: checkpoint"), out.stderr[-3000:]
@@ -211,7 +216,7 @@ def test_a_second_writer_of_a_run_folder_is_refused_and_a_killed_one_is_not(tmp_
     """Two --resume of one folder both trained to the end, writing the same files; a sweep's orphaned worker
     and the rerun's resume did the same. The folder's lock is held by a live process only."""
     r = copy_of(tiny_run, tmp_path)
-    holder = subprocess.Popen([sys.executable, "-c", "import run_plumbing as rp, sys, time; rp.hold_lock(sys.argv[1]); "
+    holder = subprocess.Popen([sys.executable, "-c", "from plad_utils.run import hold_lock; import sys, time; hold_lock(sys.argv[1]); "
                                "print('held', flush=True); time.sleep(120)", str(r)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     assert holder.stdout.readline().strip() == "held"
     out = run("plad_sac_jax.py", "--resume", str(r))
@@ -228,20 +233,20 @@ def test_a_full_disk_at_the_end_keeps_the_run_and_a_resume_writes_the_model(tmp_
     checkpoint at the last step (written with --save-model) is intact, and --resume writes the model."""
     import tyro
     args = tyro.cli(sac.Args, args=TINY_SAC + ["--runs-dir", str(tmp_path), "--run-name", "full"])
-    real = rp.save_atomic
+    real = save_atomic
 
     def full_at_the_model(path, data):
         if path.endswith(".cleanrl_model"):
             raise OSError(28, "No space left on device")
         return real(path, data)
 
-    monkeypatch.setattr(rp, "save_atomic", full_at_the_model)
+    monkeypatch.setattr(plad_utils.run, "save_atomic", full_at_the_model)
     with pytest.raises(SystemExit) as exc:
         sac.main(args)
     message = str(exc.value)
     assert message.startswith("error: the end of the run could not be written") and "step_00000600.msgpack" in message
     assert "\n" not in message and not (tmp_path / "full" / "done.json").exists()
-    monkeypatch.setattr(rp, "save_atomic", real)
+    monkeypatch.setattr(plad_utils.run, "save_atomic", real)
     sac.main(sac.Args(resume=str(tmp_path / "full")), named={"resume"})
     assert (tmp_path / "full" / "plad_sac_jax.cleanrl_model").exists() and (tmp_path / "full" / "done.json").exists()
 
@@ -298,13 +303,13 @@ def test_a_checkpoint_that_cannot_be_opened_is_refused_not_skipped(tmp_path):
     file that open() refuses.)"""
     (tmp_path / "checkpoints" / "step_00000200.msgpack").mkdir(parents=True)
     with pytest.raises(SystemExit) as exc:
-        rp.newest_complete_checkpoint(str(tmp_path), sac.SCRIPT)
+        newest_complete_checkpoint(str(tmp_path), sac.SCRIPT)
     assert "cannot be opened" in str(exc.value) and "left as it is" in str(exc.value)
 
 
 def test_report_lists_a_run_whose_events_cannot_be_read(tmp_path, monkeypatch):
     """report.py on an unreadable events file ended in a PermissionError traceback."""
-    import report
+    from plad_utils import report_runs
     run_dir = tmp_path / "r"
     run_dir.mkdir()
     (run_dir / "args.json").write_text(json.dumps(dataclasses.asdict(sac.resolve_args(sac.Args(
@@ -313,9 +318,9 @@ def test_report_lists_a_run_whose_events_cannot_be_read(tmp_path, monkeypatch):
     def unreadable(path):
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr(report, "read_scalars", unreadable)
+    monkeypatch.setattr(report_runs, "read_scalars", unreadable)
     unread = []
-    assert report.load_runs((str(tmp_path),), unread) == [] and "its events cannot be read (Permission denied)" in unread[0][1]
+    assert report_runs.load_runs((str(tmp_path),), unread) == [] and "its events cannot be read (Permission denied)" in unread[0][1]
 
 
 def test_a_renderer_that_fails_half_made_is_one_line(tmp_path):
@@ -377,7 +382,7 @@ def test_a_linked_folder_inside_checkpoints_loses_no_file_outside(tmp_path, tiny
     os.symlink(outside, r / "checkpoints" / "elsewhere")
     assert_one_line_error(run("plad_sac_jax.py", "--resume", str(r)), "checkpoints/elsewhere is a symbolic link")
     assert (outside / "work.tmp").read_text() == "the user's file"
-    import safe_files
+    from plad_utils import safe_files
     safe_files.remove_leftover_tmp(str(r / "checkpoints"))  # (the clean-up itself, should a link get past the check)
     assert (outside / "work.tmp").exists()
 
@@ -388,10 +393,10 @@ def test_a_path_in_a_checkpoints_buffer_list_is_refused(tmp_path, tiny_run):
     import glob
     r = copy_of(tiny_run, tmp_path)
     newest = sorted(glob.glob(str(r / "checkpoints" / "step_*.msgpack")))[-1]
-    payload = rp.read_checkpoint(newest)
+    payload = read_checkpoint(newest)
     payload["buffer"]["files"] = ["../../../outside.npz"]
     with open(newest, "wb") as f:
-        f.write(rp.checkpoint_bytes(payload))
+        f.write(checkpoint_bytes(payload))
     assert_one_line_error(run("plad_sac_jax.py", "--resume", str(r)), "lists a buffer file '../../../outside.npz'")
 
 
@@ -399,7 +404,7 @@ def test_sweep_and_report_never_write_through_a_link(tmp_path):
     """A sweep folder's log or run folder that is a link, and a planted *.tmp link beside a report file: the log
     was appended to through the link, and save_atomic opened its temporary file through a link left at its name.
     Now the sweep refuses in one line before it starts, and save_atomic removes a planted link, never its target."""
-    import safe_files
+    from plad_utils import safe_files
     import sweep
     marker = tmp_path / "marker"
     marker.write_text("the user's file")
@@ -453,15 +458,15 @@ def test_the_eta_is_the_learning_phases_and_said_as_such_before_it(monkeypatch):
     0m25s", then 6 minutes). Here 10000 random steps in 10 s, then 5000 learning steps in 100 s: 85000 steps left
     at 50 per second are 28m20s (the old rate, 15000 in 110 s, said 10m23s)."""
     now = [0.0]
-    monkeypatch.setattr(rp.time, "time", lambda: now[0])
-    clock = rp.Clock(0, 100_000, learning_starts=10_000)
+    monkeypatch.setattr(time, "time", lambda: now[0])
+    clock = Clock(0, 100_000, learning_starts=10_000)
     now[0] = 5.0
     assert clock.progress(5000).endswith("ETA after learning starts")
     now[0] = 10.0
     assert clock.progress(10_000).endswith("ETA after learning starts")
     now[0] = 110.0
     assert clock.progress(15_000).endswith("ETA 28m20s")
-    resumed = rp.Clock(50_000, 100_000, learning_starts=10_000)  # (resumed past --learning-starts: its own rate)
+    resumed = Clock(50_000, 100_000, learning_starts=10_000)  # (resumed past --learning-starts: its own rate)
     now[0] = 210.0
     assert resumed.progress(60_000).endswith("ETA 6m40s")  # (10000 steps in 100 s, 40000 left)
 
@@ -523,10 +528,10 @@ def test_hand_crafted_checkpoints_and_wrong_types_are_one_line(tmp_path, tiny_ru
                                 "--gamma must be a number, got '0.9'")):
         r = copy_of(tiny_run, tmp_path, name)
         for path in glob.glob(str(r / "checkpoints" / "step_*.msgpack")):
-            payload = rp.read_checkpoint(path)
+            payload = read_checkpoint(path)
             craft(payload)
             with open(path, "wb") as f:
-                f.write(rp.checkpoint_bytes(payload))
+                f.write(checkpoint_bytes(payload))
         assert_one_line_error(run("plad_sac_jax.py", "--resume", str(r)), words)
     for module, kw, words in ((sac, dict(gamma="0.9"), "--gamma must be a number, got '0.9' (str)"),
                               (sac, dict(total_timesteps=1.5), "--total-timesteps must be an integer"),
@@ -652,10 +657,10 @@ def test_a_buffer_file_is_checked_before_it_is_decompressed(tmp_path, tiny_run, 
     else:
         os.rename(rows, rows.replace(os.path.basename(rows), "rows_000000000000_999999999999.npz"))
         ckpt = sorted(glob.glob(str(r / "checkpoints" / "*.msgpack")))[-1]
-        raw = rp.read_checkpoint(ckpt)
+        raw = read_checkpoint(ckpt)
         raw["buffer"]["files"] = [f if f != os.path.basename(rows) else "rows_000000000000_999999999999.npz"
                                   for f in raw["buffer"]["files"]]
-        rp.save_atomic(ckpt, rp.checkpoint_bytes(raw))
+        save_atomic(ckpt, checkpoint_bytes(raw))
         message = "do not fit a buffer of"
     out = run("plad_sac_jax.py", "--resume", str(r))
     assert_one_line_error(out, "buffer file", message)

@@ -16,7 +16,7 @@ import pytest
 import common_prune as cp
 import plad_dqn_jax as dqn
 import plad_sac_jax as sac
-import run_plumbing as rp
+from plad_utils.flags import RANGES, check_flags
 
 
 @pytest.mark.parametrize("script", [sac, dqn], ids=["sac", "dqn"])
@@ -24,7 +24,7 @@ def test_the_flag_table_names_every_flag_with_known_ranges_and_parts(script):
     fields = {f.name for f in dataclasses.fields(script.Args)}
     assert set(script.FLAGS) == fields, sorted(set(script.FLAGS) ^ fields)
     for name, (allowed, part) in script.FLAGS.items():
-        assert allowed is None or allowed in rp.RANGES, name
+        assert allowed is None or allowed in RANGES, name
         assert part is None or part in script.PARTS, name
 
 
@@ -33,7 +33,7 @@ def test_a_flag_missing_from_the_table_is_caught_at_once():
     del table["dwr_eps"]
     args = sac.Args(env_id="Hopper-v4")
     with pytest.raises(AssertionError, match="dwr_eps"):
-        rp.check_flags(table, sac.PARTS, args, args)
+        check_flags(table, sac.PARTS, args, args)
 
 
 def test_a_flag_of_a_part_the_run_has_not_is_refused_through_the_table():
@@ -42,7 +42,7 @@ def test_a_flag_of_a_part_the_run_has_not_is_refused_through_the_table():
     with pytest.raises(SystemExit, match="--prune-freq set the pruning schedule"):
         sac.resolve_args(args)
     table = {**sac.FLAGS, "prune_freq": ("int>0", None)}  # (a flag of no part is never refused for one)
-    rp.check_flags(table, sac.PARTS, args, sac.resolve_args(dataclasses.replace(args, prune_freq=None)))
+    check_flags(table, sac.PARTS, args, sac.resolve_args(dataclasses.replace(args, prune_freq=None)))
 
 
 TINY = dict(env_id="Hopper-v4", total_timesteps=700, learning_starts=200, batch_size=32, hidden_dim=16, buffer_size=1000,
@@ -96,7 +96,7 @@ def test_the_output_layers_are_found_from_the_networks():
     assert not np.array_equal(used["params"]["fc3"]["kernel"], params["params"]["fc3"]["kernel"])
     network = dqn.QNetwork(4, "relu")
     obs = jnp.zeros((1, 4, 84, 84), jnp.uint8)
-    assert rp.output_layers(network, obs) == ("q_head/kernel",)
+    assert cp.output_layers(network, obs) == ("q_head/kernel",)
 
 
 def test_sac_waits_for_a_batch_before_its_first_update():

@@ -1,5 +1,5 @@
-"""The run plumbing both training scripts import (run_plumbing.py: run folder, checkpoints, resume,
-signals), run as each script uses it. Bugs caught: a damaged newest checkpoint that stops a resume instead
+"""The run plumbing both training scripts import (plad_utils: run folder, checkpoints, resume, signals), run
+as each script uses it. Bugs caught: a damaged newest checkpoint that stops a resume instead
 of falling back; another script's checkpoint taken as this one's; a plumbing that reads a global of one
 script (it was one text copied into both, reading ALGORITHM, ROWS_DIR, Args of whichever file held it)."""
 
@@ -10,23 +10,19 @@ import pytest
 
 import plad_dqn_jax as dqn
 import plad_sac_jax as sac
-import run_plumbing as rp
+import plad_utils.run
+from plad_utils.checkpoints import checkpoint_bytes, newest_complete_checkpoint, read_checkpoint
+from plad_utils.events import SummaryWriter
+from plad_utils.run import Run, release_lock
+from plad_utils.safe_files import save_atomic
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def test_the_plumbing_imports_no_training_script():
-    """No circle of imports, and nothing of the algorithm in the plumbing."""
-    with open(os.path.join(ROOT, "run_plumbing.py")) as f:
-        text = f.read()
-    for name in ("plad_sac_jax", "plad_dqn_jax", "plasticity"):
-        assert f"import {name}" not in text, name
 
 
 def write_checkpoint(script, path, step, files=(), **extra):
     payload = {"format_version": script.SCRIPT.checkpoint_format, "algorithm": script.SCRIPT.algorithm, "step": step,
                "buffer": {"files": list(files)}, "params": np.arange(1000, dtype=np.float32), **extra}
-    path.write_bytes(rp.checkpoint_bytes(payload))
+    path.write_bytes(checkpoint_bytes(payload))
 
 
 def flip(path, at):
@@ -57,9 +53,9 @@ def test_a_damaged_newest_checkpoint_falls_back_to_the_previous_one(tmp_path, sc
         np.savez(ckpts / script.SCRIPT.rows_dir / name, obs=np.ones((500, 11), np.float32))
     write_checkpoint(script, ckpts / "step_00000100.msgpack", 100, files=names[:1])
     write_checkpoint(script, ckpts / "step_00000200.msgpack", 200, files=names)
-    assert rp.newest_complete_checkpoint(str(tmp_path), script.SCRIPT)[1]["step"] == 200
+    assert newest_complete_checkpoint(str(tmp_path), script.SCRIPT)[1]["step"] == 200
     DAMAGE[damage](ckpts, ckpts / script.SCRIPT.rows_dir / names[1])
-    path, ckpt = rp.newest_complete_checkpoint(str(tmp_path), script.SCRIPT)
+    path, ckpt = newest_complete_checkpoint(str(tmp_path), script.SCRIPT)
     assert path.endswith("step_00000100.msgpack") and ckpt["step"] == 100
     np.testing.assert_array_equal(ckpt["params"], np.arange(1000, dtype=np.float32))
     out = capsys.readouterr().out
@@ -71,7 +67,7 @@ def test_another_scripts_checkpoint_is_refused_in_one_line(tmp_path, script, oth
     (tmp_path / "checkpoints").mkdir()
     write_checkpoint(other, tmp_path / "checkpoints" / "step_00000100.msgpack", 100)
     with pytest.raises(SystemExit) as exc:
-        rp.newest_complete_checkpoint(str(tmp_path), script.SCRIPT)
+        newest_complete_checkpoint(str(tmp_path), script.SCRIPT)
     message = str(exc.value)
     assert message.startswith("error: --resume") and repr(other.SCRIPT.algorithm) in message and "\n" not in message
 
@@ -86,7 +82,7 @@ def test_a_failed_atomic_write_keeps_the_old_file_and_leaves_no_temporary(tmp_pa
         raise OSError(28, "No space left on device")
 
     with pytest.raises(OSError):
-        rp.save_atomic(str(path), broken)
+        save_atomic(str(path), broken)
     assert path.read_bytes() == b"old" and os.listdir(tmp_path) == ["args.json"]
 
 
@@ -100,10 +96,10 @@ def test_a_resume_removes_the_temporary_files_a_killed_run_left(tmp_path, script
     (ckpts / script.SCRIPT.rows_dir / "rows_000000000000_000000000200.npz.tmp").write_bytes(b"half")
     args = script.resolve_args(script.Args(total_timesteps=1000, learning_starts=100, buffer_size=1000,
                                            **({"env_id": "Hopper-v4", "prune_method": "dense"} if script is sac else {})))
-    resumed = {**rp.read_checkpoint(str(ckpts / "step_00000100.msgpack")), "path": str(ckpts / "step_00000100.msgpack")}
-    run = rp.Run(script.SCRIPT, args, resumed)
+    resumed = {**read_checkpoint(str(ckpts / "step_00000100.msgpack")), "path": str(ckpts / "step_00000100.msgpack")}
+    run = Run(script.SCRIPT, args, resumed)
     run.writer.close()
-    rp.release_lock(run.lock)
+    release_lock(run.lock)
     assert sorted(os.listdir(ckpts)) == [script.SCRIPT.rows_dir, "step_00000100.msgpack"]
     assert os.listdir(ckpts / script.SCRIPT.rows_dir) == []
 
@@ -112,7 +108,7 @@ def test_a_resume_removes_the_temporary_files_a_killed_run_left(tmp_path, script
 def test_a_full_disk_under_the_event_writer_is_one_line(tmp_path, script, monkeypatch):
     """tensorboard's and tensorboardX's writers write from a thread: a full disk gave that thread's
     traceback (and with tensorboardX's bounded queue, a run that hung)."""
-    writer = rp.SummaryWriter(str(tmp_path))
+    writer = SummaryWriter(str(tmp_path))
 
     def full(data):
         raise OSError(28, "No space left on device")
@@ -128,7 +124,7 @@ def test_a_checkpoint_the_disk_refuses_says_whether_an_earlier_one_exists(tmp_pa
     args = script.resolve_args(script.Args(total_timesteps=1000, learning_starts=100, buffer_size=1000,
                                            runs_dir=str(tmp_path), run_name="r",
                                            **({"env_id": "Hopper-v4", "prune_method": "dense"} if script is sac else {})))
-    run = rp.Run(script.SCRIPT, args, None)
+    run = Run(script.SCRIPT, args, None)
 
     class Empty:
         capacity, COUNTERS, rng = 10, (), np.random.default_rng(0)
@@ -139,7 +135,7 @@ def test_a_checkpoint_the_disk_refuses_says_whether_an_earlier_one_exists(tmp_pa
     def full(path, data):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(rp, "save_atomic", full)
+    monkeypatch.setattr(plad_utils.run, "save_atomic", full)
     with pytest.raises(SystemExit) as exc:
         run.checkpoint(100, {"buffer": {}}, Empty(), finite=())
     assert str(exc.value).endswith("no earlier checkpoint exists")
@@ -148,7 +144,7 @@ def test_a_checkpoint_the_disk_refuses_says_whether_an_earlier_one_exists(tmp_pa
         run.checkpoint(100, {"buffer": {}}, Empty(), finite=())
     assert str(exc.value).endswith("the previous checkpoint is intact")
     run.writer.close()
-    rp.release_lock(run.lock)
+    release_lock(run.lock)
 
 
 @pytest.mark.parametrize("script", [sac, dqn], ids=["sac", "dqn"])

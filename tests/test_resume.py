@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 from flax import serialization
 
-import run_plumbing as rp
+from plad_utils.checkpoints import checkpoint_bytes, read_checkpoint
+from plad_utils.run import make_run_dir
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -50,7 +51,7 @@ def wait_for(path, proc, timeout=600):
 
 
 def final_checkpoint(run_dir):
-    return rp.read_checkpoint(os.path.join(run_dir, "checkpoints", "step_00001200.msgpack"))
+    return read_checkpoint(os.path.join(run_dir, "checkpoints", "step_00001200.msgpack"))
 
 
 def logged(run_dir) -> dict:
@@ -143,9 +144,9 @@ def test_a_checkpoint_from_before_the_flops_count_resumes_without_inventing_it(t
     shutil.copytree(straight, run)
     (run / "checkpoints" / "step_00001200.msgpack").unlink()  # the resume starts from 600
     older = run / "checkpoints" / "step_00000600.msgpack"
-    payload = rp.read_checkpoint(str(older))
+    payload = read_checkpoint(str(older))
     del payload["loop"]["train_flops"]
-    older.write_bytes(rp.checkpoint_bytes(payload))
+    older.write_bytes(checkpoint_bytes(payload))
     out = resume(run)
     assert out.returncode == 0, out.stderr[-2000:]
     la, lb = logged(straight), logged(run)
@@ -176,7 +177,7 @@ DQN_FLAGS = ["--env-id", "BreakoutNoFrameskip-v4", "--prune-method", "plad", "--
 
 
 def dqn_final(run_dir):
-    return rp.read_checkpoint(os.path.join(run_dir, "checkpoints", "step_00000400.msgpack"))
+    return read_checkpoint(os.path.join(run_dir, "checkpoints", "step_00000400.msgpack"))
 
 
 @pytest.mark.slow
@@ -251,9 +252,9 @@ def test_dqn_checkpoint_from_before_the_flops_count_resumes_without_inventing_it
     shutil.copytree(dqn_straight, run)
     (run / "checkpoints" / "step_00000400.msgpack").unlink()  # the resume starts from 200
     older = run / "checkpoints" / "step_00000200.msgpack"
-    payload = rp.read_checkpoint(str(older))  # (the plumbing is the same text in both scripts)
+    payload = read_checkpoint(str(older))  # (the plumbing is the same text in both scripts)
     del payload["loop"]["train_flops"]
-    older.write_bytes(rp.checkpoint_bytes(payload))
+    older.write_bytes(checkpoint_bytes(payload))
     out = subprocess.run([sys.executable, "plad_dqn_jax.py", "--resume", str(run)], cwd=ROOT,
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
@@ -279,7 +280,7 @@ def test_nonfinite_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_pat
     assert len(err) == 1 and err[0].startswith("error: step 300: ") and "not finite" in err[0]
     ckpts = sorted(os.listdir(tmp_path / "nan" / "checkpoints"))
     assert ckpts == ["buffer", "step_00000200.msgpack"]
-    ckpt = rp.read_checkpoint(tmp_path / "nan" / "checkpoints" / "step_00000200.msgpack")
+    ckpt = read_checkpoint(tmp_path / "nan" / "checkpoints" / "step_00000200.msgpack")
     assert all(np.isfinite(x).all() for x in jax_leaves(ckpt["state"]))
 
 
@@ -287,13 +288,13 @@ def test_default_run_names_never_clash(tmp_path, monkeypatch):
     """Two runs of the same env, method and seed started in the same second get two folders, and
     the name says the method and sparsity."""
     import plad_sac_jax as sac
-    monkeypatch.setattr(rp.time, "time", lambda: 1797000000.0)
+    monkeypatch.setattr(time, "time", lambda: 1797000000.0)
     args = sac.resolve_args(sac.Args(env_id="HalfCheetah-v4", runs_dir=str(tmp_path)))
-    first, second = rp.make_run_dir(args, sac.SCRIPT.run_label), rp.make_run_dir(args, sac.SCRIPT.run_label)
+    first, second = make_run_dir(args, sac.SCRIPT.run_label), make_run_dir(args, sac.SCRIPT.run_label)
     assert os.path.basename(first) == "HalfCheetah-v4__plad_sac_jax__plad0.9__1__1797000000"
     assert second == first + "-2"
     # a Control Suite id's "/" would have made two folders, the run one level below the others (sweep and
     # report read {runs}/*/)
-    dmc = rp.make_run_dir(sac.resolve_args(sac.Args(env_id="dm_control/cheetah-run-v0", runs_dir=str(tmp_path))), sac.SCRIPT.run_label)
+    dmc = make_run_dir(sac.resolve_args(sac.Args(env_id="dm_control/cheetah-run-v0", runs_dir=str(tmp_path))), sac.SCRIPT.run_label)
     assert os.path.dirname(dmc) == str(tmp_path)
     assert os.path.basename(dmc) == "dm_control-cheetah-run-v0__plad_sac_jax__plad0.9__1__1797000000"

@@ -17,16 +17,17 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 import common_prune as cp
 import plad_sac_jax as sac
 import plasticity as pl
-import replay_buffers
-import run_plumbing as rp
+from plad_utils import buffers
+from plad_utils.checkpoints import read_checkpoint, ring_pieces
+from plad_utils.mujoco_envs import mujoco_env_state, restore_mujoco_env_state
 
 
 def args_for(**kw) -> sac.Args:
     return dataclasses.replace(sac.Args(), **kw)
 
 
-def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> replay_buffers.Batch:
-    return replay_buffers.Batch(rng.standard_normal((n, obs_dim), np.float32), rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
+def random_batch(rng, n=16, obs_dim=5, act_dim=2) -> buffers.Batch:
+    return buffers.Batch(rng.standard_normal((n, obs_dim), np.float32), rng.uniform(-1, 1, (n, act_dim)).astype(np.float32),
                      rng.standard_normal(n).astype(np.float32), rng.standard_normal((n, obs_dim), np.float32),
                      np.zeros(n, np.float32), np.zeros(n, np.float32))
 
@@ -247,14 +248,14 @@ def test_a_pruned_weight_written_before_an_update_is_not_masked_away_by_it():
     agent = sac.make_sac(args, obs_dim=5, action_dim=2, action_scale=np.ones(2), action_bias=np.zeros(2))
     state, masks, rng = agent.state, agent.masks, np.random.default_rng(0)
     clean, _, _ = agent.update(state, masks, random_batch(rng))
-    assert not rp.unmasked_kernels(clean.actor_params, masks.actor) and not rp.unmasked_kernels(clean.critic_params, masks.critic)
+    assert not cp.unmasked_kernels(clean.actor_params, masks.actor) and not cp.unmasked_kernels(clean.critic_params, masks.critic)
     noisy = lambda tree: jax.tree_util.tree_map(lambda w: w + 0.01, tree)  # noqa: E731 - noise, not re-masked
     perturbed = state._replace(actor_params=noisy(state.actor_params), critic_params=noisy(state.critic_params),
                                target_params=noisy(state.target_params))
     leaked, _, _ = agent.update(perturbed, masks, random_batch(rng))
     for params, net_masks in ((leaked.actor_params, masks.actor), (leaked.critic_params, masks.critic),
                               (leaked.target_params, masks.critic)):
-        assert rp.unmasked_kernels(params, net_masks), "the update masked the leak away"
+        assert cp.unmasked_kernels(params, net_masks), "the update masked the leak away"
     with pytest.raises(SystemExit, match="step 7: the actor's fc1/kernel holds nonzero weights where it is pruned"):
         sac.check_pruned_zero(leaked, masks, 7)
 
@@ -292,10 +293,10 @@ def test_stale_acting_weights_are_caught(dwr_form):
                                      total_timesteps=100, learning_starts=10, prune_start=0, prune_end=10))
     agent = sac.make_sac(args, obs_dim=5, action_dim=2, action_scale=np.ones(2), action_bias=np.zeros(2))
     state, acting, _ = agent.update(agent.state, agent.masks, random_batch(np.random.default_rng(0)))
-    rp.check_acting_weights(5, acting, agent.used_weights_of(state, agent.masks)[0], "refresh")
+    cp.check_acting_weights(5, acting, agent.used_weights_of(state, agent.masks)[0], "refresh")
     shrunk = state._replace(actor_params=jax.tree_util.tree_map(lambda w: 0.5 * w, state.actor_params))
     with pytest.raises(SystemExit, match="step 5: the policy acts with stale weights .*; after it: refresh"):
-        rp.check_acting_weights(5, acting, agent.used_weights_of(shrunk, agent.masks)[0], "refresh")
+        cp.check_acting_weights(5, acting, agent.used_weights_of(shrunk, agent.masks)[0], "refresh")
 
 
 @pytest.mark.parametrize("overrides, line", [
@@ -438,7 +439,7 @@ def test_end_to_end_plad_on_hopper(tmp_path):
     assert sparsity[800] == sparsity[900] < sparsity[1000]
     # training FLOPs at the final masks (pruning ended at 1500): 100 updates in (2000, 2100], each per input
     # 4 actor and 6 critic forward passes (a backward counted as two), 2 FLOPs per unpruned weight
-    final = {net: sum(int(m.sum()) for m in cp.named_kernels(rp.read_checkpoint(
+    final = {net: sum(int(m.sum()) for m in cp.named_kernels(read_checkpoint(
         os.path.join(run_dir, "checkpoints", "step_00002500.msgpack"))["masks"][net]).values()) for net in ("actor", "critic")}
     flops = dict(s["charts/train_flops"])
     assert flops[2100] - flops[2000] == pytest.approx(100 * 64 * (4 * 2 * final["actor"] + 6 * 2 * final["critic"]), rel=1e-6)
@@ -449,7 +450,7 @@ def test_end_to_end_plad_on_hopper(tmp_path):
     # checkpoints: raw params zero where pruned, counters and args to resume from
     ckpts = sorted(glob.glob(os.path.join(run_dir, "checkpoints", "step_*.msgpack")))
     assert [os.path.basename(c) for c in ckpts] == ["step_00001250.msgpack", "step_00002500.msgpack"]
-    ckpt = rp.read_checkpoint(ckpts[-1])
+    ckpt = read_checkpoint(ckpts[-1])
     assert ckpt["format_version"] == sac.SCRIPT.checkpoint_format and ckpt["step"] == 2500
     assert ckpt["loop"]["memory_resets"] == 3
     assert json.loads(ckpt["args"])["env_id"] == "Hopper-v4"
@@ -560,7 +561,7 @@ def test_layernorm_dwr_normalizes_every_hidden_preactivation_and_keeps_the_masks
             np.testing.assert_allclose(z.var(axis=1), 1.0, atol=1e-3)
         raw = np.asarray(inter["intermediates"]["fc2"]["__call__"][0])
         assert abs(raw.var(axis=1).mean() - 1.0) > 0.1  # what the LayerNorm normalizes was not already normalized
-    diag = jax.device_get(agent.diagnostics(state, masks, replay_buffers.Batch(obs, act, *([np.zeros(64, np.float32)] * 2)[:1],
+    diag = jax.device_get(agent.diagnostics(state, masks, buffers.Batch(obs, act, *([np.zeros(64, np.float32)] * 2)[:1],
                                                                        obs, np.zeros(64), np.zeros(64))))
     assert diag["diagnostics/preact_rms/critic/fc2"] == pytest.approx(1.0, abs=1e-3)
 
@@ -612,7 +613,7 @@ def test_post_reset_collection_counted_or_extra_env_steps(tmp_path, monkeypatch,
                     batch_size=32, hidden_dim=16, eval_freq=0, log_freq=50, progress_freq=1000, track_wsr_freq=0,
                     checkpoint_freq=1000, runs_dir=str(tmp_path))
     run_dir = sac.main(args)
-    counters = rp.read_checkpoint(glob.glob(os.path.join(run_dir, "checkpoints", "*.msgpack"))[-1])["loop"]
+    counters = read_checkpoint(glob.glob(os.path.join(run_dir, "checkpoints", "*.msgpack"))[-1])["loop"]
     s = scalars(run_dir)
     buffer = dict(s["charts/buffer_size"])
     assert counters["memory_resets"] == 2  # at 400 and 800
@@ -649,7 +650,7 @@ def test_buffer_rows_saved_in_ring_pieces_restore_the_live_data():
     with the wrong slots, or a piece left out)."""
     rb = sac.ReplayBuffer(8, 3, 2, seed=0)
     fill(rb, 13)  # live: transitions 5..12, in slots 5, 6, 7, 0, ..., 4
-    pieces = rp.ring_pieces(rb.written - rb.size, rb.written, rb.capacity)
+    pieces = ring_pieces(rb.written - rb.size, rb.written, rb.capacity)
     assert pieces == [(5, 8), (8, 13)]
     restored = sac.ReplayBuffer(8, 3, 2, seed=0)
     for a, b in pieces:
@@ -692,7 +693,7 @@ def test_dm_control_env_state_restored_into_another_env_steps_the_same(task):
     rng = np.random.default_rng(0)
     for _ in range(1100):  # into the second episode: its target drawn at the reset
         a.step(rng.uniform(-1, 1, a.action_space.shape))
-    rp.restore_mujoco_env_state(b, rp.mujoco_env_state(a))
+    restore_mujoco_env_state(b, mujoco_env_state(a))
     ends = 0
     for _ in range(950):
         action = rng.uniform(-1, 1, a.action_space.shape)

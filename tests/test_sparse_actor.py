@@ -1,4 +1,4 @@
-"""sparse_actor.py: the pruned actor as a bitmask + values file, run by numpy alone."""
+"""plad_utils/sparse_actor.py: the pruned actor as a bitmask + values file, run by numpy alone."""
 import dataclasses
 import json
 import os
@@ -10,7 +10,7 @@ import pytest
 
 import common_prune as cp
 import plad_sac_jax as sac
-import sparse_actor
+from plad_utils import sparse_actor
 
 
 def pruned_actor(tmp_path, **kw):

@@ -20,8 +20,9 @@ import pytest
 import tyro
 
 import plad_sac_jax as psac
-import run_plumbing as rp
+from plad_utils.events import SummaryWriter
 import report
+from plad_utils import report_plots, report_runs, report_scores
 import sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -39,7 +40,7 @@ def write_run(root, name, env, method, seed, evals, total=3000, done=True, scala
     os.makedirs(run_dir)
     with open(os.path.join(run_dir, "args.json"), "w") as f:
         json.dump(asdict(args), f)
-    writer = rp.SummaryWriter(run_dir)
+    writer = SummaryWriter(run_dir)
     for i, value in enumerate(evals):
         writer.add_scalar("eval/episodic_return", value, 750 * (i + 1))
     for tag, points in (scalars or {}).items():
@@ -227,10 +228,10 @@ def test_report_names_each_reading_of_plad(tmp_path):
             json.dump(args, f)
     expected = {"default": "plad", "text": "plad-text", "text_no_reset": "plad-text (--no-memory-reset)",
                 "no_reset": "plad-no-reset", "old": "plad-text", "old_plain": "plad-text", "old_reference": "plad"}
-    assert {os.path.basename(r.path): r.method for r in report.load_runs((str(tmp_path),))} == expected
+    assert {os.path.basename(r.path): r.method for r in report_runs.load_runs((str(tmp_path),))} == expected
     with open(tmp_path / "sweep.json", "w") as f:  # a sweep's names change nothing
         json.dump({"runs": {n: {"status": "done", "method": "plad"} for n in expected}}, f)
-    assert {os.path.basename(r.path): r.method for r in report.load_runs((str(tmp_path),))} == expected
+    assert {os.path.basename(r.path): r.method for r in report_runs.load_runs((str(tmp_path),))} == expected
 
 
 def test_a_run_is_labelled_by_what_it_ran_never_by_a_guess(tmp_path):
@@ -248,11 +249,11 @@ def test_a_run_is_labelled_by_what_it_ran_never_by_a_guess(tmp_path):
     with open(os.path.join(from_sweep, "args.json"), "w") as f:
         json.dump(asdict(psac.resolve_args(tyro.cli(psac.Args, args=list(swept.flags)))), f)
     (tmp_path / "sweep.json").write_text(json.dumps({"runs": {"swept": {"status": "done", "method": "plad"}}}))
-    label = lambda path: report.run_label(json.load(open(os.path.join(path, "args.json"))))  # noqa: E731
+    label = lambda path: report_runs.run_label(json.load(open(os.path.join(path, "args.json"))))  # noqa: E731
     assert label(copy) == "plad (--buffer-size 10000 --no-memory-reset)"
     assert label(small) == "plad-small-buffer" and label(from_sweep) == "plad-text"
-    assert {r.method for r in report.load_runs((str(tmp_path / "copy"),))} == {"my_variant/plad (--buffer-size 10000 --no-memory-reset)"}
-    fixed = lambda total: report.run_label(asdict(psac.resolve_args(psac.Args(  # noqa: E731
+    assert {r.method for r in report_runs.load_runs((str(tmp_path / "copy"),))} == {"my_variant/plad (--buffer-size 10000 --no-memory-reset)"}
+    fixed = lambda total: report_runs.run_label(asdict(psac.resolve_args(psac.Args(  # noqa: E731
         env_id=H, total_timesteps=total, collection_after_reset=10_000))))
     assert (fixed(100_000), fixed(1_000_000)) == ("plad-refill-10k", "plad")
 
@@ -309,7 +310,7 @@ def test_report_reads_a_folder_of_links_to_runs_each_run_once(tmp_path):
     os.symlink(tmp_path / "a" / "runs" / "Hopper-v4__dense__s1", links / "one_again")
     os.symlink(tmp_path / "b" / "runs" / "Hopper-v4__dense-layernorm__s1", links / "two")
     os.symlink(links, links / "loop")
-    records = report.load_runs((str(links), str(tmp_path / "a")))
+    records = report_runs.load_runs((str(links), str(tmp_path / "a")))
     assert sorted(r.method for r in records) == ["dense", "dense-layernorm"]
 
 
@@ -364,7 +365,7 @@ def test_dense_layernorm_is_a_control_normalized_by_plain_dense_sac(tmp_path):
     write_run(runs, "d2", H, "dense", 2, [0, 500])  # dense SAC: 400
     write_run(runs, "ln1", H, "dense", 1, [0, 600], dwr=True, dwr_form="layernorm")
     write_run(runs, "ln2", H, "dense", 2, [0, 200], dwr=True, dwr_form="layernorm")  # 100% and 50% of 400
-    assert sorted(r.method for r in report.load_runs((str(tmp_path),))) == ["dense", "dense", "dense-layernorm", "dense-layernorm"]
+    assert sorted(r.method for r in report_runs.load_runs((str(tmp_path),))) == ["dense", "dense", "dense-layernorm", "dense-layernorm"]
     text = open(os.path.join(report.main([str(tmp_path), "--no-plots", "--last-evals", "1"]), "report.md")).read()
     assert "| dense-layernorm | 100.0 ± 70.7 (n=2) |" in text and f"| {H} | 400.0 ± 141.4 | 2 |" in text
     assert "dense-layernorm" in sweep.METHODS and "--dwr-form" in sweep.METHODS["dense-layernorm"].flags
@@ -373,12 +374,12 @@ def test_dense_layernorm_is_a_control_normalized_by_plain_dense_sac(tmp_path):
 def test_paper_values_typed_from_the_tables():
     """Spot checks against the paper (cells read off Tables 1-5), and the table's shape: 4 envs x
     8 methods x 5 sparsities in Tables 2-5, 4 envs x 4 methods x 2 sparsities in Table 1."""
-    rows = read_csv(report.PAPER_RESULTS)
+    rows = read_csv(report_scores.PAPER_RESULTS)
     assert sum(r["table"] != "Table 1" for r in rows) == 160 and sum(r["table"] == "Table 1" for r in rows) == 32
-    values = report.paper_values()
+    values = report_scores.paper_values()
     assert values[(H, "plad", 0.9)][1:] == (99.2, 4.0)  # Table 2 ...
-    assert report.paper_values(prefer_table1=True)[(H, "plad", 0.9)][1:] == (99.2, 3.9)  # ... Table 1 prints 3.9
-    assert report.paper_values(prefer_table1=True)[("Ant-v4", "plad", 0.93)][1:] == (78.4, 7.5)  # Table 5: 73.9
+    assert report_scores.paper_values(prefer_table1=True)[(H, "plad", 0.9)][1:] == (99.2, 3.9)  # ... Table 1 prints 3.9
+    assert report_scores.paper_values(prefer_table1=True)[("Ant-v4", "plad", 0.93)][1:] == (78.4, 7.5)  # Table 5: 73.9
     assert values[("Ant-v4", "rlx2", 0.93)][1:] == (20.2, 3.2)  # Table 5, RLx2 (1M)
     assert values[("Walker2d-v4", "rlx2-3m", 0.5)][1:] == (147.7, 8.9)
     assert values[(P, "plad-no-dwr", 0.93)][1:] == (78.8, 19.7)  # Table 1
@@ -696,9 +697,9 @@ def test_report_shows_the_env_data_and_plasticity_of_each_cell_and_plots_against
     for png in ("curves.png", "plasticity.png"):
         assert os.path.getsize(tmp_path / "report" / png) > 0
     assert not (tmp_path / "report" / "stability.png").exists()  # (no run logged the critics' losses)
-    runs = report.load_runs((str(tmp_path),))
+    runs = report_runs.load_runs((str(tmp_path),))
     plad_run = next(r for r in runs if r.method == "plad")
-    assert [report.env_steps_taken(plad_run, s) for s in (750, 1500, 2250, 3000)] == [750, 2000, 3250, 4000]
+    assert [report_runs.env_steps_taken(plad_run, s) for s in (750, 1500, 2250, 3000)] == [750, 2000, 3250, 4000]
 
 
 def test_report_shows_fig4s_critic_loss_and_q_value_of_each_cell(tmp_path):
@@ -816,7 +817,7 @@ def test_a_sweep_never_starts_a_second_writer_beside_a_live_one(tmp_path, capsys
     import sys as _sys
     run_dir = tmp_path / "runs" / f"Hopper-v4__dense__s1__x{hashlib.sha1(b'--learning-starts 500').hexdigest()[:6]}"
     run_dir.mkdir(parents=True)
-    holder = subprocess.Popen([_sys.executable, "-c", "import run_plumbing as rp, sys, time; rp.hold_lock(sys.argv[1]); "
+    holder = subprocess.Popen([_sys.executable, "-c", "from plad_utils.run import hold_lock; import sys, time; hold_lock(sys.argv[1]); "
                                "print('held', flush=True); time.sleep(120)", str(run_dir)], cwd=ROOT, stdout=subprocess.PIPE,
                               text=True)
     try:
@@ -885,7 +886,7 @@ def test_a_resumed_run_is_read_as_it_resumed_without_a_warning(tmp_path, caplog)
     write_run(tmp_path, "dense", H, "dense", 1, [0, 300, 300, 300])  # the 100% is 300
     run = write_run(tmp_path, "plad", H, "plad", 1, [0, 100, 200, 400])  # (the killed process's 2250 and 3000)
     time.sleep(0.01)  # (a later events file, as a resumed run's)
-    writer = rp.SummaryWriter(run, purge_step=1501)
+    writer = SummaryWriter(run, purge_step=1501)
     for step in (2250, 3000):
         writer.add_scalar("eval/episodic_return", 450, step)
     writer.close()
@@ -896,17 +897,17 @@ def test_a_resumed_run_is_read_as_it_resumed_without_a_warning(tmp_path, caplog)
 
 
 def test_probability_of_improvement_is_rliables():
-    """report.probability_of_improvement is rliable's metric without a scipy call per env and resample. Bugs
+    """report_scores.probability_of_improvement is rliable's metric without a scipy call per env and resample. Bugs
     caught: ties counted as wins or not at all (rliable: a half), the mean over runs and envs mixed up, X and Y
     swapped."""
     from rliable import metrics
     rng = np.random.default_rng(0)
     for runs_x, runs_y, envs in ((5, 5, 3), (3, 4, 2), (2, 2, 1)):
         x, y = rng.integers(0, 4, size=(runs_x, envs)).astype(float), rng.integers(0, 4, size=(runs_y, envs)).astype(float)
-        assert report.probability_of_improvement(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
-        assert report.probability_of_improvement(x, x) == pytest.approx(0.5)
+        assert report_scores.probability_of_improvement(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
+        assert report_scores.probability_of_improvement(x, x) == pytest.approx(0.5)
     x, y = np.array([[1.0, 5.0], [2.0, 6.0]]), np.array([[1.0, 0.0], [3.0, 0.0]])
-    assert report.probability_of_improvement(x, y) == pytest.approx((0.375 + 1.0) / 2)  # (env 1: 1 tie, 1 win of 4)
+    assert report_scores.probability_of_improvement(x, y) == pytest.approx((0.375 + 1.0) / 2)  # (env 1: 1 tie, 1 win of 4)
 
 
 def test_the_aggregates_are_the_same_whatever_numpys_global_generator_holds(tmp_path):
@@ -932,7 +933,7 @@ def test_the_aggregates_are_the_same_whatever_numpys_global_generator_holds(tmp_
 def test_a_cells_ci_holds_the_true_value_95_times_in_100_at_3_seeds():
     """tools/ci_coverage.py on 400 simulated cells of 3 seeds each (normal scores, the method at 100% of dense SAC,
     dense SAC spread 0.30 of its mean, the method 0.10):
-    report.score_ci holds the true value 92-98% of the time (2000 trials: 93.9%), a percentile bootstrap about 75%.
+    report_scores.score_ci holds the true value 92-98% of the time (2000 trials: 93.9%), a percentile bootstrap about 75%.
     Bug caught: an interval that claims 95% and is too narrow (a bootstrap's, a normal quantile's, dense SAC's
     spread left out)."""
     import importlib.util
@@ -971,7 +972,7 @@ def test_one_method_has_one_colour_in_every_panel_of_every_figure(tmp_path, monk
             write_run(tmp_path, f"{env}_{method}", env, "dense" if method == "dense-layernorm" else method, 1,
                       [0, 100, 200, 300], scalars=scalars, **flags)
     figures = []
-    monkeypatch.setattr(report, "save_figure", lambda fig, path: figures.append(fig))
+    monkeypatch.setattr(report_plots, "save_figure", lambda fig, path: figures.append(fig))
     report.main([str(tmp_path), "--out", str(tmp_path / "r"), "--bootstrap-reps", "50"])
     seen = {}
     for fig in figures:

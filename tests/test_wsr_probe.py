@@ -15,7 +15,8 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import plad_dqn_jax as dqn
 import plad_sac_jax as sac
-import run_plumbing as rp
+from plad_utils.checkpoints import read_checkpoint
+from plad_utils.mujoco_envs import EvalEnvs, episode_returns
 import wsr_probe
 
 
@@ -262,7 +263,7 @@ def test_curves_and_feasible_read_dqn_checkpoints_with_gradient_shrinkage(tmp_pa
     # Eq. 2 on the probe gradients, computed here from the checkpoint files
     probe = {}
     for step in (200, 400, 600):
-        g = rp.read_checkpoint(os.path.join(run, "checkpoints", f"step_{step:08d}.msgpack"))["probe_gradients"]["params"]
+        g = read_checkpoint(os.path.join(run, "checkpoints", f"step_{step:08d}.msgpack"))["probe_gradients"]["params"]
         probe[step] = [g[layer]["kernel"] for layer in sorted(g)]
     for step, prev in ((400, 200), (600, 400)):
         expected = np.mean([np.mean(np.abs(a) < np.abs(b)) for a, b in zip(probe[step], probe[prev])])
@@ -290,11 +291,11 @@ def test_feasible_evaluates_the_policy_the_run_acts_with(tmp_path):
     ckpt = wsr_probe.load_checkpoint(os.path.join(run, "checkpoints", "step_00000600.msgpack"))
     assert sac.has_layer_norm(ckpt.args) and "ln1" in json.dumps(jax.tree_util.tree_map(np.shape, ckpt.networks["actor"]))
     returns = wsr_probe.evaluate_ratios(ckpt, [0.0], 3, 1000)
-    envs = rp.EvalEnvs(dataclasses.replace(ckpt.args, eval_episodes=3), str(tmp_path))
+    envs = EvalEnvs(dataclasses.replace(ckpt.args, eval_episodes=3), str(tmp_path))
     space = envs.single_action_space
     agent = sac.make_sac(ckpt.args, envs.single_observation_space.shape[0], space.shape[0], (space.high - space.low) / 2.0,
                          (space.high + space.low) / 2.0)
-    expected = rp.episode_returns(envs, lambda o: sac.act_deterministic(agent, ckpt.networks["actor"], o),
+    expected = episode_returns(envs, lambda o: sac.act_deterministic(agent, ckpt.networks["actor"], o),
                                    seed=ckpt.args.seed + 10_000)
     assert returns[0] == pytest.approx(expected.mean(), rel=1e-4)
 

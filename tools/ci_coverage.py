@@ -1,7 +1,7 @@
 """How often does a 95% CI of "% of dense SAC" hold the true value, at the seed counts a study has?
 
 Simulated cells: n seeds of a method and n of dense SAC, each run's score normal around its method's mean, the
-method's true value `--ratio` x 100% of dense SAC. For each trial, report.score_ci (Welch's t-interval of the ratio
+method's true value `--ratio` x 100% of dense SAC. For each trial, report_scores.score_ci (Welch's t-interval of the ratio
 of means, the report's first table) and a 95% percentile bootstrap of the same ratio (each method's seeds resampled
 on their own, as rliable resamples runs), and whether each holds the true value.
 
@@ -21,7 +21,7 @@ from types import SimpleNamespace
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-import report  # noqa: E402
+from plad_utils import report_scores  # noqa: E402
 
 
 def bootstrap_ci(x: np.ndarray, d: np.ndarray, reps: int, rng) -> tuple:
@@ -52,7 +52,7 @@ def main(argv=None):
         return
     print(f"true value {100 * args.ratio:.0f}% of dense SAC; dense SAC's std {args.cv_dense:.2f} of its mean, the "
           f"method's {args.cv:.2f}; {args.trials} trials per row")
-    print("| seeds of each | Welch (report.score_ci): covers | median width | percentile bootstrap: covers | median width |")
+    print("| seeds of each | Welch (report_scores.score_ci): covers | median width | percentile bootstrap: covers | median width |")
     print("|---|---|---|---|---|")
     for n in args.seeds:
         c = coverage(n, args.trials, args.ratio, args.cv_dense, args.cv, args.reps)
@@ -79,8 +79,8 @@ def aggregate_coverage(n: int, trials: int, reps: int, seed: int = 0) -> dict:
     for t in range(trials):
         x = np.stack([rng.normal(m, s, n) for m, s in ENVS], axis=1) / 100.0
         y = np.stack([rng.normal(m, s, n) for m, s in OTHER], axis=1) / 100.0
-        (_, iqm_ci) = report.seeded_interval_estimates({"x": x}, lambda a: np.array([metrics.aggregate_iqm(a)]), reps, t)
-        (_, poi_ci) = report.seeded_interval_estimates({"xy": (x, y)}, report.probability_of_improvement, reps, t)
+        (_, iqm_ci) = report_scores.seeded_interval_estimates({"x": x}, lambda a: np.array([metrics.aggregate_iqm(a)]), reps, t)
+        (_, poi_ci) = report_scores.seeded_interval_estimates({"xy": (x, y)}, report_scores.probability_of_improvement, reps, t)
         for name, (lo, hi), truth in (("iqm", (100 * iqm_ci["x"][0][0], 100 * iqm_ci["x"][1][0]), true_iqm),
                                       ("poi", np.ravel(poi_ci["xy"])[:2], true_poi)):
             hits[name].append(lo <= truth <= hi)
@@ -98,7 +98,7 @@ def coverage(n: int, trials: int, ratio: float, cv_dense: float, cv: float, reps
         x = rng.normal(truth, 100.0 * cv, n)
         mean_d = d.mean()  # (as make_cells normalizes: by dense SAC's mean)
         cell, dense = SimpleNamespace(scores=x / mean_d * 100), SimpleNamespace(normalized=d / mean_d * 100)
-        for name, (low, high) in (("welch", report.score_ci(cell, dense)), ("boot", bootstrap_ci(x, d, reps, rng))):
+        for name, (low, high) in (("welch", report_scores.score_ci(cell, dense)), ("boot", bootstrap_ci(x, d, reps, rng))):
             hits[name].append(low <= truth <= high)
             widths[name].append(high - low)
     return {name: (float(np.mean(hits[name])), float(np.median(widths[name]))) for name in hits}

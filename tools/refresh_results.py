@@ -23,7 +23,7 @@ import tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-from safe_files import save_atomic  # noqa: E402
+from plad_utils.safe_files import save_atomic  # noqa: E402
 
 PAGES = ("README.md", "docs/experiments/study-100k.md")
 COMMAND = re.compile(r"`python report.py (docs/experiments/runs/[\w.-]+)(?: --out [^`\s]+)?`([^\n]*)")

@@ -22,7 +22,7 @@ from tensorboard.backend.event_processing import event_accumulator
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, ROOT)
-import report  # noqa: E402
+from plad_utils import report_runs  # noqa: E402
 
 
 def load(sweep: str) -> dict:
@@ -38,7 +38,7 @@ def load(sweep: str) -> dict:
         acc.Reload()
         scalars = {t: (np.array([e.step for e in acc.Scalars(t)]), np.array([e.value for e in acc.Scalars(t)]))
                    for t in acc.Tags()["scalars"]}
-        runs[(args["env_id"], report.method_label(args), args["seed"])] = scalars
+        runs[(args["env_id"], report_runs.run_label(args), args["seed"])] = scalars
     return runs
 
 

@@ -13,7 +13,7 @@ per nonzero (int16), so the bitmask is smaller at every density above 1/16 (`ben
 measures both). In memory the loader turns each kernel into CSR over its output units, which is
 what a batch-1 sparse product wants.
 
-    from sparse_actor import SparseActor
+    from plad_utils.sparse_actor import SparseActor
     policy = SparseActor.load("runs/X/plad_sac_jax.sparse.npz")
     action = policy.act(obs)                 # (obs_dim,) or (batch, obs_dim) -> the deterministic action
 
@@ -53,7 +53,7 @@ def save(path: str, params: Dict[str, dict], activation: str, layer_norm: bool, 
         for name in ("ln1", "ln2"):
             arrays[f"{name}.scale"] = np.asarray(params[name]["scale"], np.float32)
             arrays[f"{name}.bias"] = np.asarray(params[name]["bias"], np.float32)
-    from safe_files import save_atomic  # (the loader below needs numpy alone; saving is the plumbing's)
+    from plad_utils.safe_files import save_atomic  # (the loader below needs numpy alone; saving is the plumbing's)
 
     save_atomic(path, lambda f: np.savez_compressed(f, **arrays))
 

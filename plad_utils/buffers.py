@@ -29,7 +29,7 @@ class ReplayBuffer:
     its oldest part."""
 
     FIELDS = ("obs", "next_obs", "actions", "policy_actions", "rewards", "terminations", "episode_ends")
-    COUNTERS = ("written", "size")  # with the rows and `rng`, what a checkpoint stores (run_plumbing.Run)
+    COUNTERS = ("written", "size")  # with the rows and `rng`, what a checkpoint stores (plad_utils.run.Run)
 
     def __init__(self, capacity: int, obs_dim: int, action_dim: int, seed: int):
         self.capacity = capacity
