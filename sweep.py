@@ -429,7 +429,7 @@ class Status:
     def __init__(self, sweep_dir: str, runs: List[Run], args: Args, command: List[str]):
         self.path = os.path.join(sweep_dir, "sweep.json")
         self.lock = threading.Lock()
-        self.start = time.time()
+        self.start = time.monotonic()  # (durations: a wall clock set back made the ETA negative)
         self.runs = {r.name: r for r in runs}
         self.state = {r.name: dict(r.describe(), status="pending", attempts=0, returncode=None,
                                    log=os.path.join("logs", f"{r.name}.log")) for r in runs}
@@ -463,12 +463,12 @@ class Status:
             done_steps += max(0, now - first)
             if s["status"] in ("running", "pending"):
                 left += total - now
-        elapsed = time.time() - self.start
+        elapsed = max(time.monotonic() - self.start, 1e-9)
         return left / (done_steps / elapsed) if done_steps else None
 
     def line(self) -> str:
         c, eta = self.counts(), self.eta()
-        return (f"[sweep {format_duration(time.time() - self.start)}] done {c['done']}  running {c['running']}  "
+        return (f"[sweep {format_duration(time.monotonic() - self.start)}] done {c['done']}  running {c['running']}  "
                 f"failed {c['failed']}  left {c['pending']}  ETA {format_duration(eta) if eta is not None else '?'}")
 
     def table(self) -> str:
@@ -576,12 +576,12 @@ def run_local(runs: List[Run], sweep_dir: str, args: Args, status: Status) -> in
         if stopping.is_set():  # (a signal while the pool starts stops it at once)
             break
         t.start()
-    last = time.time()
+    last = time.monotonic()
     while any(t.is_alive() for t in threads) and not (stopping.is_set() and not children):
         time.sleep(1.0)
-        if time.time() - last >= args.status_freq:
+        if time.monotonic() - last >= args.status_freq:
             say(status.table())
-            last = time.time()
+            last = time.monotonic()
     for sig, handler in previous.items():
         signal.signal(sig, handler)
     print(status.table(), flush=True)

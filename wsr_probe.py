@@ -622,14 +622,14 @@ def feasible(run: Annotated[Positional[str], tyro.conf.arg(help_behavior_hint="(
         steps = {s: steps[s] for s in checkpoints}
     check_checkpoints(list(steps.values()))
     writable_outputs([run], None)
-    rows, summary, start = [], [], time.time()
+    rows, summary, start = [], [], time.monotonic()
     for i, (step, path) in enumerate(sorted(steps.items())):
         returns = evaluate_ratios(load_checkpoint(path), grid, eval_episodes, max_eval_steps)
         best = feasible_ratio(grid, returns, keep)
         summary.append((step, best, returns[0]))
         rows += [dict(step=step, ratio=r, mean_return=float(ret), feasible_ratio=best) for r, ret in zip(grid, returns)]
         done = i + 1
-        eta = (time.time() - start) / done * (len(steps) - done)
+        eta = (time.monotonic() - start) / done * (len(steps) - done)
         bar = "#" * int(30 * done / len(steps))
         print(f"\r[{bar:<30}] {done}/{len(steps)} checkpoints, step {step}: feasible {best:.2f}, "
               f"unpruned return {returns[0]:.1f}, ETA {eta:4.0f}s", end="", flush=True, file=sys.stderr)

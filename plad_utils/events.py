@@ -78,34 +78,35 @@ class Clock:
     """The training loop's speed: charts/SPS over each --log-freq window with the evaluations left out, and the
     progress line's SPS, elapsed time and ETA since the process started (from the step it started or resumed at). The ETA
     is the learning phase's rate over the steps left: the random actions before --learning-starts run many times
-    faster, and a rate over them was off by 10x."""
+    faster, and a rate over them was off by 10x. Durations are read from the monotonic clock: a wall clock set back or
+    forward (NTP, a suspended laptop, a VM migrated) had made the SPS negative and the ETA "-1h59m"."""
 
     def __init__(self, start_step: int, total_timesteps: int, learning_starts: int):
         self.start_step, self.total_timesteps, self.learning_starts = start_step, total_timesteps, learning_starts
-        self.start_time = self.window_time = time.time()
+        self.start_time = self.window_time = time.monotonic()
         self.window_step = start_step
         self.learning_from = (start_step, self.start_time)  # (step, time) the learning phase's rate is taken from
 
     def window_sps(self, step: int) -> float:
         """Env steps per second since the last call (or the start), time spent in `paused()` left out."""
-        now = time.time()
-        sps = (step - self.window_step) / (now - self.window_time)
+        now = time.monotonic()
+        sps = (step - self.window_step) / max(now - self.window_time, 1e-9)
         self.window_time, self.window_step = now, step
         return sps
 
     @contextlib.contextmanager
     def paused(self):
         """What runs inside (an evaluation) is left out of the window's SPS."""
-        start = time.time()
+        start = time.monotonic()
         try:
             yield
         finally:
-            self.window_time += time.time() - start
+            self.window_time += time.monotonic() - start
 
     def progress(self, step: int) -> str:
         """The progress line's start: the step, the SPS since the process started, elapsed time and ETA."""
-        now = time.time()
-        elapsed = now - self.start_time
+        now = time.monotonic()
+        elapsed = max(now - self.start_time, 1e-9)
         if step <= self.learning_starts:  # (the last line before learning starts is where its rate is taken from)
             self.learning_from = (step, now)
             eta = "ETA after learning starts"

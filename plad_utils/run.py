@@ -258,7 +258,7 @@ class Run:
 
     def __init__(self, script: Script, args, resumed: Optional[dict]):
         self.script, self.args, self.resumed = script, args, resumed
-        self.started = time.time()
+        self.started = time.monotonic()
         if resumed is None:
             self.dir = make_run_dir(args, script.run_label)
         else:
@@ -409,7 +409,7 @@ class Run:
         if self.writer.wandb_run is not None:
             self.writer.wandb_run.finish()
         print(f"finished: {self.dir}  {self.args.total_timesteps} steps" + (f"  {last}" if last else "")
-              + f"  wall time {format_duration(time.time() - self.started)} (since it started or resumed)", flush=True)
+              + f"  wall time {format_duration(time.monotonic() - self.started)} (since it started or resumed)", flush=True)
 
 
 def check_wandb(args):

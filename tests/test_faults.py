@@ -458,7 +458,7 @@ def test_the_eta_is_the_learning_phases_and_said_as_such_before_it(monkeypatch):
     0m25s", then 6 minutes). Here 10000 random steps in 10 s, then 5000 learning steps in 100 s: 85000 steps left
     at 50 per second are 28m20s (the old rate, 15000 in 110 s, said 10m23s)."""
     now = [0.0]
-    monkeypatch.setattr(time, "time", lambda: now[0])
+    monkeypatch.setattr(time, "monotonic", lambda: now[0])
     clock = Clock(0, 100_000, learning_starts=10_000)
     now[0] = 5.0
     assert clock.progress(5000).endswith("ETA after learning starts")
@@ -469,6 +469,30 @@ def test_the_eta_is_the_learning_phases_and_said_as_such_before_it(monkeypatch):
     resumed = Clock(50_000, 100_000, learning_starts=10_000)  # (resumed past --learning-starts: its own rate)
     now[0] = 210.0
     assert resumed.progress(60_000).endswith("ETA 6m40s")  # (10000 steps in 100 s, 40000 left)
+
+
+def test_a_wall_clock_set_back_or_forward_changes_no_speed_and_no_eta(monkeypatch, tmp_path):
+    """The wall clock set back an hour mid-run (NTP, a resumed laptop, a migrated VM) made the loop's charts/SPS
+    and progress line negative ("SPS -0.3", "elapsed -1h59m50s") and the sweep's ETA negative: durations are taken
+    from the monotonic clock, which only moves forward; timestamps (folder names, events) stay wall-clock."""
+    wall, steady = [1_800_000_000.0], [100.0]
+    monkeypatch.setattr(time, "time", lambda: wall[0])
+    monkeypatch.setattr(time, "monotonic", lambda: steady[0])
+    clock = Clock(0, 1000, learning_starts=0)
+    wall[0] -= 3600.0  # set back an hour while 10 s pass
+    steady[0] += 10.0
+    assert clock.window_sps(100) == pytest.approx(10.0)
+    assert clock.progress(100).startswith("step      100/1000  SPS   10.0  elapsed 0m10s  ETA 1m30s")
+    run = sweep.Run("Hopper-v4__dense__s1", "Hopper-v4", "dense", None, 1, 1000, "plad_sac_jax.py", ())
+    status = sweep.Status(str(tmp_path), [run], sweep.Args(grid="custom"), ["sweep.py"])
+    status.set(run.name, status="running")
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "logs" / f"{run.name}.log").write_text("step      100/1000  SPS\n")
+    status.eta()  # (the step the sweep found it at)
+    (tmp_path / "logs" / f"{run.name}.log").write_text("step      200/1000  SPS\n")
+    wall[0] += 7200.0  # and forward two hours while 10 s pass
+    steady[0] += 10.0
+    assert status.eta() == pytest.approx(80.0) and "[sweep 0m10s]" in status.line()
 
 
 def test_a_total_of_0_is_named_before_any_flag_of_a_part():
