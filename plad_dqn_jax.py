@@ -40,7 +40,7 @@ from plad_utils.checkpoints import checkpoint_due, read_saved_model, rng_state, 
 from plad_utils.events import Clock
 from plad_utils.flags import (PLUMBING_FLAGS, PLUMBING_PARTS, RESUMABLE_FLAGS, Part, check_flags, check_run_flags,
                               check_types, cli, fail, flags_given, given_flags, optional_part, resolved)
-from plad_utils.run import Run, Script, run_script
+from plad_utils.run import Run, Script, allocating, check_memory, run_script
 
 gym.register_envs(ale_py)
 
@@ -290,15 +290,17 @@ def train(args, resumed: Optional[dict], stop) -> str:
     random.seed(args.seed)
     np.random.seed(args.seed)
     env = make_env(args.env_id, args.seed)
-    run = Run(SCRIPT, args, resumed)
-    writer = run.writer
 
     # ALGO LOGIC: the agent, the replay memory, the keys
     obs, _ = env.reset(seed=args.seed)
-    agent = make_dqn(args, int(env.action_space.n), obs)
+    with allocating():  # (before the run folder: memory that cannot be had writes nothing)
+        agent = make_dqn(args, int(env.action_space.n), obs)
+        rb = FrameReplayMemory(args.buffer_size, seed=args.seed)
+    check_memory(rb.nbytes, f"--buffer-size {args.buffer_size}")  # (its frames, written as it fills: 7 GB at 1M)
+    run = Run(SCRIPT, args, resumed)
+    writer = run.writer
     state, masks = agent.state, agent.masks
     prune_key = jax.random.split(jax.random.PRNGKey(args.seed), 3)[2]  # (make_dqn takes the second)
-    rb = FrameReplayMemory(args.buffer_size, seed=args.seed)
     rb.start_episode(obs)
     diagnostics_rng = np.random.default_rng([args.seed, 5])  # the plasticity metrics' batches
     settings = " ".join([f"method={args.prune_method}"] + ([f"target_sparsity={args.target_sparsity:g}"] if args.prune_method != "dense"

@@ -45,7 +45,7 @@ from plad_utils.flags import (PLUMBING_FLAGS, PLUMBING_PARTS, RESUMABLE_FLAGS, P
                               check_types, cli, fail, flags_given, optional_part, resolved)
 from plad_utils.mujoco_envs import (EvalEnvs, check_mujoco_env_id, check_rendering, evaluate_saved_policy, gym_make,
                                     mujoco_env_state, restore_mujoco_env_state)
-from plad_utils.run import Run, Script, allocating, run_script
+from plad_utils.run import Run, Script, allocating, check_memory, run_script
 
 PruneMethod = Literal[  # the choices of --prune-method (and of the SPS benchmark's --methods)
     "dense", "plad", "magnitude", "random", "static", "set", "rigl", "rlx2"]
@@ -528,6 +528,7 @@ def train(args, resumed: Optional[dict], stop) -> str:
     with allocating():
         agent = make_sac(args, obs_dim, action_dim, action_scale, action_bias)
         rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, args.seed)
+    check_memory(rb.nbytes, f"--buffer-size {args.buffer_size}")  # (a killed run loses its work since the last checkpoint)
     if args.prune_method != "dense" and not resumed:
         cp.warn_if_unreachable(args.target_sparsity, agent.state.actor_params, agent.target_density.actor, "actor")
         cp.warn_if_unreachable(args.target_sparsity, agent.state.critic_params, agent.target_density.critic, "critics")

@@ -43,6 +43,11 @@ class ReplayBuffer:
         self.rng = np.random.default_rng(seed)
         self.written, self.size = 0, 0  # transitions ever added; live ones (the newest `size`)
 
+    @property
+    def nbytes(self) -> int:
+        """The arrays' bytes once full (numpy's zeros take memory only as rows are written)."""
+        return sum(getattr(self, k).nbytes for k in self.FIELDS)
+
     def clear(self):
         """Memory reset (Section 5): the buffer is emptied; the arrays are reused."""
         self.size = 0

@@ -495,6 +495,40 @@ def test_a_wall_clock_set_back_or_forward_changes_no_speed_and_no_eta(monkeypatc
     assert status.eta() == pytest.approx(80.0) and "[sweep 0m10s]" in status.line()
 
 
+def test_a_replay_memory_that_cannot_fit_is_refused_before_anything_is_written(monkeypatch, tmp_path):
+    """A DQN with a 1M-frame memory (6.6 GiB once full) in a SLURM job of --mem-gb 4 started, and would have been
+    killed for memory some 600k frames in, its work since the last checkpoint lost (numpy's zeros take memory only
+    as the rows are written): now one line naming --buffer-size and the limit, before the run folder is made."""
+    monkeypatch.setenv("SLURM_MEM_PER_NODE", "4096")
+    with pytest.raises(SystemExit) as exc:
+        dqn.main(dqn.Args(buffer_size=1_000_000, total_timesteps=400, learning_starts=100, runs_dir=str(tmp_path / "runs")))
+    message = str(exc.value)
+    assert message.startswith("error: --buffer-size 1000000: the replay buffer fills to 6.6 GiB") and "\n" not in message
+    assert "4.0 GiB of the SLURM job's --mem (4096 MB)" in message and not (tmp_path / "runs").exists()
+
+
+def test_the_memory_limit_is_the_tightest_of_the_machine_the_job_and_every_cgroup_above(monkeypatch, tmp_path):
+    """cgroup v2 limits nest: a job's own memory.max can be "max" under a parent of 2 GiB, which is what holds."""
+    from plad_utils.run import memory_limit
+    monkeypatch.delenv("SLURM_MEM_PER_NODE", raising=False)
+    monkeypatch.delenv("SLURM_MEM_PER_CPU", raising=False)
+    (tmp_path / "meminfo").write_text("MemTotal:       16000000 kB\nMemFree:        1000 kB\n")
+    (tmp_path / "cgroup").write_text("0::/slurm/job_7/step_0\n")
+    for path, value in (("slurm", str(2 * 2**30)), ("slurm/job_7", "max"), ("slurm/job_7/step_0", "max")):
+        (tmp_path / "fs" / path).mkdir(parents=True)
+        (tmp_path / "fs" / path / "memory.max").write_text(value + "\n")
+    found = memory_limit(str(tmp_path / "fs"), str(tmp_path / "cgroup"), str(tmp_path / "meminfo"))
+    assert found == (2 * 2**30, f"its cgroup's limit ({tmp_path / 'fs' / 'slurm' / 'memory.max'})")
+    (tmp_path / "cgroup").write_text("4:memory:/docker/abc\n0::/\n")  # v1, the limit at the mount's root (namespaced)
+    (tmp_path / "fs" / "memory").mkdir()
+    (tmp_path / "fs" / "memory" / "memory.limit_in_bytes").write_text(str(3 * 2**30))
+    assert memory_limit(str(tmp_path / "fs"), str(tmp_path / "cgroup"), str(tmp_path / "meminfo"))[0] == 3 * 2**30
+    monkeypatch.setenv("SLURM_MEM_PER_CPU", "512")
+    monkeypatch.setenv("SLURM_CPUS_PER_TASK", "2")
+    assert memory_limit(str(tmp_path / "fs"), str(tmp_path / "cgroup"), str(tmp_path / "meminfo")) == \
+        (2**30, "the SLURM job's --mem-per-cpu (512 MB x 2 CPUs)")
+
+
 def test_a_total_of_0_is_named_before_any_flag_of_a_part():
     """--total-timesteps 0 --collection-after-reset 300 named the memory reset ("sets PlaD's memory reset, which
     this run does not have"): every run-length default is left unset at 0. --total-timesteps is named."""
