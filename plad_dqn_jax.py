@@ -40,7 +40,8 @@ from plad_utils.checkpoints import checkpoint_due, read_saved_model, rng_state, 
 from plad_utils.events import Clock
 from plad_utils.flags import (PLUMBING_FLAGS, PLUMBING_PARTS, RESUMABLE_FLAGS, Part, check_flags, check_run_flags,
                               check_types, cli, fail, flags_given, given_flags, optional_part, resolved)
-from plad_utils.run import Run, Script, allocating, check_memory, run_script
+from plad_utils.machine import allocating, check_memory
+from plad_utils.run import Run, Script, run_script
 
 gym.register_envs(ale_py)
 

@@ -27,7 +27,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import plad_dqn_jax as dqn  # noqa: E402
 import plad_sac_jax as sac  # noqa: E402
 from plad_utils.checkpoints import ring_pieces  # noqa: E402
-from plad_utils.run import cpu_model  # noqa: E402
+from plad_utils.machine import cpu_model  # noqa: E402
 from plad_utils.safe_files import save_atomic  # noqa: E402
 
 

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import plad_sac_jax as sac  # noqa: E402
-from plad_utils.run import cpu_model  # noqa: E402
+from plad_utils.machine import cpu_model  # noqa: E402
 
 
 @jax.custom_vjp

@@ -25,7 +25,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import plad_dqn_jax as dqn  # noqa: E402
 from plad_utils.buffers import FrameReplayMemory  # noqa: E402
-from plad_utils.run import cpu_model  # noqa: E402
+from plad_utils.machine import cpu_model  # noqa: E402
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--rounds", type=int, default=5, help="rounds (medians are reported)")

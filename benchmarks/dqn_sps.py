@@ -37,7 +37,7 @@ import tyro
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 from plad_utils.buffers import FrameReplayMemory  # noqa: E402
-from plad_utils.run import cpu_model  # noqa: E402
+from plad_utils.machine import cpu_model  # noqa: E402
 
 # Runs a training script as `python script.py ...` would, and prints its wall time. ale-py 0.9 and
 # newer register the Atari ids with gymnasium when imported; CleanRL's script does not import it.

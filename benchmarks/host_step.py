@@ -24,7 +24,7 @@ import tyro
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import sac_sps  # noqa: E402
 from sac_sps import sac  # noqa: E402
-from plad_utils.run import cpu_model  # noqa: E402
+from plad_utils.machine import cpu_model  # noqa: E402
 
 
 @dataclasses.dataclass

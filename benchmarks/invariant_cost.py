@@ -18,7 +18,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import common_prune as cp  # noqa: E402
 import plad_sac_jax as sac  # noqa: E402
 from plad_utils import buffers  # noqa: E402
-from plad_utils.run import cpu_model  # noqa: E402
+from plad_utils.machine import cpu_model  # noqa: E402
 
 parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds (the median is reported)")

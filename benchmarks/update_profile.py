@@ -27,7 +27,7 @@ from jax.profiler import ProfileData
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import sac_sps  # noqa: E402  (benchmarks/ is on sys.path when this file runs)
-from plad_utils.run import cpu_model  # noqa: E402
+from plad_utils.machine import cpu_model  # noqa: E402
 
 
 @dataclasses.dataclass

@@ -2,7 +2,8 @@
 copier of `plad_sac_jax.py` or `plad_dqn_jax.py` should not need to open. The algorithm stays in the scripts and in
 `common_prune.py` and `plasticity.py`.
 
-run.py            the run folder, its lock, the stop request, `Run`, W&B, `main`
+run.py            the run folder, its lock, the stop request, `Run`, W&B, `run_script`
+machine.py        the CPU's name, JAX's backend, memory: allocation and the limit a buffer must fit under
 flags.py          the command line and the checks of a script's table of flags (no JAX)
 events.py         the TensorBoard event writer and the loop's clock
 checkpoints.py    checkpoint files, the buffer's row files, reading a saved model (no JAX)

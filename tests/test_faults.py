@@ -509,7 +509,7 @@ def test_a_replay_memory_that_cannot_fit_is_refused_before_anything_is_written(m
 
 def test_the_memory_limit_is_the_tightest_of_the_machine_the_job_and_every_cgroup_above(monkeypatch, tmp_path):
     """cgroup v2 limits nest: a job's own memory.max can be "max" under a parent of 2 GiB, which is what holds."""
-    from plad_utils.run import memory_limit
+    from plad_utils.machine import memory_limit
     monkeypatch.delenv("SLURM_MEM_PER_NODE", raising=False)
     monkeypatch.delenv("SLURM_MEM_PER_CPU", raising=False)
     (tmp_path / "meminfo").write_text("MemTotal:       16000000 kB\nMemFree:        1000 kB\n")
