@@ -17,6 +17,7 @@ import datetime
 import hashlib
 import importlib.util
 import json
+import math
 import os
 import re
 import shlex
@@ -187,6 +188,9 @@ class Args:
     """slurm: memory per run in GB (a 1M SAC buffer is about 0.3 GB; DQN's 1M frame memory 7.1 GB)"""
     timeout_min: int = 720
     """slurm: time limit of one job; a run that needs longer checkpoints on submitit's signal and is requeued"""
+    max_timeouts: int = 50
+    """slurm: how many times one run's job is requeued after reaching its time limit (submitit's max_num_timeout,
+    3 there: a run needing more than 4 x --timeout-min stopped unfinished); preemptions are requeued without limit"""
     signal_delay_s: int = 180
     """slurm: seconds before the time limit at which submitit signals the job (time to write a checkpoint)"""
     max_parallel: int = 64
@@ -683,7 +687,8 @@ def run_slurm(runs: List[Run], sweep_dir: str, args: Args, status: Status, previ
             print(f"still queued or running: {name} (job {previous[name]['job_id']}); not submitted again", flush=True)
         todo = [r for r in todo if r.name not in alive]
     cluster = args.slurm_executor  # named: AutoExecutor left to choose runs the jobs here where there is no SLURM
-    executor = submitit.AutoExecutor(folder=os.path.join(sweep_dir, "submitit", "%j"), cluster=cluster)
+    executor = submitit.AutoExecutor(folder=os.path.join(sweep_dir, "submitit", "%j"), cluster=cluster,
+                                     slurm_max_num_timeout=args.max_timeouts, local_max_num_timeout=args.max_timeouts)
     params = dict(timeout_min=args.timeout_min, cpus_per_task=args.cpus_per_task, mem_gb=args.mem_gb,
                   slurm_array_parallelism=args.max_parallel, name=f"sweep-{args.grid}",
                   slurm_signal_delay_s=args.signal_delay_s)
@@ -729,6 +734,8 @@ def main(argv: List[str]) -> int:
                         ("--mem-gb", args.mem_gb), ("--timeout-min", args.timeout_min), ("--max-parallel", args.max_parallel)):
         if not value > 0:  # (0 printed the table at every poll, or gave SLURM a job it kills at once)
             fail(f"{flag} must be a positive number, got {value}")
+    if args.max_timeouts < 0:
+        fail(f"--max-timeouts must be >= 0, got {args.max_timeouts}")
     if not 0 <= args.signal_delay_s < 60 * args.timeout_min:
         fail(f"--signal-delay-s must be in [0, --timeout-min x 60 = {60 * args.timeout_min}), got {args.signal_delay_s}")
     if args.checkpoint_freq is not None and not args.checkpoint_freq > 0:
@@ -763,6 +770,13 @@ def main(argv: List[str]) -> int:
           f"{'--sps ' + str(args.sps) if args.sps else 'the SPS of sweep.MEASURED_SPS (one core of a 2-core Intel Xeon)'} per run "
           f"(~{hours / min(pool_size(args), max(1, counts['start'] + counts['resume'])):.1f} h on this machine's pool)",
           flush=True)
+    if args.launcher == "slurm":  # (a run needing more jobs than --max-timeouts allows stops unfinished, said here)
+        for run in runs:
+            jobs = steps_left[run.name] / (args.sps or MEASURED_SPS[run.method]) / (60 * args.timeout_min - args.signal_delay_s)
+            if jobs > args.max_timeouts + 1:
+                print(f"warning: {run.name} needs about {math.ceil(jobs)} jobs of --timeout-min {args.timeout_min} at "
+                      f"{args.sps or MEASURED_SPS[run.method]:g} steps/s, more than --max-timeouts {args.max_timeouts} "
+                      "requeues allow: raise --max-timeouts or --timeout-min", flush=True)
     if args.dry_run:
         return 0
     if args.launcher == "slurm" and args.slurm_executor == "slurm" and shutil.which("sbatch") is None:

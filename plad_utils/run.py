@@ -102,8 +102,10 @@ def make_run_dir(args, run_label: Callable) -> str:
 
 class StopRequest:
     """SIGTERM, SIGINT (Ctrl-C), SIGUSR1 and SIGUSR2 (what SLURM and submitit send before a time
-    limit or a preemption) ask the run to stop after the current step, with a checkpoint; a second
-    signal exits at once."""
+    limit or a preemption) ask the run to stop after the current step, with a checkpoint. A second Ctrl-C exits
+    at once; any other signal after the first is the same request again. (At a SLURM time limit the run gets
+    the scheduler's SIGUSR2 and then the sweep's job wrapper's SIGTERM: that pair had exited at once, with no
+    checkpoint, at every requeue.)"""
 
     SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1, signal.SIGUSR2)
 
@@ -112,9 +114,10 @@ class StopRequest:
         self.previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
 
     def _handle(self, signum, frame):
-        if self.signum is not None:
+        if self.signum is not None and signum == signal.SIGINT == self.signum:
             os._exit(128 + signum)
-        self.signum = signum
+        if self.signum is None:
+            self.signum = signum
 
     def restore(self):
         for sig, handler in self.previous.items():

@@ -104,15 +104,18 @@ def test_sigkill_after_a_checkpoint_then_resume_is_bit_exact(tmp_path, straight)
 
 
 @pytest.mark.slow
-def test_sigterm_stops_with_a_checkpoint_and_resume_is_bit_exact(tmp_path, straight):
+def test_a_time_limits_sigusr2_then_sigterm_stop_with_a_checkpoint_and_resume_is_bit_exact(tmp_path, straight):
+    """At a SLURM time limit the run gets the scheduler's SIGUSR2, then the sweep job's SIGTERM: the second signal
+    had exited at once (status 143) with no checkpoint, at every requeue (found on a real SLURM)."""
     run = tmp_path / "stopped run"  # (a space: the printed command must still name the folder)
     proc = start(tmp_path, run.name, "--checkpoint-freq", "0")
     for line in proc.stdout:  # somewhere inside the run
         if line.startswith("step      300/1200"):
             break
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(signal.SIGUSR2)
+    proc.send_signal(signal.SIGTERM)  # (as submitit's handler does, while the step and the checkpoint are under way)
     out, _ = proc.communicate(timeout=600)
-    assert proc.returncode == 75, out[-2000:]
+    assert proc.returncode == 75 and "stopped by SIGUSR2" in out, out[-2000:]
     (command,) = [line.split("Continue with: ", 1)[1] for line in out.splitlines() if "Continue with: " in line]
     assert shlex.split(command) == ["python", "plad_sac_jax.py", "--resume", str(run)]
     (ckpt,) = glob.glob(str(run / "checkpoints" / "step_*.msgpack"))
