@@ -652,7 +652,22 @@ class TrainingJob:
                 self.proc.wait(timeout=120)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
+        if job_cancelled():  # (a scancel while the run checkpointed at its time limit: a requeue would undo it)
+            return None  # (submitit then ends the job unfinished; the sweep's next submission resumes the run)
         return submitit.helpers.DelayedSubmission(TrainingJob(self.run, self.sweep_dir, self.args))
+
+
+def job_cancelled() -> bool:
+    """Whether SLURM has cancelled this job (scancel), asked from inside it: submitit requeues a job it has signalled
+    even if it was cancelled meanwhile (scontrol requeue takes a cancelled job back), so a user's scancel was undone."""
+    job = os.environ.get("SLURM_JOB_ID")
+    if not job:
+        return False
+    try:
+        out = subprocess.run(["scontrol", "show", "job", job], capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return "JobState=CANCELLED" in out.stdout
 
 
 def queued_jobs(job_ids: set) -> Optional[set]:

@@ -529,6 +529,23 @@ def test_the_memory_limit_is_the_tightest_of_the_machine_the_job_and_every_cgrou
         (2**30, "the SLURM job's --mem-per-cpu (512 MB x 2 CPUs)")
 
 
+def test_a_job_cancelled_while_it_checkpoints_at_its_time_limit_is_not_requeued(monkeypatch, tmp_path):
+    """On a real SLURM, a scancel during a job's time-limit checkpoint was undone: submitit's requeue takes a cancelled
+    job back (scontrol requeue works on it), and the cancelled run trained to its end. The job asks SLURM first."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    scontrol = bin_dir / "scontrol"
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+    monkeypatch.setenv("SLURM_JOB_ID", "12")
+    job = sweep.TrainingJob(sweep.Run("r", "Hopper-v4", "dense", None, 1, 1000, "plad_sac_jax.py", ()), str(tmp_path),
+                            sweep.Args(grid="custom"))
+    scontrol.write_text("#!/bin/sh\necho 'JobId=12 JobName=sweep-custom'\necho '   JobState=CANCELLED Reason=None'\n")
+    scontrol.chmod(0o755)
+    assert job.checkpoint() is None  # (submitit then ends the job unfinished: the next submission resumes the run)
+    scontrol.write_text("#!/bin/sh\necho '   JobState=RUNNING Reason=None'\n")
+    assert job.checkpoint() is not None  # (a time limit or a preemption: requeued)
+
+
 def test_a_total_of_0_is_named_before_any_flag_of_a_part():
     """--total-timesteps 0 --collection-after-reset 300 named the memory reset ("sets PlaD's memory reset, which
     this run does not have"): every run-length default is left unset at 0. --total-timesteps is named."""

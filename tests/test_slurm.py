@@ -2,8 +2,10 @@
 a one-partition slurm.conf in a temporary folder) started for these tests and shut down after them. Skipped,
 saying why, where Debian's slurm-wlm and munge are not installed or the daemons do not start (.ci/run installs
 them). Bugs caught: a job array whose runs differ from the local launcher's (a job on a node that does not bind
-CPUs split XLA's kernels over every core), a requeued job that does not resume bit-exactly, a cancelled job shown
-as finished, and a second submission that retrains what is done."""
+CPUs split XLA's kernels over every core), a requeued job that does not resume bit-exactly, a job at its time
+limit that exits without a checkpoint (SLURM's SIGUSR2 then the job's SIGTERM had exited at once), a cancelled
+job shown as finished, and a second submission that retrains what is done. The cluster holds a requeued job for
+10 s (tools/slurm_local.sh: AuthInfo=cred_expire=10; SLURM's default is 120 s)."""
 
 import os
 import shutil
@@ -22,6 +24,8 @@ from same_scalars import differences, scalars  # noqa: E402
 
 # the sweep's short runs, a little longer: a job is stopped while it runs, after its first checkpoint
 TINY = [a if a != "1500" else "2400" for a in SHORT]
+LIMITED = [a if a != "2400" else "6000" for a in TINY[:TINY.index("--seeds")] + ["--seeds", "3"] +
+           TINY[TINY.index("--total-timesteps"):]]  # (longer than the first job's 30-60 s before its signal)
 DAEMONS = ("munged", "slurmctld", "slurmd", "sbatch", "squeue", "scontrol", "scancel")
 
 
@@ -62,7 +66,7 @@ def cluster(tmp_path_factory):
     stop_cluster(folder)
 
 
-def run_name(seed: int) -> str:
+def run_name(seed: int) -> str:  # (the flags after "--" are TINY's and LIMITED's alike)
     return f"Hopper-v4__dense__s{seed}__x" + sweep.hashlib.sha1(" ".join(TINY[TINY.index("--") + 1:]).encode()).hexdigest()[:6]
 
 
@@ -80,11 +84,14 @@ def job_of(sweep_dir: str, name: str) -> str:
 
 
 @pytest.mark.slow
-def test_a_job_array_requeued_and_cancelled_ends_as_the_local_launcher(cluster, tmp_path):
+def test_a_job_array_requeued_and_cancelled_ends_as_the_local_launcher_and_a_time_limit_requeues(cluster, tmp_path):
     """Two short runs through a real sbatch, as a job array of one CPU each. Seed 1's job is requeued mid-run
     (`scontrol requeue`, as a preemption does): it resumes from its checkpoint and ends bit-exact with the local
     launcher's uninterrupted, pinned run. Seed 2's job is cancelled (`scancel`) after its first checkpoint: the
-    sweep shows it unfinished, and the same command resubmits only it, which then ends as the local run too."""
+    sweep shows it unfinished, and the same command resubmits only it, which then ends as the local run too.
+    Beside them, seed 3 runs in jobs of 2 minutes, which it outlasts: SLURM signals the job (SIGUSR2,
+    --signal-delay-s before its end), the run writes a checkpoint, submitit requeues the job, and the run resumes
+    and finishes (its resume's exactness after that pair of signals: test_resume.py)."""
     sweep_dir, local_dir = str(tmp_path / "slurm"), str(tmp_path / "local")
     grid = [sys.executable, "sweep.py", "custom", "--methods", "dense"]
     submit = grid + ["--launcher", "slurm", "--cpus-per-task", "1", "--mem-gb", "1", "--timeout-min", "30",
@@ -97,6 +104,13 @@ def test_a_job_array_requeued_and_cancelled_ends_as_the_local_launcher(cluster, 
     wait_for(lambda: ckpt(one) and ckpt(two), 300, "both runs' first checkpoint")
     subprocess.run(["scancel", job_of(sweep_dir, two)], env=cluster, check=True)
     subprocess.run(["scontrol", "requeue", job_of(sweep_dir, one)], env=cluster, check=True)
+    # seed 3, on the CPU seed 2 leaves: jobs of 2 minutes, signalled 60 s before their end (30-60 s in: SLURM checks
+    # every 30 s), which its run outlasts
+    limit_dir = str(tmp_path / "time-limit")
+    limited = subprocess.run(grid + ["--launcher", "slurm", "--cpus-per-task", "1", "--mem-gb", "1", "--timeout-min", "2",
+                                     "--signal-delay-s", "60", "--sweep-dir", limit_dir, *LIMITED],
+                             cwd=ROOT, env=cluster, capture_output=True, text=True, timeout=120)
+    assert limited.returncode == 0 and "submitted 1 jobs" in limited.stdout, limited.stdout + limited.stderr
     wait_for(lambda: done(one), 400, "the requeued run to finish")
     wait_for(lambda: subprocess.run(["squeue", "-h"], env=cluster, capture_output=True, text=True).stdout.strip() == "",
              120, "the queue to empty")
@@ -107,6 +121,13 @@ def test_a_job_array_requeued_and_cancelled_ends_as_the_local_launcher(cluster, 
     assert "submitted 1 jobs" in again.stdout and "1 runs already done" in again.stdout, again.stdout + again.stderr
     wait_for(lambda: done(two), 400, "the resubmitted run to finish")
     assert "resume" in log_actions(sweep_dir, one) and log_actions(sweep_dir, two)[-1] == "resume"
+    three = run_name(3)
+    wait_for(lambda: os.path.exists(os.path.join(limit_dir, "runs", three, "done.json")), 400,
+             "the time-limited run to finish")
+    with open(os.path.join(limit_dir, "logs", f"{three}.log")) as f:
+        log = f.read()
+    assert "stopped by SIGUSR2" in log and "resume" in log_actions(limit_dir, three), \
+        "its job did not reach its time limit (SLURM's SIGUSR2), or was not requeued: " + log[-1500:]
     local = subprocess.run(grid + ["--workers", "2", "--sweep-dir", local_dir, *TINY], cwd=ROOT, capture_output=True,
                            text=True, timeout=600)
     assert local.returncode == 0, local.stdout + local.stderr

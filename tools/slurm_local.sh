@@ -3,6 +3,7 @@
 # packages: apt-get install slurm-wlm munge). Its state and logs go under $SLURM_LOCAL (default /tmp/slurm-local).
 #   sudo bash tools/slurm_local.sh start     # then: export SLURM_CONF=/tmp/slurm-local/slurm.conf; sinfo
 #   sudo bash tools/slurm_local.sh stop
+# (cred_expire=10: a requeued job waits 11 s before it may start again, not SLURM's default 121 s)
 set -euo pipefail
 dir=${SLURM_LOCAL:-/tmp/slurm-local}
 host=$(hostname -s)
@@ -16,6 +17,7 @@ SlurmctldHost=$host
 SlurmUser=root
 SlurmdUser=root
 AuthType=auth/munge
+AuthInfo=cred_expire=10
 StateSaveLocation=$dir/state
 SlurmdSpoolDir=$dir/spool
 SlurmctldPidFile=$dir/slurmctld.pid
