@@ -24,8 +24,8 @@ from same_scalars import differences, scalars  # noqa: E402
 
 # the sweep's short runs, a little longer: a job is stopped while it runs, after its first checkpoint
 TINY = [a if a != "1500" else "2400" for a in SHORT]
-LIMITED = [a if a != "2400" else "6000" for a in TINY[:TINY.index("--seeds")] + ["--seeds", "3"] +
-           TINY[TINY.index("--total-timesteps"):]]  # (longer than the first job's 30-60 s before its signal)
+LIMITED = [a if a != "2400" else "100000" for a in TINY[:TINY.index("--seeds")] + ["--seeds", "3"] +
+           TINY[TINY.index("--total-timesteps"):]]  # (cancelled once its job has been requeued at its time limit)
 DAEMONS = ("munged", "slurmctld", "slurmd", "sbatch", "squeue", "scontrol", "scancel")
 
 
@@ -89,9 +89,9 @@ def test_a_job_array_requeued_and_cancelled_ends_as_the_local_launcher_and_a_tim
     (`scontrol requeue`, as a preemption does): it resumes from its checkpoint and ends bit-exact with the local
     launcher's uninterrupted, pinned run. Seed 2's job is cancelled (`scancel`) after its first checkpoint: the
     sweep shows it unfinished, and the same command resubmits only it, which then ends as the local run too.
-    Beside them, seed 3 runs in jobs of 2 minutes, which it outlasts: SLURM signals the job (SIGUSR2,
-    --signal-delay-s before its end), the run writes a checkpoint, submitit requeues the job, and the run resumes
-    and finishes (its resume's exactness after that pair of signals: test_resume.py)."""
+    Beside them, seed 3's job reaches its time limit (brought near by scontrol update once the run is in its loop):
+    SLURM signals it (SIGUSR2, --signal-delay-s before its end), the run writes a checkpoint, and submitit requeues
+    the job, which resumes the run (the resume's exactness after that pair of signals: test_resume.py)."""
     sweep_dir, local_dir = str(tmp_path / "slurm"), str(tmp_path / "local")
     grid = [sys.executable, "sweep.py", "custom", "--methods", "dense"]
     submit = grid + ["--launcher", "slurm", "--cpus-per-task", "1", "--mem-gb", "1", "--timeout-min", "30",
@@ -104,13 +104,23 @@ def test_a_job_array_requeued_and_cancelled_ends_as_the_local_launcher_and_a_tim
     wait_for(lambda: ckpt(one) and ckpt(two), 300, "both runs' first checkpoint")
     subprocess.run(["scancel", job_of(sweep_dir, two)], env=cluster, check=True)
     subprocess.run(["scontrol", "requeue", job_of(sweep_dir, one)], env=cluster, check=True)
-    # seed 3, on the CPU seed 2 leaves: jobs of 2 minutes, signalled 60 s before their end (30-60 s in: SLURM checks
-    # every 30 s), which its run outlasts
-    limit_dir = str(tmp_path / "time-limit")
-    limited = subprocess.run(grid + ["--launcher", "slurm", "--cpus-per-task", "1", "--mem-gb", "1", "--timeout-min", "2",
+    # seed 3, on the CPU seed 2 leaves, a run longer than this test: once it is in its loop (its first checkpoint), its
+    # job's time limit is brought to 1-2 minutes from now (scontrol update), and SLURM signals it 60 s before its end
+    limit_dir, three = str(tmp_path / "time-limit"), run_name(3)
+    limited = subprocess.run(grid + ["--launcher", "slurm", "--cpus-per-task", "1", "--mem-gb", "1", "--timeout-min", "30",
                                      "--signal-delay-s", "60", "--sweep-dir", limit_dir, *LIMITED],
                              cwd=ROOT, env=cluster, capture_output=True, text=True, timeout=120)
     assert limited.returncode == 0 and "submitted 1 jobs" in limited.stdout, limited.stdout + limited.stderr
+    wait_for(lambda: sweep.has_checkpoint(os.path.join(limit_dir, "runs", three)), 300, "the time-limited run's checkpoint")
+    job = job_of(limit_dir, three)
+    shown = subprocess.run(["scontrol", "show", "job", job], env=cluster, capture_output=True, text=True).stdout
+    h, m, _ = (int(x) for x in shown.split("RunTime=")[1].split()[0].split("-")[-1].split(":"))
+    subprocess.run(["scontrol", "update", f"JobId={job}", f"TimeLimit={h * 60 + m + 2}"], env=cluster, check=True)
+    wait_for(lambda: "resume" in log_actions(limit_dir, three), 300, "the job at its time limit to be requeued")
+    with open(os.path.join(limit_dir, "logs", f"{three}.log")) as f:
+        log = f.read()
+    assert "stopped by SIGUSR2" in log, log[-1500:]
+    subprocess.run(["scancel", job], env=cluster, check=True)
     wait_for(lambda: done(one), 400, "the requeued run to finish")
     wait_for(lambda: subprocess.run(["squeue", "-h"], env=cluster, capture_output=True, text=True).stdout.strip() == "",
              120, "the queue to empty")
@@ -121,13 +131,6 @@ def test_a_job_array_requeued_and_cancelled_ends_as_the_local_launcher_and_a_tim
     assert "submitted 1 jobs" in again.stdout and "1 runs already done" in again.stdout, again.stdout + again.stderr
     wait_for(lambda: done(two), 400, "the resubmitted run to finish")
     assert "resume" in log_actions(sweep_dir, one) and log_actions(sweep_dir, two)[-1] == "resume"
-    three = run_name(3)
-    wait_for(lambda: os.path.exists(os.path.join(limit_dir, "runs", three, "done.json")), 400,
-             "the time-limited run to finish")
-    with open(os.path.join(limit_dir, "logs", f"{three}.log")) as f:
-        log = f.read()
-    assert "stopped by SIGUSR2" in log and "resume" in log_actions(limit_dir, three), \
-        "its job did not reach its time limit (SLURM's SIGUSR2), or was not requeued: " + log[-1500:]
     local = subprocess.run(grid + ["--workers", "2", "--sweep-dir", local_dir, *TINY], cwd=ROOT, capture_output=True,
                            text=True, timeout=600)
     assert local.returncode == 0, local.stdout + local.stderr
