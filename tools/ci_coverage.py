@@ -9,7 +9,7 @@ on their own, as rliable resamples runs), and whether each holds the true value.
     python tools/ci_coverage.py --aggregates --seeds 3 5 10 --trials 300   # the report's rliable intervals
 
 --aggregates: simulated studies of 3 envs (each env's runs normal around its own mean, in % of dense SAC, as the
-100k study's cells), and how often rliable's 95% stratified-bootstrap CI (report.aggregates' call) holds the true
+100k study's cells), and how often rliable's 95% stratified-bootstrap CI (report_scores.aggregates' call) holds the true
 IQM of the envs' score distribution, and the true probability that a run of one method beats a run of another.
 """
 
