@@ -43,9 +43,9 @@ from plad_utils.checkpoints import checkpoint_due, rng_state, set_rng_state
 from plad_utils.events import Clock
 from plad_utils.flags import (PLUMBING_FLAGS, PLUMBING_PARTS, RESUMABLE_FLAGS, Part, check_flags, check_run_flags,
                               check_types, cli, fail, flags_given, optional_part, resolved)
+from plad_utils.machine import allocating, check_memory
 from plad_utils.mujoco_envs import (EvalEnvs, check_mujoco_env_id, check_rendering, evaluate_saved_policy, gym_make,
                                     mujoco_env_state, restore_mujoco_env_state)
-from plad_utils.machine import allocating, check_memory
 from plad_utils.run import Run, Script, run_script
 
 PruneMethod = Literal[  # the choices of --prune-method (and of the SPS benchmark's --methods)
