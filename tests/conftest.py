@@ -22,8 +22,3 @@ def pytest_collection_modifyitems(config, items):
     each worker a contiguous share, and the long one last in a share ran alone at the end of the suite."""
     items.sort(key=lambda item: 0 if item.nodeid.startswith("tests/test_slurm.py") else 1)
 
-
-def pytest_xdist_auto_num_workers(config):
-    """One worker per core and one more, up to 4 (pytest.ini's -n auto): the SLURM test spends much of its time
-    waiting on the scheduler (a requeued job's hold, job start-ups), and a core stood idle meanwhile."""
-    return min(4, (os.cpu_count() or 1) + 1)
