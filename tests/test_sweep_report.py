@@ -448,11 +448,25 @@ def test_sweep_refuses_bad_input():
                           (["repro", "--status-freq", "0"], "--status-freq must be a positive"),  # a table every poll
                           (["repro", "--launcher", "slurm", "--timeout-min", "0"], "--timeout-min must be a positive"),
                           (["repro", "--launcher", "slurm", "--signal-delay-s", "50000"], "--signal-delay-s must be in"),
+                          (["repro", "--launcher", "slurm", "--max-timeouts", "-1"], "--max-timeouts must be >= 0"),
                           (["repro", "--seeds", "-1"], r"--seed must be in \[0, 2147483647\], got -1"),  # numpy's traceback in every run
                           (["table1", "--envs"], "--envs given without a value"),  # ran all of Table 1's envs
                           (["custom", "--envs", "Hopper-v4", "--methods", "--seeds", "1"], "--methods given without")):  # 0 runs
         with pytest.raises(SystemExit, match=message):
             sweep.main(argv + ["--dry-run"])
+
+
+def test_a_slurm_run_that_needs_more_jobs_than_its_requeues_allow_is_said(capsys, tmp_path):
+    """submitit requeues a job at its time limit 3 times by default: a 1M Hopper run (~2.8 h at the table's SPS) in
+    jobs of 30 minutes stopped unfinished after 4 of them, without a word. --max-timeouts sets it, and the sweep
+    says before it submits when a run needs more jobs than it allows."""
+    grid = ["custom", "--envs", "Hopper-v4", "--methods", "dense", "--seeds", "1", "--launcher", "slurm", "--timeout-min",
+            "30", "--sweep-dir", str(tmp_path / "sw"), "--dry-run"]
+    sweep.main(grid + ["--max-timeouts", "3"])
+    assert "needs about 7 jobs of --timeout-min 30 at 101 steps/s, more than --max-timeouts 3 requeues allow" in \
+        capsys.readouterr().out
+    sweep.main(grid)  # (50 by default)
+    assert "warning" not in capsys.readouterr().out
 
 
 def test_flags_after_the_double_dash_never_change_what_a_run_is():
