@@ -24,7 +24,11 @@ MAX_LINES = 500
 
 
 def test_the_root_holds_the_design_and_each_support_file_is_small():
-    assert {os.path.basename(p) for p in glob.glob(os.path.join(ROOT, "*.py"))} == DESIGN
+    """The repository's own files (git's: a user's copy beside the originals, as the guide makes, is not one)."""
+    listed = subprocess.run(["git", "ls-files", "*.py"], cwd=ROOT, capture_output=True, text=True)
+    if listed.returncode != 0:
+        pytest.skip("not a git checkout: the repository's own files cannot be told from a user's")
+    assert {p for p in listed.stdout.split() if "/" not in p} == DESIGN
     sizes = {os.path.basename(p): sum(1 for _ in open(p)) for p in glob.glob(os.path.join(ROOT, "plad_utils", "*.py"))}
     assert {f"{m}.py" for m in RUN_SUPPORT} <= set(sizes)
     assert not {f: n for f, n in sizes.items() if n > MAX_LINES}, f"over {MAX_LINES} lines"
