@@ -12,8 +12,11 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 # killed, resumed) compile each large jit once instead of once per process. An executable comes
 # back from the cache only for the same program, so no value changes; it is a fresh, empty folder
 # for every session and removed at its end, so a session's timing never rests on an earlier one.
+# Every compilation is cached, not only those over JAX's default 1 s: a run's many small jits took a third of a
+# repeated short run's time (26 s against 39 s for the second of two 1200-step PlaD runs, 2-core AMD EPYC under load).
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="plad-tests-jax-cache-")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     atexit.register(shutil.rmtree, os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
 
 
