@@ -751,8 +751,11 @@ def main(argv: List[str]) -> int:
             fail(f"{flag} must be a positive number, got {value}")
     if args.max_timeouts < 0:
         fail(f"--max-timeouts must be >= 0, got {args.max_timeouts}")
-    if not 0 <= args.signal_delay_s < 60 * args.timeout_min:
-        fail(f"--signal-delay-s must be in [0, --timeout-min x 60 = {60 * args.timeout_min}), got {args.signal_delay_s}")
+    if not 0 <= args.signal_delay_s <= 60 * args.timeout_min - 60:  # (SLURM signals up to 30 s early: at a job's start,
+        # before submitit's handler is there, the signal kills the job, which is never requeued; seen on a real SLURM)
+        fail(f"--signal-delay-s must be in [0, --timeout-min x 60 - 60 = {60 * args.timeout_min - 60}], got "
+             f"{args.signal_delay_s}: a job is signalled that long before its time limit, and a job signalled at its "
+             "start ends without a checkpoint")
     if args.checkpoint_freq is not None and not args.checkpoint_freq > 0:
         fail(f"--checkpoint-freq must be a positive number, got {args.checkpoint_freq}")
     if args.sps is not None and not MIN_SPS <= args.sps <= MAX_SPS:  # (inf printed 0.0 hours, 1e-300 a 300-digit number)

@@ -105,11 +105,12 @@ def test_a_job_array_requeued_and_cancelled_ends_as_the_local_launcher_and_a_tim
     subprocess.run(["scancel", job_of(sweep_dir, two)], env=cluster, check=True)
     subprocess.run(["scontrol", "requeue", job_of(sweep_dir, one)], env=cluster, check=True)
     # seed 3, on the CPU seed 2 leaves, a run longer than this test: once it is in its loop (its first checkpoint), its
-    # job's time limit is brought to 1-2 minutes from now (scontrol update), and SLURM signals it 90 s before its end
-    # (at its next check of the job, within 30 s)
+    # job's time limit is brought to 1-2 minutes from now (scontrol update), and SLURM signals it 60 s before its end
+    # (its requeued job, of 2 minutes, starts with more than that plus SLURM's 30 s of slack: 90 s had it signalled,
+    # and killed, at its start)
     limit_dir, three = str(tmp_path / "time-limit"), run_name(3)
     limited = subprocess.run(grid + ["--launcher", "slurm", "--cpus-per-task", "1", "--mem-gb", "1", "--timeout-min", "30",
-                                     "--signal-delay-s", "90", "--sweep-dir", limit_dir, *LIMITED],
+                                     "--signal-delay-s", "60", "--sweep-dir", limit_dir, *LIMITED],
                              cwd=ROOT, env=cluster, capture_output=True, text=True, timeout=120)
     assert limited.returncode == 0 and "submitted 1 jobs" in limited.stdout, limited.stdout + limited.stderr
     wait_for(lambda: sweep.has_checkpoint(os.path.join(limit_dir, "runs", three)), 300, "the time-limited run's checkpoint")

@@ -449,6 +449,9 @@ def test_sweep_refuses_bad_input():
                           (["repro", "--launcher", "slurm", "--timeout-min", "0"], "--timeout-min must be a positive"),
                           (["repro", "--launcher", "slurm", "--signal-delay-s", "50000"], "--signal-delay-s must be in"),
                           (["repro", "--launcher", "slurm", "--max-timeouts", "-1"], "--max-timeouts must be >= 0"),
+                          # (SLURM signals up to 30 s early: a requeued job signalled at its start was killed, not requeued)
+                          (["repro", "--launcher", "slurm", "--timeout-min", "2", "--signal-delay-s", "90"],
+                           r"--signal-delay-s must be in \[0, --timeout-min x 60 - 60 = 60\], got 90"),
                           (["repro", "--seeds", "-1"], r"--seed must be in \[0, 2147483647\], got -1"),  # numpy's traceback in every run
                           (["table1", "--envs"], "--envs given without a value"),  # ran all of Table 1's envs
                           (["custom", "--envs", "Hopper-v4", "--methods", "--seeds", "1"], "--methods given without")):  # 0 runs
