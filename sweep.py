@@ -33,6 +33,7 @@ from typing import Annotated, Dict, List, Literal, Optional, Tuple
 import tyro
 
 from plad_utils.cli_help import cli, resolved
+from plad_utils.flags import fail
 from plad_utils.safe_files import LinkRefused, open_append, refuse_link, save_atomic
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -213,10 +214,6 @@ class Run:
     def describe(self) -> dict:
         return {"env": self.env_id, "method": self.method, "sparsity": self.sparsity, "seed": self.seed,
                 "total_timesteps": self.total_timesteps}
-
-
-def fail(msg: str):
-    raise SystemExit(f"error: {msg}")
 
 
 # the flags the sweep sets in every run's command; given after `--` they would win (the last flag does) and

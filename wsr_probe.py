@@ -37,6 +37,7 @@ import plad_sac_jax as sac
 from plad_utils import buffers, cli_help
 from plad_utils.checkpoints import DamagedCheckpoint, read_checkpoint
 from plad_utils.events import SummaryWriter
+from plad_utils.flags import fail
 from plad_utils.mujoco_envs import gym_make
 from plad_utils.run import hold_lock, release_lock
 from plad_utils.safe_files import save_atomic
@@ -49,10 +50,6 @@ NOT_A_SETTING = {"seed", "exp_name", "run_name", "runs_dir", "resume", "eval_fre
 SUPPORTED_FORMATS = {"sac": (1, 2, sac.SCRIPT.checkpoint_format), "dqn": (1, 2, 3, dqn.SCRIPT.checkpoint_format)}  # 1: before the buffer; 2: before one loop state; 3 (DQN): its env state a pickle, never unpickled here
 POLICY = {"sac": "actor", "dqn": "q_network"}  # the network `feasible` prunes
 WSR_MEMBERS = {"actor": (), "critic": sac.WSR_MEMBERS["critic"], "q_network": ()}
-
-
-def fail(msg: str):
-    raise SystemExit(f"error: {msg}")
 
 
 def check_seed(seed: int):
